@@ -1,0 +1,20 @@
+"""Feature keys and their meaning, defined once for the whole toolkit (env, datasets, caches, models)."""
+
+from __future__ import annotations
+
+FPS = 30
+IMAGE_SIZE = 256
+CAMERAS = ("front", "side", "wrist")
+
+OBS_IMAGE_PREFIX = "observation.images"
+OBS_IMAGES = {cam: f"{OBS_IMAGE_PREFIX}.{cam}" for cam in CAMERAS}
+OBS_STATE = "observation.state"
+ACTION = "action"
+
+#: 9-D state: the seven arm joint angles (rad) and the two finger slide positions (m, 0 = closed, 0.04 = open).
+STATE_NAMES = tuple(f"joint{i}" for i in range(1, 8)) + ("finger_left", "finger_right")
+#: 7-D action: end-effector delta position (m, world frame), delta rotation (axis-angle, rad, world frame),
+#: gripper command (0 = open, 1 = closed).
+ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
+STATE_DIM = len(STATE_NAMES)
+ACTION_DIM = len(ACTION_NAMES)

@@ -1,0 +1,15 @@
+"""Register ``dynagrasp/<task>`` gymnasium ids; importing ``dynagrasp_data.sim`` calls it (gymnasium 1.x has no plugin entry points; ``gymnasium.make("dynagrasp_data.sim:dynagrasp/base-1")`` imports it for you)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+
+def register_envs() -> None:
+    from dynagrasp_data.sim.tasks import task_names
+
+    for name in task_names():
+        env_id = f"dynagrasp/{name}"
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="dynagrasp_data.sim.env:DynaGraspEnv", kwargs={"task": name},
+                         disable_env_checker=True)
