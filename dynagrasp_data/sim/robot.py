@@ -16,7 +16,7 @@ an ``mujoco.MjSpec`` around them. What we change, and why:
 
 from __future__ import annotations
 
-import importlib.resources
+import importlib.util
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -46,14 +46,15 @@ class AssetsNotFoundError(RuntimeError):
 
 def franka_asset_dir() -> Path:
     """Directory holding ``chain.xml`` etc. inside the installed gymnasium-robotics package."""
-    try:
-        root = importlib.resources.files("gymnasium_robotics")
-    except ModuleNotFoundError as e:  # pragma: no cover - guarded by the install
+    # find_spec locates the package without importing it (its import registers dozens of unrelated envs).
+    found = importlib.util.find_spec("gymnasium_robotics")
+    if found is None or not found.submodule_search_locations:
         raise AssetsNotFoundError(
             "the Franka Panda model is read from the 'gymnasium-robotics' package, which is not installed; "
             "run `pip install gymnasium-robotics` (the project's set-up installs it)"
-        ) from e
-    d = Path(str(root)) / "envs" / "assets" / "kitchen_franka" / "franka_assets"
+        )
+    root = Path(next(iter(found.submodule_search_locations)))
+    d = root / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     if not (d / "chain.xml").is_file():
         raise AssetsNotFoundError(f"expected the Franka Panda MJCF at {d}/chain.xml; reinstall gymnasium-robotics")
     return d

@@ -6,6 +6,8 @@ once under ``<family>-<index>`` and keeps its docstring (Description / Randomiza
 
 from __future__ import annotations
 
+import difflib
+import importlib
 import inspect
 from collections.abc import Callable
 
@@ -28,8 +30,9 @@ def task(fn: Callable[[], TaskSpec]) -> Callable[[], TaskSpec]:
 
 
 def _load_families() -> None:
-    # Importing the family modules runs their @task decorators; ordered as in the paper's Table 1.
-    from dynagrasp_data.sim.tasks import amount, base, environment, objects, obstacle, speed  # noqa: F401
+    # Importing the family modules runs their @task decorators, in the paper's order.
+    for family in FAMILIES:
+        importlib.import_module(f"dynagrasp_data.sim.tasks.{family}")
 
 
 def get_task(name: str) -> TaskSpec:
@@ -55,8 +58,8 @@ def select_tasks(selector: str) -> list[str]:
                 try:
                     TASKS.get(part)
                 except UnknownNameError as e:
-                    extra = [f for f in (*FAMILIES, "all") if f.startswith(part[:3])]
-                    raise UnknownNameError("task", part, e.suggestions or extra, TASKS.names()) from None
+                    groups = difflib.get_close_matches(part, [*FAMILIES, "all"], n=1, cutoff=0.5)
+                    raise UnknownNameError("task", part, groups + e.suggestions, TASKS.names()) from None
             out.append(part)
     return list(dict.fromkeys(out))
 

@@ -1,0 +1,1 @@
+"""The ``dynagrasp`` command line: thin Typer commands over the library."""

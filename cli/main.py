@@ -1,0 +1,23 @@
+"""``dynagrasp``: the command-line entry point. Each command maps flags onto a library call.
+
+Exit codes: 0 success; 1 a runtime failure; 2 bad input (unknown task, bad path or value).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import typer  # noqa: E402
+
+from cli import sim as sim_cmds  # noqa: E402
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="DynaGrasp-32 / DynaGrasp-1600 / DynaWM toolkit.")
+app.command("tasks")(sim_cmds.tasks)
+app.command("render")(sim_cmds.render)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,71 @@
+"""``dynagrasp tasks`` and ``dynagrasp render``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from dynagrasp_data.registry import UnknownNameError
+
+console = Console()
+err = Console(stderr=True)
+
+
+def bad_input(message: str) -> typer.Exit:
+    err.print(f"[red]error:[/red] {message}")
+    return typer.Exit(code=2)
+
+
+def tasks(
+    family: str = typer.Option("all", "--task", "-t", help="all, a family, a task name, or a comma-separated list"),
+    as_json: bool = typer.Option(False, "--json", help="print a JSON list instead of a table"),
+) -> None:
+    """List the DynaGrasp-32 tasks."""
+    from dynagrasp_data.sim.tasks import get_task, select_tasks
+
+    try:
+        names = select_tasks(family)
+    except UnknownNameError as e:
+        raise bad_input(str(e)) from None
+    specs = [get_task(n) for n in names]
+    if as_json:
+        rows = [{"name": s.name, "family": s.family, "instruction": s.instruction, "max_steps": s.max_steps,
+                 "objects": [o.noun() for o in s.objects], "targets": [s.objects[i].noun() for i in s.targets],
+                 "baskets": [b.color for b in s.baskets], "motion": s.motion, "success": s.success.kind,
+                 "ordered": s.success.ordered} for s in specs]
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    table = Table(title=f"DynaGrasp-32 ({len(specs)} tasks)")
+    for col in ("name", "family", "instruction", "objects", "motion", "steps"):
+        table.add_column(col, overflow="fold")
+    for s in specs:
+        objs = ", ".join(o.noun() + ("" if o.is_target else " (distractor)") for o in s.objects)
+        table.add_row(s.name, s.family, s.instruction, objs, s.motion, str(s.max_steps))
+    console.print(table)
+
+
+def render(
+    task: str = typer.Option(..., "--task", "-t", help="task name, e.g. obstacle-2"),
+    seed: int = typer.Option(0, "--seed"),
+    out: Path = typer.Option(Path("preview.png"), "--out", "-o", help=".png (one frame) or .mp4 (a short rollout)"),
+    steps: int = typer.Option(90, "--steps", help="control steps in an .mp4"),
+    quality: bool = typer.Option(False, "--quality", help="full meshes, shadows, multisampling (slower)"),
+) -> None:
+    """Render the three camera views of a task, tiled (front | side | wrist)."""
+    from dynagrasp_data.sim.media import render_preview
+    from dynagrasp_data.sim.tasks import get_task
+
+    try:
+        get_task(task)
+    except UnknownNameError as e:
+        raise bad_input(str(e)) from None
+    if out.suffix.lower() not in (".png", ".mp4"):
+        raise bad_input(f"--out must end in .png or .mp4, got {out.name!r}")
+    if steps <= 0:
+        raise bad_input(f"--steps must be positive, got {steps}")
+    path = render_preview(task, seed, out, steps=steps, quality=quality)
+    console.print(f"wrote {path}")

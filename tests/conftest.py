@@ -1,0 +1,35 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from dynagrasp_data.sim.env import DynaGraspEnv  # noqa: E402
+
+HOLD = np.zeros(7)
+
+
+def teleport(env: DynaGraspEnv, obj: int, xyz, vel=(0.0, 0.0, 0.0)) -> None:
+    """Put object ``obj`` at ``xyz`` (upright, at rest unless ``vel``) and recompute derived quantities."""
+    q, dof = env.ids.object_qpos[obj], env.ids.object_dof[obj]
+    env.data.qpos[q : q + 7] = (*xyz, 1.0, 0.0, 0.0, 0.0)
+    env.data.qvel[dof : dof + 6] = (*vel, 0.0, 0.0, 0.0)
+    mujoco.mj_forward(env.model, env.data)
+
+
+@pytest.fixture(scope="session")
+def env_cache():
+    """One environment per task for the whole session (building one costs ~50 ms; tests reset them)."""
+    envs: dict[str, DynaGraspEnv] = {}
+
+    def get(name: str, **kw) -> DynaGraspEnv:
+        key = name + repr(sorted(kw.items()))
+        if key not in envs:
+            envs[key] = DynaGraspEnv(name, **kw)
+        return envs[key]
+
+    yield get
+    for e in envs.values():
+        e.close()
