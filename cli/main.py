@@ -13,8 +13,12 @@ import typer  # noqa: E402
 
 from cli import sim as sim_cmds  # noqa: E402
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="DynaGrasp-32 / DynaGrasp-1600 / DynaWM toolkit.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="DynaGrasp-32 / DynaGrasp-1600 / DynaWM toolkit.",
+)
 app.command("tasks")(sim_cmds.tasks)
 app.command("render")(sim_cmds.render)
 

@@ -33,10 +33,21 @@ def tasks(
         raise bad_input(str(e)) from None
     specs = [get_task(n) for n in names]
     if as_json:
-        rows = [{"name": s.name, "family": s.family, "instruction": s.instruction, "max_steps": s.max_steps,
-                 "objects": [o.noun() for o in s.objects], "targets": [s.objects[i].noun() for i in s.targets],
-                 "baskets": [b.color for b in s.baskets], "motion": s.motion, "success": s.success.kind,
-                 "ordered": s.success.ordered} for s in specs]
+        rows = [
+            {
+                "name": s.name,
+                "family": s.family,
+                "instruction": s.instruction,
+                "max_steps": s.max_steps,
+                "objects": [o.noun() for o in s.objects],
+                "targets": [s.objects[i].noun() for i in s.targets],
+                "baskets": [b.color for b in s.baskets],
+                "motion": s.motion,
+                "success": s.success.kind,
+                "ordered": s.success.ordered,
+            }
+            for s in specs
+        ]
         typer.echo(json.dumps(rows, indent=2))
         return
     table = Table(title=f"DynaGrasp-32 ({len(specs)} tasks)")

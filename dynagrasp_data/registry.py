@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Iterator
-from typing import Generic, TypeVar
-
-T = TypeVar("T")
 
 
 class UnknownNameError(KeyError):
@@ -22,7 +19,7 @@ class UnknownNameError(KeyError):
         return self.args[0]
 
 
-class Registry(Generic[T]):
+class Registry[T]:
     def __init__(self, kind: str):
         self.kind = kind
         self._items: dict[str, T] = {}

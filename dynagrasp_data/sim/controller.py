@@ -42,9 +42,7 @@ def validate_action(action) -> np.ndarray:
     """Return ``action`` as a float64 (7,) array or raise ``ValueError`` saying what was expected."""
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (ACTION_DIM,):
-        raise ValueError(
-            f"action must have shape ({ACTION_DIM},): (dx, dy, dz, drx, dry, drz, gripper); got shape {a.shape}"
-        )
+        raise ValueError(f"action must have shape ({ACTION_DIM},): (dx, dy, dz, drx, dry, drz, gripper); got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite; got {a.tolist()}")
     return a

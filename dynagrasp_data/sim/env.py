@@ -33,8 +33,14 @@ SUBSTEPS = 17  # physics steps per control step (timestep = 1/510 s)
 class DynaGraspEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
-    def __init__(self, task: str | TaskSpec, quality: bool = False, render_images: bool = True,
-                 max_steps: int | None = None, render_mode: str | None = "rgb_array"):
+    def __init__(
+        self,
+        task: str | TaskSpec,
+        quality: bool = False,
+        render_images: bool = True,
+        max_steps: int | None = None,
+        render_mode: str | None = "rgb_array",
+    ):
         self.spec_task: TaskSpec = get_task(task) if isinstance(task, str) else task
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
@@ -53,10 +59,12 @@ class DynaGraspEnv(gym.Env):
         self.instruction = self.spec_task.instruction
         self.steps = 0
         img = gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
-        self.observation_space = gym.spaces.Dict({
-            "pixels": gym.spaces.Dict({cam: img for cam in CAMERAS}),
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
-        })
+        self.observation_space = gym.spaces.Dict(
+            {
+                "pixels": gym.spaces.Dict({cam: img for cam in CAMERAS}),
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+            }
+        )
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
 
     # ------------------------------------------------------------------ gym API
@@ -130,11 +138,18 @@ class DynaGraspEnv(gym.Env):
             b = self.ids.object_bodies[i]
             vel = np.zeros(6)
             mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, b, vel, 0)
-            out.append({
-                "shape": ob.shape, "color": draw.color, "size": draw.size, "is_target": ob.is_target,
-                "pos": self.data.xpos[b].copy(), "quat": self.data.xquat[b].copy(),
-                "linvel": vel[3:].copy(), "angvel": vel[:3].copy(),
-            })
+            out.append(
+                {
+                    "shape": ob.shape,
+                    "color": draw.color,
+                    "size": draw.size,
+                    "is_target": ob.is_target,
+                    "pos": self.data.xpos[b].copy(),
+                    "quat": self.data.xquat[b].copy(),
+                    "linvel": vel[3:].copy(),
+                    "angvel": vel[:3].copy(),
+                }
+            )
         return out
 
     def _info(self, status: dict) -> dict[str, Any]:
@@ -146,8 +161,10 @@ class DynaGraspEnv(gym.Env):
             "step": self.steps,
             "seed": self.episode.seed,
             "objects": self.object_states(),
-            "baskets": [{"color": b.color, "pos": self.data.xpos[self.ids.basket_bodies[i]].copy()}
-                        for i, b in enumerate(self.spec_task.baskets)],
+            "baskets": [
+                {"color": b.color, "pos": self.data.xpos[self.ids.basket_bodies[i]].copy()}
+                for i, b in enumerate(self.spec_task.baskets)
+            ],
             "ee_pos": self.data.site_xpos[self.ids.ee_site].copy(),
             "episode": self.episode,
         }

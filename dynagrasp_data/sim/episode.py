@@ -65,19 +65,28 @@ def draw_episode(task: TaskSpec, seed: int) -> EpisodeDraw:
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), _task_salt(task.name)]))
     objects = []
     for ob in task.objects:
-        objects.append(ObjectDraw(
-            color=_choice(rng, ob.colors), size=_u(rng, ob.size), start=(_u(rng, ob.start_x), _u(rng, ob.start_y)),
-            heading_deg=_u(rng, ob.heading_deg), speed=_u(rng, ob.speed),
-        ))
+        objects.append(
+            ObjectDraw(
+                color=_choice(rng, ob.colors),
+                size=_u(rng, ob.size),
+                start=(_u(rng, ob.start_x), _u(rng, ob.start_y)),
+                heading_deg=_u(rng, ob.heading_deg),
+                speed=_u(rng, ob.speed),
+            )
+        )
     slots: list[int] = []
     for b in task.baskets:
         free = [s for s in b.slots if s not in slots]
         slots.append(free[int(rng.integers(len(free)))])
     sc = task.scene
     return EpisodeDraw(
-        seed=int(seed), objects=tuple(objects), basket_slots=tuple(slots),
-        light_intensity=_u(rng, sc.light_intensity), light_tint=_choice(rng, sc.light_tint),
-        light_azimuth_deg=_u(rng, sc.light_azimuth_deg), floor_color=_choice(rng, sc.floor_colors),
+        seed=int(seed),
+        objects=tuple(objects),
+        basket_slots=tuple(slots),
+        light_intensity=_u(rng, sc.light_intensity),
+        light_tint=_choice(rng, sc.light_tint),
+        light_azimuth_deg=_u(rng, sc.light_azimuth_deg),
+        floor_color=_choice(rng, sc.floor_colors),
         table_color=_choice(rng, sc.table_colors),
         distractor_slots=tuple(int(s) for s in rng.permutation(len(DISTRACTOR_SLOTS))[: len(sc.distractors)]),
     )
@@ -88,8 +97,15 @@ def _task_salt(name: str) -> int:
     return zlib.crc32(name.encode())
 
 
-def apply_episode(model: mujoco.MjModel, data: mujoco.MjData, ids: SceneIds, task: TaskSpec, ep: EpisodeDraw,
-                  base_key_dir: np.ndarray, base_key_diffuse: np.ndarray) -> None:
+def apply_episode(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    ids: SceneIds,
+    task: TaskSpec,
+    ep: EpisodeDraw,
+    base_key_dir: np.ndarray,
+    base_key_diffuse: np.ndarray,
+) -> None:
     """Write ``ep`` into ``model`` and reset ``data`` to the episode's first state (objects already moving)."""
     for i, (ob, draw) in enumerate(zip(task.objects, ep.objects, strict=True)):
         g = ids.object_geoms[i]

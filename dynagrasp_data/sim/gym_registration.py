@@ -1,4 +1,7 @@
-"""Register ``dynagrasp/<task>`` gymnasium ids; importing ``dynagrasp_data.sim`` calls it (gymnasium 1.x has no plugin entry points; ``gymnasium.make("dynagrasp_data.sim:dynagrasp/base-1")`` imports it for you)."""
+"""Register the ``dynagrasp/<task>`` gymnasium ids.
+
+Importing ``dynagrasp_data.sim`` calls :func:`register_envs` (gymnasium 1.x has no plugin entry points);
+``gymnasium.make("dynagrasp_data.sim:dynagrasp/base-1")`` does the import for you."""
 
 from __future__ import annotations
 
@@ -11,5 +14,6 @@ def register_envs() -> None:
     for name in task_names():
         env_id = f"dynagrasp/{name}"
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="dynagrasp_data.sim.env:DynaGraspEnv", kwargs={"task": name},
-                         disable_env_checker=True)
+            gym.register(
+                id=env_id, entry_point="dynagrasp_data.sim.env:DynaGraspEnv", kwargs={"task": name}, disable_env_checker=True
+            )

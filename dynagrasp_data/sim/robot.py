@@ -75,11 +75,7 @@ def _panda_xml_and_meshes() -> tuple[str, dict[str, bytes]]:
             raise AssetsNotFoundError(f"{d / name} is not a <mujocoinclude> file; unexpected gymnasium-robotics version")
         return m.group(1)
 
-    xml = (
-        '<mujoco model="panda">'
-        f"{body('assets.xml')}<worldbody>{body('chain.xml')}</worldbody>{body('actuator.xml')}"
-        "</mujoco>"
-    )
+    xml = f'<mujoco model="panda">{body("assets.xml")}<worldbody>{body("chain.xml")}</worldbody>{body("actuator.xml")}</mujoco>'
     meshes = {
         f"franka_assets/meshes/{stl.relative_to(d / 'meshes').as_posix()}": stl.read_bytes()
         for stl in (d / "meshes").rglob("*.stl")

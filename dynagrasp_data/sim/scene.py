@@ -111,8 +111,13 @@ def _add_obstacle(spec: mujoco.MjSpec, i: int, ob: ObstacleSpec) -> None:
     gtype = mujoco.mjtGeom.mjGEOM_CYLINDER if ob.kind == "post" else mujoco.mjtGeom.mjGEOM_BOX
     size = [sx, sz, 0] if ob.kind == "post" else [sx, sy, sz]
     body.add_geom(
-        name=f"obstacle{i}_geom", type=gtype, size=size, rgba=list(COLORS[ob.color]),
-        solref=list(BOUNCE_SOLREF), solmix=BOUNCE_SOLMIX, friction=list(OBJECT_FRICTION),
+        name=f"obstacle{i}_geom",
+        type=gtype,
+        size=size,
+        rgba=list(COLORS[ob.color]),
+        solref=list(BOUNCE_SOLREF),
+        solmix=BOUNCE_SOLMIX,
+        friction=list(OBJECT_FRICTION),
     )
 
 
@@ -131,37 +136,82 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
     spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
 
-    spec.add_texture(name="checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-                     rgb1=[1.0, 1.0, 1.0], rgb2=[0.72, 0.72, 0.72], width=256, height=256)
+    spec.add_texture(
+        name="checker",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[1.0, 1.0, 1.0],
+        rgb2=[0.72, 0.72, 0.72],
+        width=256,
+        height=256,
+    )
     _material(spec, "floor_mat", COLORS[task.scene.floor_colors[0]], texture="checker", repeat=(2, 2))
-    _material(spec, "table_mat", COLORS[task.scene.table_colors[0]],
-              texture="checker" if task.scene.table_checker else None, repeat=(8, 8), specular=0.2)
+    _material(
+        spec,
+        "table_mat",
+        COLORS[task.scene.table_colors[0]],
+        texture="checker" if task.scene.table_checker else None,
+        repeat=(8, 8),
+        specular=0.2,
+    )
 
     world = spec.worldbody
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4, 4, 0.1], pos=[0, 0, FLOOR_Z],
-                   material="floor_mat", contype=1, conaffinity=1)
+    world.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[4, 4, 0.1],
+        pos=[0, 0, FLOOR_Z],
+        material="floor_mat",
+        contype=1,
+        conaffinity=1,
+    )
     cx, cy = np.mean(TABLE_X), np.mean(TABLE_Y)
     hx, hy = (TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2
-    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, TABLE_THICKNESS / 2],
-                   pos=[cx, cy, -TABLE_THICKNESS / 2], material="table_mat", friction=list(OBJECT_FRICTION))
+    world.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[hx, hy, TABLE_THICKNESS / 2],
+        pos=[cx, cy, -TABLE_THICKNESS / 2],
+        material="table_mat",
+        friction=list(OBJECT_FRICTION),
+    )
     leg_h = (-TABLE_THICKNESS - FLOOR_Z) / 2
     for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-        world.add_geom(name=f"table_leg{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.03, leg_h],
-                       pos=[cx + sx * (hx - 0.05), cy + sy * (hy - 0.05), FLOOR_Z + leg_h], rgba=[0.3, 0.3, 0.3, 1],
-                       contype=0, conaffinity=0)
+        world.add_geom(
+            name=f"table_leg{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.03, 0.03, leg_h],
+            pos=[cx + sx * (hx - 0.05), cy + sy * (hy - 0.05), FLOOR_Z + leg_h],
+            rgba=[0.3, 0.3, 0.3, 1],
+            contype=0,
+            conaffinity=0,
+        )
 
-    key = world.add_light(name="key_light", pos=[0.9, -0.6, 2.2], dir=[-0.3, 0.3, -1.0], diffuse=[0.6, 0.6, 0.6],
-                          specular=[0.2, 0.2, 0.2], castshadow=quality)
+    key = world.add_light(
+        name="key_light",
+        pos=[0.9, -0.6, 2.2],
+        dir=[-0.3, 0.3, -1.0],
+        diffuse=[0.6, 0.6, 0.6],
+        specular=[0.2, 0.2, 0.2],
+        castshadow=quality,
+    )
     key.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
-    world.add_light(name="fill_light", pos=[0.4, 0.8, 2.0], dir=[0.0, -0.3, -1.0], diffuse=[0.3, 0.3, 0.3],
-                    specular=[0.0, 0.0, 0.0], castshadow=False)
+    world.add_light(
+        name="fill_light",
+        pos=[0.4, 0.8, 2.0],
+        dir=[0.0, -0.3, -1.0],
+        diffuse=[0.3, 0.3, 0.3],
+        specular=[0.0, 0.0, 0.0],
+        castshadow=False,
+    )
 
     for name, cam in (("front", FRONT_CAMERA), ("side", SIDE_CAMERA)):
         world.add_camera(name=name, pos=list(cam["pos"]), quat=_lookat_quat(cam["pos"], cam["lookat"]), fovy=cam["fovy"])
     # Wrist camera on the last link, behind the hand, looking along the gripper axis at the fingertips.
     w = WRIST_CAMERA
-    spec.body(robot.HAND_BODY).add_camera(name="wrist", pos=list(w["pos"]), quat=_lookat_quat(w["pos"], w["lookat"], w["up"]),
-                                          fovy=w["fovy"])
+    spec.body(robot.HAND_BODY).add_camera(
+        name="wrist", pos=list(w["pos"]), quat=_lookat_quat(w["pos"], w["lookat"], w["up"]), fovy=w["fovy"]
+    )
     if tuple(c.name for c in spec.cameras) != CAMERAS:
         raise RuntimeError(f"camera order {[c.name for c in spec.cameras]} differs from features.CAMERAS {CAMERAS}")
 
@@ -175,37 +225,76 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
             gtype, gsize = mujoco.mjtGeom.mjGEOM_BOX, [size, size, size]
         else:
             gtype, gsize = mujoco.mjtGeom.mjGEOM_CYLINDER, [size, size * ob.cylinder_aspect, 0]
-        body.add_geom(name=f"obj{i}_geom", type=gtype, size=gsize, mass=ob.mass, rgba=list(COLORS[ob.color]),
-                      friction=list(OBJECT_FRICTION), condim=4, priority=0)
+        body.add_geom(
+            name=f"obj{i}_geom",
+            type=gtype,
+            size=gsize,
+            mass=ob.mass,
+            rgba=list(COLORS[ob.color]),
+            friction=list(OBJECT_FRICTION),
+            condim=4,
+            priority=0,
+        )
 
     for i, b in enumerate(task.baskets):
         x, y = BASKET_SLOTS[b.slots[0]]
         body = world.add_body(name=f"basket{i}", pos=[x, y, 0.0])
         wall_t, half = 0.006, b.inner / 2
         rgba = list(COLORS[b.color])
-        body.add_geom(name=f"basket{i}_floor", type=mujoco.mjtGeom.mjGEOM_BOX, size=[half + wall_t, half + wall_t, 0.004],
-                      pos=[0, 0, 0.004], rgba=rgba, friction=list(GRIP_FRICTION))
-        for k, (dx, dy, sx, sy) in enumerate(((1, 0, wall_t, half + wall_t), (-1, 0, wall_t, half + wall_t),
-                                              (0, 1, half + wall_t, wall_t), (0, -1, half + wall_t, wall_t))):
-            body.add_geom(name=f"basket{i}_wall{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, b.height / 2],
-                          pos=[dx * (half + wall_t), dy * (half + wall_t), b.height / 2], rgba=rgba,
-                          friction=list(GRIP_FRICTION))
+        body.add_geom(
+            name=f"basket{i}_floor",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[half + wall_t, half + wall_t, 0.004],
+            pos=[0, 0, 0.004],
+            rgba=rgba,
+            friction=list(GRIP_FRICTION),
+        )
+        for k, (dx, dy, sx, sy) in enumerate(
+            (
+                (1, 0, wall_t, half + wall_t),
+                (-1, 0, wall_t, half + wall_t),
+                (0, 1, half + wall_t, wall_t),
+                (0, -1, half + wall_t, wall_t),
+            )
+        ):
+            body.add_geom(
+                name=f"basket{i}_wall{k}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[sx, sy, b.height / 2],
+                pos=[dx * (half + wall_t), dy * (half + wall_t), b.height / 2],
+                rgba=rgba,
+                friction=list(GRIP_FRICTION),
+            )
 
     for i, ob in enumerate(task.obstacles):
         _add_obstacle(spec, i, ob)
     if task.scene.arena:
         (x0, x1), (y0, y1), h, t = ARENA_X, ARENA_Y, ARENA_HEIGHT / 2, 0.008
-        walls = (((x0 + x1) / 2, y0 - t, (x1 - x0) / 2 + 2 * t, t), ((x0 + x1) / 2, y1 + t, (x1 - x0) / 2 + 2 * t, t),
-                 (x0 - t, 0.0, t, (y1 - y0) / 2), (x1 + t, 0.0, t, (y1 - y0) / 2))
+        walls = (
+            ((x0 + x1) / 2, y0 - t, (x1 - x0) / 2 + 2 * t, t),
+            ((x0 + x1) / 2, y1 + t, (x1 - x0) / 2 + 2 * t, t),
+            (x0 - t, 0.0, t, (y1 - y0) / 2),
+            (x1 + t, 0.0, t, (y1 - y0) / 2),
+        )
         for k, (x, y, sx, sy) in enumerate(walls):
-            world.add_geom(name=f"arena_wall{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, h], pos=[x, y, h],
-                           rgba=[0.75, 0.75, 0.78, 1], solref=list(BOUNCE_SOLREF), solmix=BOUNCE_SOLMIX,
-                           friction=list(OBJECT_FRICTION))
+            world.add_geom(
+                name=f"arena_wall{k}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[sx, sy, h],
+                pos=[x, y, h],
+                rgba=[0.75, 0.75, 0.78, 1],
+                solref=list(BOUNCE_SOLREF),
+                solmix=BOUNCE_SOLMIX,
+                friction=list(OBJECT_FRICTION),
+            )
     for i, (shape, color) in enumerate(task.scene.distractors):
         x, y = DISTRACTOR_SLOTS[i]
         body = world.add_body(name=f"distractor{i}", pos=[x, y, 0.03])
-        gtype = {"ball": mujoco.mjtGeom.mjGEOM_SPHERE, "cube": mujoco.mjtGeom.mjGEOM_BOX,
-                 "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}[shape]
+        gtype = {
+            "ball": mujoco.mjtGeom.mjGEOM_SPHERE,
+            "cube": mujoco.mjtGeom.mjGEOM_BOX,
+            "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+        }[shape]
         body.add_geom(name=f"distractor{i}_geom", type=gtype, size=[0.03, 0.03, 0.03], rgba=list(COLORS[color]))
 
     model = spec.compile()

@@ -67,5 +67,4 @@ class SuccessTracker:
                 if rule.ordered and any(self.first_placed[j] is None for j in range(k)):
                     self.order_broken = True
         success = all(placed) and not (rule.ordered and self.order_broken)
-        return {"success": success, "placed": placed, "first_placed": list(self.first_placed),
-                "order_broken": self.order_broken}
+        return {"success": success, "placed": placed, "first_placed": list(self.first_placed), "order_broken": self.order_broken}

@@ -2,10 +2,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from tests.conftest import HOLD
 from dynagrasp_data.features import CAMERAS, IMAGE_SIZE, STATE_DIM
 from dynagrasp_data.sim import make_env
 from dynagrasp_data.sim.tasks import task_names
+from tests.conftest import HOLD
 
 
 @pytest.mark.parametrize("name", task_names())
@@ -54,7 +54,7 @@ def test_seeded_reset_is_deterministic_across_instances(name, env_cache):
 def test_truncates_at_max_steps():
     env = make_env("base-1", render_images=False, max_steps=5)
     env.reset(seed=0)
-    for i in range(5):
+    for _ in range(5):
         _, _, terminated, truncated, _ = env.step(HOLD)
     assert truncated and not terminated
 

@@ -24,8 +24,14 @@ def _obj(k: int, shape, color: str, speed: Range = _SLOW) -> ObjectSpec:
 
 def _amount(index: int, objs, basket_colors, goals, ordered: bool, motion: str) -> TaskSpec:
     return TaskSpec(
-        name=f"amount-{index}", family="amount", index=index, max_steps=300 * len(goals),
-        motion=motion, objects=tuple(objs), baskets=baskets(*basket_colors), scene=_ARENA,
+        name=f"amount-{index}",
+        family="amount",
+        index=index,
+        max_steps=300 * len(goals),
+        motion=motion,
+        objects=tuple(objs),
+        baskets=baskets(*basket_colors),
+        scene=_ARENA,
         success=SuccessSpec("place", tuple(Goal(o, b) for o, b in goals), ordered=ordered),
     )
 
@@ -39,8 +45,14 @@ def amount_1() -> TaskSpec:
 
     Success: both balls released inside their baskets at the same time.
     """
-    return _amount(1, (_obj(0, "ball", "red"), _obj(1, "ball", "yellow")), ("green", "blue"),
-                   ((0, 0), (1, 1)), False, "two balls rebounding in an arena")
+    return _amount(
+        1,
+        (_obj(0, "ball", "red"), _obj(1, "ball", "yellow")),
+        ("green", "blue"),
+        ((0, 0), (1, 1)),
+        False,
+        "two balls rebounding in an arena",
+    )
 
 
 @task
@@ -52,8 +64,14 @@ def amount_2() -> TaskSpec:
 
     Success: both released inside their baskets, the cube placed before the ball.
     """
-    return _amount(2, (_obj(0, "cube", "red"), _obj(1, "ball", "yellow")), ("green", "blue"),
-                   ((0, 1), (1, 0)), True, "cube then ball, in order")
+    return _amount(
+        2,
+        (_obj(0, "cube", "red"), _obj(1, "ball", "yellow")),
+        ("green", "blue"),
+        ((0, 1), (1, 0)),
+        True,
+        "cube then ball, in order",
+    )
 
 
 @task
@@ -78,8 +96,11 @@ def amount_4() -> TaskSpec:
 
     Success: all three released inside their baskets, first placed in the instructed order.
     """
-    objs = (_obj(0, "ball", "red"), _obj(1, "cube", "yellow"),
-            ObjectSpec("cylinder", ("purple",), const(0.02), speed=_SLOW, **_STARTS[2]))
+    objs = (
+        _obj(0, "ball", "red"),
+        _obj(1, "cube", "yellow"),
+        ObjectSpec("cylinder", ("purple",), const(0.02), speed=_SLOW, **_STARTS[2]),
+    )
     return _amount(4, objs, ("green", "blue", "pink"), ((1, 2), (0, 0), (2, 1)), True, "three objects, in order")
 
 
@@ -92,8 +113,14 @@ def amount_5() -> TaskSpec:
 
     Success: both balls released inside the green basket at the same time.
     """
-    return _amount(5, (_obj(0, "ball", "red"), _obj(1, "ball", "orange")), ("green", "blue"),
-                   ((0, 0), (1, 0)), False, "two balls into one basket")
+    return _amount(
+        5,
+        (_obj(0, "ball", "red"), _obj(1, "ball", "orange")),
+        ("green", "blue"),
+        ((0, 0), (1, 0)),
+        False,
+        "two balls into one basket",
+    )
 
 
 @task

@@ -17,7 +17,11 @@ def base_1() -> TaskSpec:
     Success: the ball's lowest point at least 0.20 m above the table top.
     """
     return TaskSpec(
-        name="base-1", family="base", index=1, max_steps=300, motion="glides +y across the workspace",
+        name="base-1",
+        family="base",
+        index=1,
+        max_steps=300,
+        motion="glides +y across the workspace",
         objects=(moving("ball", "red", "left", Range(0.08, 0.12)),),
         success=SuccessSpec("lift"),
     )
@@ -32,7 +36,11 @@ def base_2() -> TaskSpec:
     Success: the ball's lowest point at least 0.20 m above the table top.
     """
     return TaskSpec(
-        name="base-2", family="base", index=2, max_steps=300, motion="glides -x towards the robot",
+        name="base-2",
+        family="base",
+        index=2,
+        max_steps=300,
+        motion="glides -x towards the robot",
         objects=(moving("ball", "red", "toward", Range(0.06, 0.09)),),
         success=SuccessSpec("lift"),
     )

@@ -20,8 +20,15 @@ LANES: dict[str, dict[str, Range]] = {
 }
 
 
-def moving(shape: Shape, colors: str | tuple[str, ...], lane: str, speed: Range, size: Range = const(BALL),
-           is_target: bool = True, **overrides: Range) -> ObjectSpec:
+def moving(
+    shape: Shape,
+    colors: str | tuple[str, ...],
+    lane: str,
+    speed: Range,
+    size: Range = const(BALL),
+    is_target: bool = True,
+    **overrides: Range,
+) -> ObjectSpec:
     """An object launched along a standard ``lane`` (any of its ranges can be overridden)."""
     ranges = {**LANES[lane], **overrides}
     cols = (colors,) if isinstance(colors, str) else colors

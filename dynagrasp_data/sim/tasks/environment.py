@@ -13,8 +13,14 @@ _SPEED = Range(0.07, 0.11)
 def _place(index: int, scene: SceneSpec, basket: int, motion: str, extra=()) -> TaskSpec:
     target = moving("ball", "red", "left" if index % 2 else "right", _SPEED)
     return TaskSpec(
-        name=f"environment-{index}", family="environment", index=index, max_steps=360, motion=motion,
-        objects=(target, *extra), baskets=baskets("green", "blue"), scene=scene,
+        name=f"environment-{index}",
+        family="environment",
+        index=index,
+        max_steps=360,
+        motion=motion,
+        objects=(target, *extra),
+        baskets=baskets("green", "blue"),
+        scene=scene,
         success=SuccessSpec("place", (Goal(0, basket),)),
     )
 
@@ -40,8 +46,9 @@ def environment_2() -> TaskSpec:
 
     Success: the ball released inside the blue basket.
     """
-    scene = SceneSpec(light_intensity=Range(0.9, 1.6), light_tint=("orange", "blue", "purple", "teal"),
-                      light_azimuth_deg=Range(-120, 120))
+    scene = SceneSpec(
+        light_intensity=Range(0.9, 1.6), light_tint=("orange", "blue", "purple", "teal"), light_azimuth_deg=Range(-120, 120)
+    )
     return _place(2, scene, 1, "glides -y; tinted light")
 
 

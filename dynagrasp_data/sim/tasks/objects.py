@@ -12,8 +12,14 @@ _SPEED = Range(0.07, 0.11)
 
 def _place(index: int, obj, basket: int, motion: str) -> TaskSpec:
     return TaskSpec(
-        name=f"objects-{index}", family="objects", index=index, max_steps=360, motion=motion,
-        objects=(obj,), baskets=baskets("green", "blue"), success=SuccessSpec("place", (Goal(0, basket),)),
+        name=f"objects-{index}",
+        family="objects",
+        index=index,
+        max_steps=360,
+        motion=motion,
+        objects=(obj,),
+        baskets=baskets("green", "blue"),
+        success=SuccessSpec("place", (Goal(0, basket),)),
     )
 
 
@@ -26,8 +32,9 @@ def objects_1() -> TaskSpec:
 
     Success: the ball released inside the blue basket.
     """
-    return _place(1, moving("ball", ("red", "orange", "yellow", "purple", "pink"), "left", _SPEED), 1,
-                  "glides +y; colour drawn per episode")
+    return _place(
+        1, moving("ball", ("red", "orange", "yellow", "purple", "pink"), "left", _SPEED), 1, "glides +y; colour drawn per episode"
+    )
 
 
 @task
@@ -49,8 +56,7 @@ def objects_3() -> TaskSpec:
 
     Success: the cylinder released inside the blue basket.
     """
-    return _place(3, moving("cylinder", "yellow", "right", _SPEED, size=Range(0.02, 0.02)), 1,
-                  "upright cylinder slides -y")
+    return _place(3, moving("cylinder", "yellow", "right", _SPEED, size=Range(0.02, 0.02)), 1, "upright cylinder slides -y")
 
 
 @task
@@ -61,8 +67,7 @@ def objects_4() -> TaskSpec:
 
     Success: the ball released inside the green basket.
     """
-    return _place(4, moving("ball", "purple", "left", _SPEED, size=Range(0.016, 0.032)), 0,
-                  "glides +y; radius drawn per episode")
+    return _place(4, moving("ball", "purple", "left", _SPEED, size=Range(0.016, 0.032)), 0, "glides +y; radius drawn per episode")
 
 
 @task

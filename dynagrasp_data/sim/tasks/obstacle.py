@@ -10,8 +10,14 @@ from dynagrasp_data.sim.tasks.spec import Goal, ObstacleSpec, Range, SuccessSpec
 
 def _place(index: int, obj, obstacles: tuple[ObstacleSpec, ...], basket: int, motion: str) -> TaskSpec:
     return TaskSpec(
-        name=f"obstacle-{index}", family="obstacle", index=index, max_steps=360, motion=motion,
-        objects=(obj,), baskets=baskets("green", "blue"), obstacles=obstacles,
+        name=f"obstacle-{index}",
+        family="obstacle",
+        index=index,
+        max_steps=360,
+        motion=motion,
+        objects=(obj,),
+        baskets=baskets("green", "blue"),
+        obstacles=obstacles,
         success=SuccessSpec("place", (Goal(0, basket),)),
     )
 
@@ -82,10 +88,13 @@ def obstacle_5() -> TaskSpec:
 
     Success: the cube released inside the green basket.
     """
-    cube = moving("cube", "red", "diagonal", Range(0.10, 0.14), size=const(0.022), start_x=Range(0.54, 0.60),
-                  heading_deg=Range(40, 55))
-    walls = (ObstacleSpec("wall", pos=(0.47, 0.0), size=(0.01, 0.34, 0.03), yaw_deg=0),
-             ObstacleSpec("wall", pos=(0.75, 0.0), size=(0.01, 0.34, 0.03), yaw_deg=0))
+    cube = moving(
+        "cube", "red", "diagonal", Range(0.10, 0.14), size=const(0.022), start_x=Range(0.54, 0.60), heading_deg=Range(40, 55)
+    )
+    walls = (
+        ObstacleSpec("wall", pos=(0.47, 0.0), size=(0.01, 0.34, 0.03), yaw_deg=0),
+        ObstacleSpec("wall", pos=(0.75, 0.0), size=(0.01, 0.34, 0.03), yaw_deg=0),
+    )
     return _place(5, cube, walls, 0, "zigzags between two parallel walls")
 
 
@@ -98,8 +107,18 @@ def obstacle_6() -> TaskSpec:
 
     Success: the ball released inside the blue basket.
     """
-    ball = moving("ball", "red", "diagonal", Range(0.10, 0.14), size=const(BALL), start_x=Range(0.52, 0.58),
-                  start_y=Range(-0.22, -0.16), heading_deg=Range(35, 50))
-    walls = (ObstacleSpec("wall", pos=(0.79, -0.02), size=(0.01, 0.17, 0.03)),
-             ObstacleSpec("wall", pos=(0.65, 0.14), size=(0.15, 0.01, 0.03)))
+    ball = moving(
+        "ball",
+        "red",
+        "diagonal",
+        Range(0.10, 0.14),
+        size=const(BALL),
+        start_x=Range(0.52, 0.58),
+        start_y=Range(-0.22, -0.16),
+        heading_deg=Range(35, 50),
+    )
+    walls = (
+        ObstacleSpec("wall", pos=(0.79, -0.02), size=(0.01, 0.17, 0.03)),
+        ObstacleSpec("wall", pos=(0.65, 0.14), size=(0.15, 0.01, 0.03)),
+    )
     return _place(6, ball, walls, 1, "double rebound out of a corner")

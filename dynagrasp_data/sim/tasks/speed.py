@@ -10,8 +10,14 @@ from dynagrasp_data.sim.tasks.spec import Goal, Range, SuccessSpec, TaskSpec
 
 def _speed(index: int, obj, basket: int, motion: str) -> TaskSpec:
     return TaskSpec(
-        name=f"speed-{index}", family="speed", index=index, max_steps=360, motion=motion, objects=(obj,),
-        baskets=baskets("green", "blue"), success=SuccessSpec("place", (Goal(0, basket),)),
+        name=f"speed-{index}",
+        family="speed",
+        index=index,
+        max_steps=360,
+        motion=motion,
+        objects=(obj,),
+        baskets=baskets("green", "blue"),
+        success=SuccessSpec("place", (Goal(0, basket),)),
     )
 
 
