@@ -1,0 +1,1 @@
+"""DynaGrasp-1600 collection: scripted experts, teleop, LeRobot dataset recording."""
