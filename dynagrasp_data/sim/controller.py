@@ -39,13 +39,14 @@ DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 def validate_action(action) -> np.ndarray:
-    """Return ``action`` as a float64 (7,) array or raise ``ValueError`` saying what was expected."""
+    """Return ``action`` as a (7,) array of float32 values or raise ``ValueError`` saying what was expected."""
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (ACTION_DIM,):
         raise ValueError(f"action must have shape ({ACTION_DIM},): (dx, dy, dz, drx, dry, drz, gripper); got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite; got {a.tolist()}")
-    return a
+    # Quantised to float32, the datasets' dtype, so a recorded episode replays bit for bit from its seed.
+    return a.astype(np.float32).astype(np.float64)
 
 
 class DeltaEEController:

@@ -1,0 +1,1 @@
+"""Frozen base policies and their cached action chunks (Zarr)."""

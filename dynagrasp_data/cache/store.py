@@ -1,0 +1,256 @@
+"""The chunk store: a frozen base policy's action chunks for every frame of a set of LeRobot datasets, in Zarr v3.
+
+Schema (checked by :meth:`ChunkStore.open`; a mismatch raises :class:`StoreSchemaError` naming what is wrong)::
+
+    <name>.zarr/                      group, attrs:
+        schema_version   int           == SCHEMA_VERSION
+        horizon          int           H (10)
+        action_dim       int           7
+        action_names     list[str]     features.ACTION_NAMES
+        rows_per_shard   int           the write unit (see below)
+        provenance       dict          policy {name, ckpt, type, path, hash}, datasets [{name, root, fingerprint,
+                                       episodes, frames}], code_version, created (ISO time)
+        complete         bool          every shard written and metadata consolidated
+      chunks     (N, H, 7) float32    base chunk predicted at row r, in action units (NaN until written)
+      index      (N, 3)    int32      row -> (dataset id, episode index, frame index)
+      episodes   (E, 4)    int64      (dataset id, episode index, first row, end row), rows contiguous per episode
+      shard_done (S,)      bool       shard s (rows [s*R, (s+1)*R)) written and flushed
+
+Rows follow the datasets in order, and their episodes and frames in order, so an episode's rows are contiguous
+and a training sample at (dataset, episode, frame) is one row.
+
+Chunking: ``chunks`` is stored in Zarr chunks of ``ROWS_PER_CHUNK`` rows (64 rows x 10 x 7 x 4 B = 18 KB:
+a random training read decompresses little) grouped into shards of ``rows_per_shard`` rows (default 2048, one
+file of ~570 KB, so a full DynaGrasp-1600 cache is a few hundred files, not tens of thousands). The shard is
+also the write unit: a caching job computes and writes whole shards, so two writers (ranks) never touch the
+same shard file — Zarr gives no guarantee when they do — and a killed job resumes at the first shard not marked
+in ``shard_done``. A shard holds rows of one or more episodes, so resume is at least as fine as per episode.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from dynagrasp_data import __version__
+from dynagrasp_data.features import ACTION_DIM, ACTION_NAMES
+
+SCHEMA_VERSION = 1
+HORIZON = 10
+ROWS_PER_CHUNK = 64
+ROWS_PER_SHARD = 2048
+
+
+class StoreSchemaError(ValueError):
+    """A store on disk does not match the documented schema."""
+
+
+class StoreMismatchError(ValueError):
+    """A store's provenance differs from what the caller expects (other checkpoint or datasets)."""
+
+
+@dataclass(frozen=True)
+class DatasetRef:
+    """One source dataset as the store records it."""
+
+    name: str
+    root: str
+    fingerprint: str
+    episode_lengths: tuple[int, ...]
+
+    @property
+    def frames(self) -> int:
+        return int(sum(self.episode_lengths))
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "root": self.root, "fingerprint": self.fingerprint,
+                "episodes": len(self.episode_lengths), "frames": self.frames}
+
+
+def provenance_diff(have: dict[str, Any], want: dict[str, Any]) -> list[str]:
+    """Human-readable differences in the fields that decide whether a cache is still valid."""
+    out = []
+    hp, wp = have.get("policy", {}), want.get("policy", {})
+    for k in ("name", "ckpt", "type", "hash"):
+        if hp.get(k) != wp.get(k):
+            out.append(f"policy {k}: store has {hp.get(k)!r}, expected {wp.get(k)!r}")
+    hd = {d["name"]: d for d in have.get("datasets", [])}
+    wd = {d["name"]: d for d in want.get("datasets", [])}
+    if list(hd) != list(wd):
+        out.append(f"datasets: store has {list(hd)}, expected {list(wd)}")
+    for name in set(hd) & set(wd):
+        for k in ("fingerprint", "episodes", "frames"):
+            if hd[name].get(k) != wd[name].get(k):
+                out.append(f"dataset {name} {k}: store has {hd[name].get(k)!r}, expected {wd[name].get(k)!r}")
+    if have.get("horizon", HORIZON) != want.get("horizon", HORIZON):
+        out.append(f"horizon: store has {have.get('horizon')}, expected {want.get('horizon')}")
+    return out
+
+
+class ChunkStore:
+    def __init__(self, group: zarr.Group, path: Path):
+        self.group, self.path = group, path
+
+    # ------------------------------------------------------------------ create / open
+    @classmethod
+    def create(cls, path: str | Path, datasets: list[DatasetRef], provenance: dict[str, Any],
+               rows_per_shard: int = ROWS_PER_SHARD, overwrite: bool = False) -> ChunkStore:
+        path = Path(path)
+        if rows_per_shard <= 0 or rows_per_shard % ROWS_PER_CHUNK:
+            raise ValueError(f"rows_per_shard must be a positive multiple of {ROWS_PER_CHUNK}, got {rows_per_shard}")
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        index, episodes = [], []
+        row = 0
+        for d_id, ref in enumerate(datasets):
+            for ep, length in enumerate(ref.episode_lengths):
+                index.append(np.stack([np.full(length, d_id), np.full(length, ep), np.arange(length)], axis=1))
+                episodes.append((d_id, ep, row, row + length))
+                row += length
+        n = row
+        if n == 0:
+            raise ValueError("no frames to cache: the selected datasets are empty")
+        group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        group.create_array("chunks", shape=(n, HORIZON, ACTION_DIM), dtype="float32", fill_value=np.nan,
+                           chunks=(ROWS_PER_CHUNK, HORIZON, ACTION_DIM), shards=(rows_per_shard, HORIZON, ACTION_DIM),
+                           dimension_names=("row", "step", "action"))
+        group.create_array("index", data=np.concatenate(index).astype(np.int32), chunks=(65536, 3),
+                           dimension_names=("row", "field"))
+        group.create_array("episodes", data=np.array(episodes, dtype=np.int64), chunks=(65536, 4),
+                           dimension_names=("episode", "field"))
+        n_shards = -(-n // rows_per_shard)
+        group.create_array("shard_done", shape=(n_shards,), dtype="bool", fill_value=False, chunks=(n_shards,))
+        group.attrs.update({
+            "schema_version": SCHEMA_VERSION, "horizon": HORIZON, "action_dim": ACTION_DIM,
+            "action_names": list(ACTION_NAMES), "rows_per_shard": rows_per_shard, "complete": False,
+            "provenance": {**provenance, "datasets": [d.to_json() for d in datasets], "horizon": HORIZON,
+                           "code_version": __version__,
+                           "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")},
+        })
+        return cls(group, path)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> ChunkStore:
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no chunk store at {path}; make one with `dynagrasp cache-chunks`")
+        try:
+            group = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        except Exception as e:  # zarr raises several types for a non-store folder
+            raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
+        store = cls(group, path)
+        store.validate()
+        return store
+
+    def validate(self) -> None:
+        g, a = self.group, self.group.attrs
+        where = str(self.path)
+        if a.get("schema_version") != SCHEMA_VERSION:
+            raise StoreSchemaError(f"{where}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
+        for key in ("horizon", "action_dim", "action_names", "rows_per_shard", "provenance", "complete"):
+            if key not in a:
+                raise StoreSchemaError(f"{where}: attribute {key!r} missing")
+        h, d = a["horizon"], a["action_dim"]
+        if h != HORIZON or d != ACTION_DIM or list(a["action_names"]) != list(ACTION_NAMES):
+            raise StoreSchemaError(f"{where}: chunks are H={h} x {d} ({a['action_names']}), expected "
+                                   f"H={HORIZON} x {ACTION_DIM} {list(ACTION_NAMES)}")
+        expected = {"chunks": ("float32", 3), "index": ("int32", 2), "episodes": ("int64", 2), "shard_done": ("bool", 1)}
+        for name, (dtype, ndim) in expected.items():
+            if name not in g:
+                raise StoreSchemaError(f"{where}: array {name!r} missing")
+            arr = g[name]
+            if str(arr.dtype) != dtype or arr.ndim != ndim:
+                raise StoreSchemaError(f"{where}: {name} is {arr.dtype}{arr.shape}, expected {dtype} with {ndim} dims")
+        n = g["chunks"].shape[0]
+        if g["chunks"].shape[1:] != (h, d):
+            raise StoreSchemaError(f"{where}: chunks shape {g['chunks'].shape}, expected (N, {h}, {d})")
+        if g["index"].shape != (n, 3):
+            raise StoreSchemaError(f"{where}: index shape {g['index'].shape}, expected ({n}, 3)")
+        ep = g["episodes"][:]
+        if ep.shape[1] != 4 or (len(ep) and (ep[0, 2] != 0 or ep[-1, 3] != n or np.any(ep[1:, 2] != ep[:-1, 3]))):
+            raise StoreSchemaError(f"{where}: episodes do not tile the {n} rows contiguously")
+        if g["shard_done"].shape != (-(-n // a["rows_per_shard"]),):
+            raise StoreSchemaError(f"{where}: shard_done has {g['shard_done'].shape[0]} entries for {n} rows")
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.group.attrs)
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return dict(self.group.attrs["provenance"])
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.group["chunks"].shape[0])
+
+    @property
+    def rows_per_shard(self) -> int:
+        return int(self.group.attrs["rows_per_shard"])
+
+    @property
+    def num_shards(self) -> int:
+        return int(self.group["shard_done"].shape[0])
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.group.attrs["complete"])
+
+    def shard_rows(self, s: int) -> tuple[int, int]:
+        r = self.rows_per_shard
+        return s * r, min((s + 1) * r, self.num_rows)
+
+    def pending_shards(self) -> list[int]:
+        return [int(s) for s in np.flatnonzero(~self.group["shard_done"][:])]
+
+    def index(self, rows: slice | np.ndarray | None = None) -> np.ndarray:
+        arr = self.group["index"]
+        return arr[:] if rows is None else arr[rows]
+
+    def episodes(self) -> np.ndarray:
+        return self.group["episodes"][:]
+
+    def row_of(self, dataset_id: int, episode: int, frame: int) -> int:
+        ep = self.episodes()
+        hit = np.flatnonzero((ep[:, 0] == dataset_id) & (ep[:, 1] == episode))
+        if not len(hit):
+            raise KeyError(f"dataset {dataset_id} episode {episode} is not in {self.path}")
+        start, end = ep[hit[0], 2], ep[hit[0], 3]
+        if not 0 <= frame < end - start:
+            raise KeyError(f"frame {frame} outside episode {episode} ({end - start} frames)")
+        return int(start + frame)
+
+    # ------------------------------------------------------------------ data
+    def write_shard(self, s: int, chunks: np.ndarray) -> None:
+        """Write shard ``s`` whole (validated: shape, finite) and mark it done."""
+        lo, hi = self.shard_rows(s)
+        chunks = np.asarray(chunks, dtype=np.float32)
+        if chunks.shape != (hi - lo, HORIZON, ACTION_DIM):
+            raise ValueError(f"shard {s} needs chunks of shape {(hi - lo, HORIZON, ACTION_DIM)}, got {chunks.shape}")
+        if not np.all(np.isfinite(chunks)):
+            bad = np.flatnonzero(~np.isfinite(chunks).all(axis=(1, 2)))
+            raise FloatingPointError(f"shard {s}: {len(bad)} chunks contain NaN/inf (first row {lo + int(bad[0])}); "
+                                     "the policy produced non-finite actions, nothing was written")
+        self.group["chunks"][lo:hi] = chunks
+        self.group["shard_done"][s] = True
+
+    def read(self, rows) -> np.ndarray:
+        """Chunks at ``rows`` (int, slice or sorted int array): (..., H, 7) float32."""
+        arr = self.group["chunks"]
+        if isinstance(rows, np.ndarray):
+            return arr.get_orthogonal_selection((rows, slice(None), slice(None)))
+        return arr[rows]
+
+    def finalize(self) -> None:
+        """Mark complete (when every shard is done) and consolidate the metadata."""
+        done = self.group["shard_done"][:]
+        if not done.all():
+            raise RuntimeError(f"{self.path}: {int((~done).sum())} of {len(done)} shards not written yet")
+        self.group.attrs["complete"] = True
+        zarr.consolidate_metadata(str(self.path))
