@@ -1,0 +1,241 @@
+"""DynaWM configuration: one dataclass per component, the size table and the ablation-variant table.
+
+Sizes (``SIZES``) and variants (``VARIANTS``) are registries, so an unknown name fails with a did-you-mean
+error. ``make_config("small", "no-vision")`` gives a validated :class:`DynaWMConfig`.
+
+| size  | action encoder (Mamba-3)         | video encoder (V-JEPA 2)                         | DiT (blocks x width x heads) |
+| ----- | -------------------------------- | ------------------------------------------------ | ---------------------------- |
+| paper | 2 layers, d_model 256, state 128 | pretrained ViT-L facebook/vjepa2-vitl-fpc64-256  | 8 x 512 x 8                  |
+| small | 2 layers, d_model 128, state 128 | from scratch, 4 layers x 192, 128 px, tubelet 1  | 4 x 256 x 4                  |
+| debug | 1 layer, d_model 16, state 16    | from scratch, 1 layer x 32, 16 px, tubelet 2     | 2 x 32 x 2                   |
+
+Parameters (``size_parameter_counts``, variant ``full``): paper 359.6 M (ViT-L 303.9 M, DiT 53.7 M, Mamba-3 1.02 M,
+video tokens 0.92 M, state 0.07 M); small 9.34 M (DiT 6.94 M, V-JEPA 1.93 M); debug 0.09 M.
+
+The paper fixes the Mamba state (128), z_a (256), the DiT (8 x 512 x 8), H = 10, L = 5 and K = 3; the action
+encoder's depth and width, z_s and the state-MLP width are our choices (the paper does not give them).
+``small`` is the CPU default: at 128 px each 16 px patch covers 32 x 32 px of the 256 px renders (an 8 x 8 grid per
+frame, 960 visual tokens over 3 views x 5 frames), tubelet 1 keeps all five frames as separate token slices, and one
+chunk (vision + 10 Euler steps, batch 1) takes about 0.4 of the chunk's own 333 ms on one CPU core
+(``bench/bench_model.py``); 64 px would leave a 4 x 4 grid, too coarse to localise a small moving object.
+``debug`` uses tubelet 2 on purpose, so the tests exercise the 5 -> 6 frame padding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from dynagrasp_data.features import ACTION_DIM, CAMERAS, STATE_DIM
+from dynagrasp_data.registry import Registry, UnknownNameError
+
+HORIZON = 10  # H: actions per chunk (10 control steps at 30 Hz = 333 ms)
+HISTORY = 5  # L: frames per view in the video clip
+
+
+def _positive(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        if not value > 0:
+            raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ActionEncoderConfig:
+    """Mamba-3 encoder of the normalised base chunk (see ``mamba3.py``)."""
+
+    d_model: int = 256
+    d_state: int = 128  # N, the Mamba state size (the paper's 128)
+    expand: int = 2  # d_inner = expand * d_model
+    headdim: int = 64  # P; heads = d_inner / headdim
+    n_layers: int = 2
+    out_dim: int = 256  # z_a
+    rope_fraction: float = 0.5  # fraction of the state dimensions that rotate (the complex-valued part)
+    trapezoidal: bool = True  # False: l_t = 1, the exponential-Euler (Mamba-2-style) update
+    dt_min: float = 1e-3
+    dt_max: float = 1e-1
+    a_floor: float = 1e-4  # -A >= a_floor
+
+    def __post_init__(self) -> None:
+        _positive("action", d_model=self.d_model, d_state=self.d_state, expand=self.expand, headdim=self.headdim,
+                  n_layers=self.n_layers, out_dim=self.out_dim, dt_min=self.dt_min, a_floor=self.a_floor)
+        if (self.expand * self.d_model) % self.headdim:
+            raise ValueError(f"action: expand * d_model = {self.expand * self.d_model} is not a multiple of "
+                             f"headdim {self.headdim}")
+        if not 0 < self.rope_fraction <= 1 or self.num_angles < 1:
+            raise ValueError(f"action.rope_fraction must be in (0, 1] and rotate >= 1 pair of the {self.d_state} "
+                             f"state dims, got {self.rope_fraction!r}")
+        if not self.dt_min < self.dt_max:
+            raise ValueError(f"action: dt_min {self.dt_min!r} must be < dt_max {self.dt_max!r}")
+
+    @property
+    def num_angles(self) -> int:
+        """Rotation angles per step: each rotates one pair of state dimensions."""
+        return int(self.d_state * self.rope_fraction) // 2
+
+
+@dataclass(frozen=True)
+class StateEncoderConfig:
+    """MLP on the 9-D normalised robot state: 9 -> hidden -> SiLU -> out_dim (z_s)."""
+
+    hidden: int = 256
+    out_dim: int = 256
+
+    def __post_init__(self) -> None:
+        _positive("state", hidden=self.hidden, out_dim=self.out_dim)
+
+
+@dataclass(frozen=True)
+class VideoEncoderConfig:
+    """V-JEPA 2 video encoder (transformers' ``VJEPA2Model``; see ``video.py``).
+
+    ``pretrained``: a hub id or local path for ``VJEPA2Model.from_pretrained``; then the architecture fields below
+    must describe that checkpoint (checked on load), which also lets the parameter count run on the meta device
+    without the checkpoint. ``pretrained=None``: a model of that architecture is trained from scratch.
+    """
+
+    pretrained: str | None = None
+    hidden_size: int = 1024
+    num_layers: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    patch_size: int = 16
+    crop_size: int = 256
+    tubelet_size: int = 2
+    num_views: int = len(CAMERAS)  # K
+    num_frames: int = HISTORY  # L
+    frozen: bool = False  # True: no gradients into the V-JEPA backbone, kept in eval mode
+
+    def __post_init__(self) -> None:
+        _positive("video", hidden_size=self.hidden_size, num_layers=self.num_layers, num_heads=self.num_heads,
+                  mlp_ratio=self.mlp_ratio, patch_size=self.patch_size, crop_size=self.crop_size,
+                  tubelet_size=self.tubelet_size, num_views=self.num_views, num_frames=self.num_frames)
+        if self.crop_size % self.patch_size:
+            raise ValueError(f"video.crop_size {self.crop_size} is not a multiple of patch_size {self.patch_size}")
+        if self.hidden_size % self.num_heads or self.hidden_size // self.num_heads < 6:
+            raise ValueError(f"video: hidden_size {self.hidden_size} / num_heads {self.num_heads} must be a whole "
+                             "head size >= 6 (V-JEPA's 3-D RoPE splits each head in three)")
+
+    @property
+    def padded_frames(self) -> int:
+        """Frames after padding the clip to a multiple of the tubelet by repeating its last frame."""
+        return -(-self.num_frames // self.tubelet_size) * self.tubelet_size
+
+    @property
+    def tokens_per_view(self) -> int:
+        return (self.padded_frames // self.tubelet_size) * (self.crop_size // self.patch_size) ** 2
+
+
+@dataclass(frozen=True)
+class DiTConfig:
+    """Flow DiT over the H action tokens (see ``dit.py``)."""
+
+    depth: int = 8
+    width: int = 512
+    heads: int = 8
+    mlp_ratio: float = 4.0
+    freq_dim: int = 256  # sinusoidal flow-time features before the time MLP
+
+    def __post_init__(self) -> None:
+        _positive("dit", depth=self.depth, width=self.width, heads=self.heads, mlp_ratio=self.mlp_ratio)
+        if self.width % self.heads:
+            raise ValueError(f"dit.width {self.width} is not a multiple of heads {self.heads}")
+        if self.freq_dim < 2 or self.freq_dim % 2:
+            raise ValueError(f"dit.freq_dim must be even and >= 2, got {self.freq_dim!r}")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """An ablation of DynaWM. ``start``: where the flow starts, Gaussian noise or the normalised base chunk."""
+
+    name: str
+    description: str
+    vision: bool = True  # video tokens in cross-attention (else a learned null token)
+    action_encoder: bool = True  # z_a from Mamba-3 (else a learned token)
+    start: Literal["noise", "base"] = "noise"
+
+
+VARIANTS: Registry[Variant] = Registry("DynaWM variant")
+for _v in (
+    Variant("full", "base chunk (Mamba-3) + video (V-JEPA 2) + state; flow from noise"),
+    Variant("no-vision", "no video: cross-attention to one learned null token", vision=False),
+    Variant("direct-start", "no action encoder; the flow starts from the normalised base chunk (paper Table 4b)",
+            action_encoder=False, start="base"),
+    Variant("no-base-chunk", "vision + state only: z_a is a learned token", action_encoder=False),
+):
+    VARIANTS.add(_v.name, _v)
+
+
+@dataclass(frozen=True)
+class DynaWMConfig:
+    size: str = "custom"  # the SIZES name it came from (provenance only)
+    variant: str = "full"
+    horizon: int = HORIZON
+    action_dim: int = ACTION_DIM
+    state_dim: int = STATE_DIM
+    action: ActionEncoderConfig = field(default_factory=ActionEncoderConfig)
+    state: StateEncoderConfig = field(default_factory=StateEncoderConfig)
+    video: VideoEncoderConfig = field(default_factory=VideoEncoderConfig)
+    dit: DiTConfig = field(default_factory=DiTConfig)
+    flow_steps: int = 10  # Euler steps at inference
+    norm_eps: float = 1e-6  # floor of the normaliser's std
+
+    def __post_init__(self) -> None:
+        try:
+            VARIANTS.get(self.variant)
+        except UnknownNameError as e:
+            raise ValueError(str(e)) from None
+        _positive("config", horizon=self.horizon, action_dim=self.action_dim, state_dim=self.state_dim,
+                  flow_steps=self.flow_steps, norm_eps=self.norm_eps)
+        for name, cls in (("action", ActionEncoderConfig), ("state", StateEncoderConfig), ("video", VideoEncoderConfig),
+                          ("dit", DiTConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(f"config.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
+
+    @property
+    def variant_spec(self) -> Variant:
+        return VARIANTS.get(self.variant)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DynaWMConfig:
+        d = dict(d)
+        parts = {"action": ActionEncoderConfig, "state": StateEncoderConfig, "video": VideoEncoderConfig, "dit": DiTConfig}
+        for name, part in parts.items():
+            if name in d:
+                d[name] = part(**d[name])
+        return cls(**d)
+
+
+SIZES: Registry[DynaWMConfig] = Registry("DynaWM size")
+SIZES.add("paper", DynaWMConfig(
+    size="paper",
+    action=ActionEncoderConfig(d_model=256, d_state=128, headdim=64, n_layers=2, out_dim=256),
+    state=StateEncoderConfig(hidden=256, out_dim=256),
+    video=VideoEncoderConfig(pretrained="facebook/vjepa2-vitl-fpc64-256", hidden_size=1024, num_layers=24, num_heads=16,
+                             patch_size=16, crop_size=256, tubelet_size=2),
+    dit=DiTConfig(depth=8, width=512, heads=8),
+))
+SIZES.add("small", DynaWMConfig(
+    size="small",
+    action=ActionEncoderConfig(d_model=128, d_state=128, headdim=32, n_layers=2, out_dim=256),
+    state=StateEncoderConfig(hidden=128, out_dim=128),
+    video=VideoEncoderConfig(pretrained=None, hidden_size=192, num_layers=4, num_heads=3, patch_size=16, crop_size=128,
+                             tubelet_size=1),
+    dit=DiTConfig(depth=4, width=256, heads=4),
+))
+SIZES.add("debug", DynaWMConfig(
+    size="debug",
+    action=ActionEncoderConfig(d_model=16, d_state=16, headdim=8, n_layers=1, out_dim=16),
+    state=StateEncoderConfig(hidden=16, out_dim=16),
+    video=VideoEncoderConfig(pretrained=None, hidden_size=32, num_layers=1, num_heads=2, patch_size=8, crop_size=16,
+                             tubelet_size=2),
+    dit=DiTConfig(depth=2, width=32, heads=2, freq_dim=32),
+))
+
+
+def make_config(size: str = "small", variant: str = "full", **overrides: Any) -> DynaWMConfig:
+    """The ``size`` config with ``variant`` and any top-level field overrides (validated)."""
+    return dataclasses.replace(SIZES.get(size), variant=VARIANTS.get(variant).name, **overrides)

@@ -1,0 +1,124 @@
+"""E_v: the V-JEPA 2 video encoder (transformers' ``VJEPA2Model``) over K views x L frames -> visual tokens Z_v.
+
+The paper uses V-JEPA 2.1. V-JEPA 2.1 checkpoints are not in transformers and are NOT supported here: this wrapper
+loads V-JEPA 2 checkpoints (``facebook/vjepa2-*``) by hub id or local path, or trains a V-JEPA 2 architecture from
+scratch (the CPU default). Only the encoder is kept; the JEPA predictor of ``VJEPA2Model`` is dropped.
+
+Preprocessing, in ``VideoEncoder.preprocess``:
+  1. uint8 frames are divided by 255; float frames must already be in [0, 1];
+  2. every frame is resized (bilinear, antialiased) to crop_size x crop_size. Our renders are square, so this
+     keeps the whole field of view (V-JEPA 2's own processor resizes the short side to crop * 256 / 224 and
+     centre-crops, which would cut the image borders where a fast object enters);
+  3. normalised with the ImageNet mean and std, as V-JEPA 2 was trained;
+  4. the clip is padded to a multiple of the tubelet by repeating its LAST frame: with tubelet 2 the 5-frame clip
+     becomes frames (1, 2, 3, 4, 5, 5), so the newest frame forms the last tubelet with itself instead of being
+     dropped (V-JEPA's 3-D patch convolution silently drops a trailing incomplete tubelet).
+Tokens: the dense last hidden state of each view (T' x (S/p)^2 tokens), projected to the DiT width, plus a learned
+embedding of the token's index in the view (V-JEPA uses RoPE, so its outputs carry no absolute position) and a
+learned view embedding, LayerNorm-ed and concatenated over views.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dynagrasp_data.model.config import VideoEncoderConfig
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+# the JEPA predictor is dropped, so a from-scratch model builds the smallest one (the default, 12 x 384, takes seconds)
+_NO_PREDICTOR = {"pred_hidden_size": 12, "pred_num_attention_heads": 2, "pred_num_hidden_layers": 1, "pred_num_mask_tokens": 1}
+# VJEPA2Config fields that the DynaWM config states for a pretrained checkpoint (checked on load)
+_ARCH_FIELDS = {"hidden_size": "hidden_size", "num_hidden_layers": "num_layers", "num_attention_heads": "num_heads",
+                "mlp_ratio": "mlp_ratio", "patch_size": "patch_size", "crop_size": "crop_size", "tubelet_size": "tubelet_size"}
+
+
+def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | None) -> tuple[nn.Module, Any]:
+    """(the V-JEPA 2 encoder, its VJEPA2Config). transformers is imported only here."""
+    from transformers import VJEPA2Config, VJEPA2Model
+
+    if backbone_config is not None:  # rebuilding a saved DynaWM: weights come from its own checkpoint
+        model = VJEPA2Model(VJEPA2Config.from_dict(backbone_config))
+    elif cfg.pretrained is not None:
+        model = VJEPA2Model.from_pretrained(cfg.pretrained)
+    else:
+        model = VJEPA2Model(VJEPA2Config(
+            hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
+            mlp_ratio=cfg.mlp_ratio, patch_size=cfg.patch_size, crop_size=cfg.crop_size, tubelet_size=cfg.tubelet_size,
+            frames_per_clip=cfg.padded_frames, **_NO_PREDICTOR,
+        ))
+    mismatch = {ours: (getattr(model.config, theirs), getattr(cfg, ours)) for theirs, ours in _ARCH_FIELDS.items()
+                if getattr(model.config, theirs) != getattr(cfg, ours)}
+    if mismatch:
+        raise ValueError(f"V-JEPA 2 checkpoint {cfg.pretrained!r} does not match the video config: "
+                         + ", ".join(f"{k}: checkpoint {a!r} vs config {b!r}" for k, (a, b) in mismatch.items()))
+    return model.encoder, model.config
+
+
+class VideoEncoder(nn.Module):
+    """(b, K, L, 3, H, W) uint8 or float in [0, 1] -> visual tokens (b, K * tokens_per_view, width)."""
+
+    def __init__(self, cfg: VideoEncoderConfig, width: int, backbone_config: dict[str, Any] | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone, vjepa_config = _build_backbone(cfg, backbone_config)
+        self.backbone_config: dict[str, Any] = vjepa_config.to_dict()  # saved with DynaWM checkpoints
+        self.proj = nn.Linear(cfg.hidden_size, width)
+        self.pos_embed = nn.Parameter(torch.randn(cfg.tokens_per_view, width) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(cfg.num_views, width) * 0.02)
+        self.norm = nn.LayerNorm(width)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        if cfg.frozen:
+            self.backbone.requires_grad_(False)
+            self.backbone.eval()
+
+    def train(self, mode: bool = True) -> VideoEncoder:
+        super().train(mode)
+        if self.cfg.frozen:
+            self.backbone.eval()  # a frozen backbone stays in eval mode
+        return self
+
+    def preprocess(self, video: torch.Tensor) -> torch.Tensor:
+        """(b, K, L, 3, H, W) -> normalised, resized, tubelet-padded pixels (b * K, F, 3, S, S) for V-JEPA 2."""
+        cfg = self.cfg
+        if video.ndim != 6 or video.shape[1] != cfg.num_views or video.shape[2] != cfg.num_frames or video.shape[3] != 3:
+            raise ValueError(f"video must be (batch, {cfg.num_views} views, {cfg.num_frames} frames, 3, H, W), "
+                             f"got {tuple(video.shape)}")
+        b, K, L, _, H, W = video.shape
+        dtype = self.proj.weight.dtype
+        if video.dtype == torch.uint8:
+            x = video.to(dtype) / 255.0  # (b, K, L, 3, H, W)
+        elif video.is_floating_point():
+            if not torch.isfinite(video).all():
+                raise ValueError("video contains NaN or inf")
+            if video.min() < 0 or video.max() > 1:
+                raise ValueError(f"float video must be in [0, 1], got [{video.min().item():.3g}, {video.max().item():.3g}]")
+            x = video.to(dtype)  # (b, K, L, 3, H, W)
+        else:
+            raise ValueError(f"video must be uint8 or floating point, got {video.dtype}")
+        x = x.flatten(0, 2)  # (b*K*L, 3, H, W)
+        if (H, W) != (cfg.crop_size, cfg.crop_size):
+            x = F.interpolate(x, size=(cfg.crop_size, cfg.crop_size), mode="bilinear", antialias=True, align_corners=False)
+        x = (x - self.mean.to(dtype)) / self.std.to(dtype)  # (b*K*L, 3, S, S)
+        x = x.unflatten(0, (b * K, L))  # (b*K, L, 3, S, S)
+        pad = cfg.padded_frames - L
+        if pad:
+            x = torch.cat((x, x[:, -1:].expand(-1, pad, -1, -1, -1)), dim=1)  # (b*K, F, 3, S, S)  repeat the last frame
+        if x.shape[1] % cfg.tubelet_size:
+            raise ValueError(f"{x.shape[1]} frames are not a multiple of the tubelet {cfg.tubelet_size}: "
+                             "V-JEPA would drop the trailing frames")
+        return x
+
+    def forward(self, video: torch.Tensor) -> torch.Tensor:
+        b = video.shape[0]
+        pixels = self.preprocess(video)  # (b*K, F, 3, S, S)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.frozen):
+            h = self.backbone(pixel_values_videos=pixels).last_hidden_state  # (b*K, N, Dv)
+        tokens = self.proj(h) + self.pos_embed  # (b*K, N, D)
+        tokens = tokens.unflatten(0, (b, self.cfg.num_views)) + self.view_embed[:, None]  # (b, K, N, D)
+        return self.norm(tokens.flatten(1, 2))  # (b, K*N, D)

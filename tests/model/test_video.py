@@ -1,0 +1,96 @@
+"""The V-JEPA 2 wrapper on tiny from-scratch configs (nothing downloaded)."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from dynagrasp_data.model.config import VideoEncoderConfig
+from dynagrasp_data.model.video import VideoEncoder
+
+TINY = VideoEncoderConfig(pretrained=None, hidden_size=24, num_layers=1, num_heads=2, patch_size=8, crop_size=16,
+                          tubelet_size=2, num_views=3, num_frames=5)
+WIDTH = 20
+
+
+def make(cfg: VideoEncoderConfig = TINY, seed: int = 0) -> VideoEncoder:
+    torch.manual_seed(seed)
+    return VideoEncoder(cfg, WIDTH)
+
+
+def clip(b: int = 2, frames: int = 5, size: int = 32, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, 3, frames, 3, size, size), dtype=torch.uint8, generator=g)
+
+
+def test_token_shape_tubelet_2():
+    enc = make()
+    assert TINY.padded_frames == 6 and TINY.tokens_per_view == 3 * 2 * 2
+    out = enc(clip())
+    assert out.shape == (2, 3 * 12, WIDTH)
+    assert torch.isfinite(out).all()
+
+
+def test_token_shape_tubelet_1():
+    cfg = dataclasses.replace(TINY, tubelet_size=1)
+    assert make(cfg)(clip()).shape == (2, 3 * 5 * 4, WIDTH)
+
+
+def test_five_frames_are_padded_with_the_fifth():
+    enc5 = make()
+    enc6 = VideoEncoder(dataclasses.replace(TINY, num_frames=6), WIDTH)
+    enc6.load_state_dict(enc5.state_dict())
+    video = clip()
+    manual = torch.cat((video, video[:, :, -1:]), dim=2)  # frames 1..5, 5
+    torch.testing.assert_close(enc5(video), enc6(manual), rtol=0, atol=0)
+    pixels = enc5.preprocess(video)
+    assert pixels.shape[1] == 6 and torch.equal(pixels[:, 5], pixels[:, 4])
+    changed = video.clone()
+    changed[:, :, 4] = 255 - changed[:, :, 4]  # the 5th frame matters: it is not dropped
+    assert (enc5(changed) - enc5(video)).abs().max() > 1e-4
+
+
+def test_uint8_and_float_inputs_agree_and_are_resized():
+    enc = make()
+    video = clip(size=40)
+    torch.testing.assert_close(enc(video), enc(video.float() / 255), rtol=1e-5, atol=1e-5)
+    assert enc.preprocess(video).shape[-2:] == (16, 16)
+
+
+def test_bad_video_raises():
+    enc = make()
+    with pytest.raises(ValueError, match="in \\[0, 1\\]"):
+        enc(clip().float())  # 0..255 floats
+    bad = clip().float() / 255
+    bad[0, 0, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        enc(bad)
+    with pytest.raises(ValueError, match="frames"):
+        enc(clip(frames=4))
+
+
+def test_frozen_mode_has_no_backbone_grads():
+    enc = make(dataclasses.replace(TINY, frozen=True))
+    enc.train()
+    assert not enc.backbone.training and enc.proj.training
+    enc(clip()).square().mean().backward()
+    assert all(p.grad is None and not p.requires_grad for p in enc.backbone.parameters())
+    assert enc.proj.weight.grad is not None and enc.proj.weight.grad.abs().sum() > 0
+    trainable = make()
+    trainable(clip()).square().mean().backward()
+    assert all(p.grad is not None for p in trainable.backbone.parameters())
+
+
+def test_loads_a_local_pretrained_checkpoint(tmp_path):
+    from transformers import VJEPA2Config, VJEPA2Model
+
+    torch.manual_seed(3)
+    ckpt = VJEPA2Model(VJEPA2Config(hidden_size=24, num_hidden_layers=1, num_attention_heads=2, patch_size=8,
+                                    crop_size=16, tubelet_size=2, frames_per_clip=6, pred_hidden_size=12,
+                                    pred_num_attention_heads=2, pred_num_hidden_layers=1))
+    ckpt.save_pretrained(tmp_path / "vjepa")
+    enc = VideoEncoder(dataclasses.replace(TINY, pretrained=str(tmp_path / "vjepa")), WIDTH)
+    for k, v in ckpt.encoder.state_dict().items():
+        torch.testing.assert_close(enc.backbone.state_dict()[k], v, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="does not match"):
+        VideoEncoder(dataclasses.replace(TINY, pretrained=str(tmp_path / "vjepa"), crop_size=32), WIDTH)
