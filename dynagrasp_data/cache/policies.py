@@ -98,6 +98,8 @@ def resolve_policy_path(vla: str, ckpt: str, policy_path: str | Path | None = No
             return str(policy_path)  # a hub id: loaded by lerobot (needs network access to the Hub)
         raise MissingCheckpointError(f"--policy-path {policy_path} does not exist")
     d = checkpoint_dir(vla, ckpt, root) / "pretrained_model"
+    if (d / "HUB_ID").is_file():  # registered with `finetune-base --policy-path <hub id>`
+        return (d / "HUB_ID").read_text().strip()
     if not (d / "config.json").is_file():
         raise MissingCheckpointError(
             f"no {vla} {ckpt} checkpoint at {d}; make one with `dynagrasp finetune-base --vla {vla} --ckpt {ckpt}` "

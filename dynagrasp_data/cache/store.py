@@ -30,6 +30,7 @@ in ``shard_done``. A shard holds rows of one or more episodes, so resume is at l
 from __future__ import annotations
 
 import datetime as _dt
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -253,4 +254,6 @@ class ChunkStore:
         if not done.all():
             raise RuntimeError(f"{self.path}: {int((~done).sum())} of {len(done)} shards not written yet")
         self.group.attrs["complete"] = True
-        zarr.consolidate_metadata(str(self.path))
+        with warnings.catch_warnings():  # "consolidated metadata is not in the v3 spec": zarr-python reads it
+            warnings.simplefilter("ignore")
+            zarr.consolidate_metadata(str(self.path))

@@ -1,0 +1,97 @@
+"""``dynagrasp finetune-base`` and ``dynagrasp cache-chunks``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from cli.sim import bad_input
+from dynagrasp_data.registry import UnknownNameError
+
+console = Console()
+
+
+def _tasks(selector: str) -> list[str]:
+    from dynagrasp_data.sim.tasks import select_tasks
+
+    return select_tasks(selector)
+
+
+def finetune_base(
+    vla: str = typer.Option(..., "--vla", help="base policy: smolvla, xvla, pi0, pi05, act, diffusion"),
+    ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root"),
+    task: str = typer.Option("all", "--task", help="all, a family, a task, or a comma-separated list"),
+    out: Path = typer.Option(Path("checkpoints"), "--out", help="checkpoint root"),
+    batch_size: int = typer.Option(8, "--batch-size"),
+    steps: int = typer.Option(None, "--steps", help="override the epoch budget with a step count"),
+    epochs: float = typer.Option(None, "--epochs", help="override the paper's epoch budget"),
+    device: str = typer.Option("cpu", "--device"),
+    policy_path: str = typer.Option(None, "--policy-path", help="register this checkpoint (dir or hub id) instead"),
+    imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
+    overwrite: bool = typer.Option(False, "--overwrite"),
+) -> None:
+    """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
+    from dynagrasp_data.cache.finetune import FinetuneConfig, run_finetune
+
+    try:
+        cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
+                             steps=steps, epochs=epochs, device=device, policy_path=policy_path,
+                             imagenet_backbone=imagenet, overwrite=overwrite)
+        path = run_finetune(cfg, log=console.print)
+    except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:
+        raise bad_input(str(e)) from None
+    console.print(f"checkpoint: {path}")
+
+
+def cache_chunks(
+    vla: str = typer.Option(..., "--vla", help="base policy (see `dynagrasp_data.cache.policies`)"),
+    ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
+    policy_path: str = typer.Option(None, "--policy-path", help="checkpoint dir or hub id (default checkpoints/...)"),
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root"),
+    task: str = typer.Option("all", "--task"),
+    out: Path = typer.Option(Path("caches"), "--out", help="folder (store named <vla>-<ckpt>.zarr) or a .zarr path"),
+    batch_size: int = typer.Option(16, "--batch-size"),
+    num_workers: int = typer.Option(0, "--num-workers", help="frame-decoding workers (raise on a GPU machine)"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), "--checkpoints", help="checkpoint root"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="rebuild a store made from something else"),
+) -> None:
+    """Run a frozen base policy once over every frame; cache its H=10 chunks in a Zarr store."""
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
+    from dynagrasp_data.cache.policies import ChunkShapeError, MissingCheckpointError
+    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+
+    try:
+        cfg = CacheConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, policy_path=policy_path,
+                          checkpoint_root=checkpoints, batch_size=batch_size, num_workers=num_workers,
+                          overwrite=overwrite)
+    except (UnknownNameError, ValueError) as e:
+        raise bad_input(str(e)) from None
+    columns = (TextColumn("[bold]cache {task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[rate]:.1f} frames/s"), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=False) as bar:
+        job = bar.add_task(f"{vla}-{ckpt}", total=None, rate=0.0)
+        start = {}
+
+        def progress(done: int, total: int) -> None:
+            import time
+
+            start.setdefault("t", time.perf_counter())
+            dt = time.perf_counter() - start["t"]
+            bar.update(job, completed=done, total=total, rate=done / dt if dt > 0 else 0.0)
+
+        try:
+            result = run_cache(cfg, progress=progress)
+        except (MissingCheckpointError, StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError) as e:
+            raise bad_input(str(e)) from None
+        except ChunkShapeError as e:
+            console.print(f"[red]error:[/red] {e}")
+            raise typer.Exit(code=1) from None
+    if result.status == "up-to-date":
+        console.print(f"{result.store} is up to date ({result.rows} chunks); nothing to do")
+    else:
+        console.print(f"{result.store}: {result.status}, {result.rows_written} of {result.rows} chunks "
+                      f"in {result.seconds:.1f} s ({result.frames_per_s:.1f} frames/s)")

@@ -1,0 +1,183 @@
+"""``finetune-base``: make a base-policy checkpoint with lerobot's own training pipeline (``lerobot-train``).
+
+Budget as in the paper: ``coarse`` ~0.5 epoch; ``fine`` 4-5 epochs for SmolVLA, X-VLA, ACT and Diffusion and 2-3
+for pi0 / pi0.5 (the registry holds the mid-points). Epochs become optimiser steps as
+``ceil(epochs * frames / batch_size)`` over the selected datasets. Several task datasets are first merged into
+one with lerobot's ``aggregate_datasets`` (``lerobot-train`` reads one dataset), under
+``<root>/_merged/<fingerprint>/``, reused while the sources are unchanged.
+
+The checkpoint lands in ``checkpoints/<vla>/<ckpt>/pretrained_model`` (lerobot's layout), next to
+``training_record.json`` (command, steps, epochs, frames, datasets and their fingerprints, wall time, the log's
+last loss) and the full lerobot run directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``).
+``--policy-path`` registers an existing checkpoint instead of training one: a local directory is copied, a hub id
+is recorded and loaded by lerobot when used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dynagrasp_data.cache.job import dataset_refs
+from dynagrasp_data.cache.policies import BASE_POLICIES, check_ckpt_kind, checkpoint_dir, checkpoint_hash
+from dynagrasp_data.features import ACTION
+
+#: Chunk settings per policy type so that every chunk has at least H = 10 steps (the chunk store's horizon).
+POLICY_FLAGS: dict[str, list[str]] = {
+    "act": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+    "diffusion": ["--policy.n_obs_steps=1", "--policy.horizon=16", "--policy.n_action_steps=10",
+                  "--policy.drop_n_last_frames=6"],
+    "smolvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+    "pi0": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+    "pi05": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+    "xvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+}
+
+
+@dataclass
+class FinetuneConfig:
+    vla: str
+    ckpt: str
+    root: Path = Path("data/dynagrasp")
+    tasks: list[str] = field(default_factory=list)
+    out: Path = Path("checkpoints")
+    batch_size: int = 8
+    steps: int | None = None  # overrides the epoch budget
+    epochs: float | None = None  # overrides the registry's budget
+    device: str = "cpu"
+    num_workers: int = 0
+    policy_path: str | None = None  # register this checkpoint instead of training
+    imagenet_backbone: bool = False  # ACT/Diffusion: start the ResNet from ImageNet weights (needs a download)
+    extra_args: list[str] = field(default_factory=list)
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        spec = BASE_POLICIES.get(self.vla)
+        check_ckpt_kind(self.ckpt)
+        if spec.kind != "lerobot":
+            raise ValueError(f"{self.vla!r} is a privileged diagnostic policy with no weights to fine-tune")
+        if self.batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if self.steps is not None and self.steps <= 0:
+            raise ValueError(f"steps must be positive, got {self.steps}")
+        if self.epochs is not None and self.epochs <= 0:
+            raise ValueError(f"epochs must be positive, got {self.epochs}")
+        self.root, self.out = Path(self.root), Path(self.out)
+
+    @property
+    def budget_epochs(self) -> float:
+        spec = BASE_POLICIES.get(self.vla)
+        if self.epochs is not None:
+            return self.epochs
+        return spec.coarse_epochs if self.ckpt == "coarse" else spec.fine_epochs
+
+
+def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
+    """(repo_id, root) of one dataset holding ``tasks``: the task's own for one, an aggregate for several."""
+    if len(tasks) == 1:
+        return f"dynagrasp/{tasks[0]}", root / tasks[0]
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    refs = dataset_refs(root, tasks)
+    key = hashlib.sha256(json.dumps([r.to_json() for r in refs], sort_keys=True).encode()).hexdigest()[:16]
+    target = root / "_merged" / key
+    if not (target / "meta" / "info.json").is_file():
+        if target.exists():
+            shutil.rmtree(target)
+        tmp = target.with_name(f".{key}.tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        aggregate_datasets([f"dynagrasp/{t}" for t in tasks], f"dynagrasp/merged-{key}",
+                           roots=[root / t for t in tasks], aggr_root=tmp)
+        tmp.rename(target)
+        (target / "meta" / "dynagrasp_merged.json").write_text(json.dumps({"tasks": tasks}, indent=2))
+    return f"dynagrasp/merged-{key}", target
+
+
+def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, steps: int, run_dir: Path) -> list[str]:
+    spec = BASE_POLICIES.get(cfg.vla)
+    cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+    if spec.base_checkpoint:
+        cmd.append(f"--policy.path={spec.base_checkpoint}")
+    else:
+        cmd.append(f"--policy.type={spec.lerobot_type}")
+    cmd += [
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={ds_root}", f"--steps={steps}",
+        f"--batch_size={cfg.batch_size}", f"--output_dir={run_dir}", "--policy.push_to_hub=false",
+        "--wandb.enable=false", f"--policy.device={cfg.device}", f"--save_freq={steps}",
+        f"--log_freq={max(1, min(100, steps // 10))}", f"--num_workers={cfg.num_workers}",
+        *POLICY_FLAGS.get(spec.lerobot_type, []),
+    ]
+    if spec.lerobot_type in ("act", "diffusion") and not cfg.imagenet_backbone:
+        cmd.append("--policy.pretrained_backbone_weights=null")
+    return cmd + list(cfg.extra_args)
+
+
+def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
+    """Train (or register) the checkpoint; return its ``pretrained_model`` directory."""
+    from dynagrasp_data.sim.tasks import select_tasks
+
+    dest = checkpoint_dir(cfg.vla, cfg.ckpt, cfg.out)
+    model_dir = dest / "pretrained_model"
+    if model_dir.exists() and not cfg.overwrite:
+        raise FileExistsError(f"{model_dir} exists; pass --overwrite to replace it")
+    if dest.exists() and cfg.overwrite:
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    if cfg.policy_path:
+        src = Path(cfg.policy_path)
+        if src.exists():
+            shutil.copytree(src / "pretrained_model" if (src / "pretrained_model").is_dir() else src, model_dir)
+            record = {"registered_from": str(src.resolve())}
+        else:
+            model_dir.mkdir()
+            (model_dir / "HUB_ID").write_text(cfg.policy_path)
+            record = {"registered_from": cfg.policy_path, "hub": True}
+        record.update({"vla": cfg.vla, "ckpt": cfg.ckpt, "hash": checkpoint_hash(model_dir)})
+        (dest / "training_record.json").write_text(json.dumps(record, indent=2))
+        return model_dir
+
+    tasks = cfg.tasks or select_tasks("all")
+    refs = dataset_refs(cfg.root, tasks)
+    frames = sum(r.frames for r in refs)
+    steps = cfg.steps or max(1, math.ceil(cfg.budget_epochs * frames / cfg.batch_size))
+    repo_id, ds_root = merged_dataset(cfg.root, tasks)
+    run_dir = dest / "run"
+    cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
+    log(f"lerobot-train: {steps} steps x batch {cfg.batch_size} = {steps * cfg.batch_size / frames:.2f} epochs "
+        f"of {frames} frames ({len(tasks)} tasks)")
+    log_path = dest / "train.log"
+    with log_path.open("w") as fh:
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env())
+    if proc.returncode != 0:
+        tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
+        raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
+    last = run_dir / "checkpoints" / "last" / "pretrained_model"
+    shutil.copytree(last.resolve(), model_dir)
+    losses = re.findall(r"loss:([0-9.]+)", log_path.read_text())
+    record = {
+        "vla": cfg.vla, "ckpt": cfg.ckpt, "command": cmd, "steps": steps, "batch_size": cfg.batch_size,
+        "epochs": steps * cfg.batch_size / frames, "budget_epochs": cfg.budget_epochs, "frames": frames,
+        "datasets": [r.to_json() for r in refs], "train_dataset": str(ds_root), "device": cfg.device,
+        "wall_time_s": round(time.time() - t0, 1), "last_loss": float(losses[-1]) if losses else None,
+        "hash": checkpoint_hash(model_dir), "action_key": ACTION,
+    }
+    (dest / "training_record.json").write_text(json.dumps(record, indent=2))
+    return model_dir
+
+
+def _offline_env() -> dict[str, str]:
+    import os
+
+    env = dict(os.environ)
+    env.setdefault("WANDB_MODE", "disabled")
+    return env

@@ -1,0 +1,150 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli.main import app
+from dynagrasp_data.cache import job as job_mod
+from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy, ReactivePolicy
+from dynagrasp_data.cache.job import CacheConfig, FrameSource, dataset_refs, episode_seeds, run_cache
+from dynagrasp_data.cache.store import ChunkStore, StoreMismatchError
+from dynagrasp_data.sim.env import make_env
+
+TASKS = ["base-2", "speed-1"]
+
+
+def _cfg(root, out, **kw):
+    return CacheConfig(vla="reactive", ckpt="fine", root=root, tasks=TASKS, out=out, rows_per_shard=64, **kw)
+
+
+def test_reactive_cache_is_written_once_and_matches_a_direct_replay(tiny_root, tmp_path):
+    r = run_cache(_cfg(tiny_root, tmp_path))
+    assert r.status == "written" and r.rows_written == r.rows > 100
+    again = run_cache(_cfg(tiny_root, tmp_path))
+    assert again.status == "up-to-date" and again.rows_written == 0
+    store = ChunkStore.open(r.store)
+    # The chunk cached for episode 1, frame 20 of base-2 equals the policy on a fresh replay to that frame.
+    ds_root = tiny_root / "base-2"
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("dynagrasp/base-2", root=ds_root)
+    ep_from = int(ds.meta.episodes["dataset_from_index"][1])
+    actions = np.asarray(ds.hf_dataset.select(range(ep_from, ep_from + 20))["action"], np.float32)
+    env = make_env("base-2", render_images=False)
+    _, info = env.reset(seed=episode_seeds(ds_root)[1])
+    for a in actions:
+        _, _, _, _, info = env.step(a)
+    direct = ReactivePolicy().chunk_from_env(env, info)[0]
+    np.testing.assert_array_equal(store.read(store.row_of(0, 1, 20)), direct)
+
+
+def test_changed_checkpoint_or_dataset_is_refused_unless_overwrite(tiny_root, tmp_path):
+    run_cache(_cfg(tiny_root, tmp_path))
+    coarse = CacheConfig(vla="reactive", ckpt="coarse", root=tiny_root, tasks=TASKS, out=tmp_path / "reactive-fine.zarr")
+    with pytest.raises(StoreMismatchError, match="policy ckpt"):
+        run_cache(coarse)
+    fewer = CacheConfig(vla="reactive", ckpt="fine", root=tiny_root, tasks=["base-2"], out=tmp_path)
+    with pytest.raises(StoreMismatchError, match="datasets"):
+        run_cache(fewer)
+    fewer.overwrite = True
+    assert run_cache(fewer).status == "written"
+
+
+def test_an_interrupted_run_resumes_at_the_first_unwritten_shard(tiny_root, tmp_path, monkeypatch):
+    written = []
+    real = ChunkStore.write_shard
+
+    def flaky(self, s, chunks):
+        if len(written) == 2:
+            raise KeyboardInterrupt  # the job dies after two shards
+        written.append(s)
+        real(self, s, chunks)
+
+    monkeypatch.setattr(ChunkStore, "write_shard", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run_cache(_cfg(tiny_root, tmp_path))
+    monkeypatch.setattr(ChunkStore, "write_shard", real)
+    store = ChunkStore.open(tmp_path / "reactive-fine.zarr")
+    assert not store.complete and store.pending_shards() == list(range(2, store.num_shards))
+    seen = []
+    r = run_cache(_cfg(tiny_root, tmp_path), progress=lambda done, total: seen.append(total))
+    assert r.status == "resumed" and r.rows_written == store.num_rows - 128 and seen[-1] == store.num_rows - 128
+    reference = run_cache(_cfg(tiny_root, tmp_path / "ref"))
+    np.testing.assert_array_equal(ChunkStore.open(r.store).read(slice(None)),
+                                  ChunkStore.open(reference.store).read(slice(None)))
+
+
+@pytest.mark.slow
+def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path):
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+           "-m", "cli.main", "cache-chunks", "--vla", "reactive", "--ckpt", "fine", "--root", str(tiny_root),
+           "--task", ",".join(TASKS), "--out", str(tmp_path / "dist")]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    dist = ChunkStore.open(tmp_path / "dist" / "reactive-fine.zarr")
+    one = ChunkStore.open(run_cache(CacheConfig(vla="reactive", ckpt="fine", root=tiny_root, tasks=TASKS,
+                                                out=tmp_path / "one")).store)
+    assert dist.complete
+    np.testing.assert_array_equal(dist.read(slice(None)), one.read(slice(None)))
+
+
+def _tiny_act_checkpoint(root, out):
+    """A randomly initialised ACT (small transformer, ResNet-18 from scratch) saved in lerobot's layout."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    meta = LeRobotDatasetMetadata("dynagrasp/base-2", root=root / "base-2")
+    feats = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)) for c in ("front", "side", "wrist")}
+    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
+    cfg = ACTConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                    chunk_size=10, n_action_steps=10, dim_model=32, dim_feedforward=64, n_heads=2,
+                    n_encoder_layers=1, n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, device="cpu")
+    torch.manual_seed(0)
+    policy = ACTPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(out)
+    return out
+
+
+@pytest.mark.slow
+def test_act_cache_equals_direct_calls(tiny_root, tmp_path):
+    ckpt = _tiny_act_checkpoint(tiny_root, tmp_path / "act")
+    cfg = CacheConfig(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, policy_path=str(ckpt),
+                      batch_size=32, rows_per_shard=64)
+    r = run_cache(cfg)
+    store = ChunkStore.open(r.store)
+    prov = store.provenance
+    assert prov["policy"]["type"] == "act" and len(prov["policy"]["hash"]) == 64
+    policy = FrozenLeRobotPolicy(ckpt)
+    assert not any(p.requires_grad for p in policy.policy.parameters()) and not policy.policy.training
+    rows = np.array([0, 7, 80, store.num_rows - 1])
+    src = FrameSource(dataset_refs(tiny_root, ["base-2"]), store.index(rows))
+    direct = policy.chunk(torch.utils.data.default_collate([src[i] for i in range(len(rows))]))
+    np.testing.assert_allclose(store.read(rows), direct, atol=1e-5)
+    assert run_cache(cfg).status == "up-to-date"
+
+
+def test_cli_exit_codes(tiny_root, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(app, ["cache-chunks", "--vla", "smolvlaa", "--root", str(tiny_root)])
+    assert r.exit_code == 2 and "did you mean 'smolvla'" in r.output
+    r = runner.invoke(app, ["cache-chunks", "--vla", "act", "--root", str(tiny_root), "--task", "base-2",
+                            "--checkpoints", str(tmp_path)])
+    assert r.exit_code == 2 and "finetune-base --vla act" in r.output
+    r = runner.invoke(app, ["cache-chunks", "--vla", "reactive", "--root", str(tiny_root), "--task", "base-1"])
+    assert r.exit_code == 2 and "dynagrasp collect --task base-1" in r.output
+    r = runner.invoke(app, ["cache-chunks", "--vla", "reactive", "--ckpt", "fine", "--root", str(tiny_root),
+                            "--task", "base-2", "--out", str(tmp_path)])
+    assert r.exit_code == 0 and "written" in r.output
+    assert json.loads(json.dumps(ChunkStore.open(tmp_path / "reactive-fine.zarr").provenance))["policy"]["name"] == "reactive"
+    assert job_mod.SIDECAR == "meta/dynagrasp.json"

@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from dynagrasp_data.cache.policies import (
+    BASE_POLICIES,
+    ChunkShapeError,
+    MissingCheckpointError,
+    check_chunk,
+    checkpoint_hash,
+    resolve_policy_path,
+)
+from dynagrasp_data.registry import UnknownNameError
+
+
+def test_registry_holds_the_papers_vlas_and_cpu_baselines():
+    assert set(BASE_POLICIES.names()) == {"smolvla", "xvla", "pi0", "pi05", "act", "diffusion", "reactive"}
+    assert BASE_POLICIES.get("smolvla").base_checkpoint == "lerobot/smolvla_base"
+    assert BASE_POLICIES.get("pi0").fine_epochs == pytest.approx(2.5)
+    assert BASE_POLICIES.get("act").coarse_epochs == pytest.approx(0.5)
+    with pytest.raises(UnknownNameError, match="did you mean 'smolvla'"):
+        BASE_POLICIES.get("smolvl")
+
+
+def test_missing_checkpoint_says_how_to_make_one(tmp_path):
+    with pytest.raises(MissingCheckpointError, match="dynagrasp finetune-base --vla act --ckpt coarse"):
+        resolve_policy_path("act", "coarse", root=tmp_path)
+    with pytest.raises(ValueError, match="did you mean 'coarse'"):
+        resolve_policy_path("act", "corse", root=tmp_path)
+    assert resolve_policy_path("smolvla", "fine", policy_path="lerobot/smolvla_base") == "lerobot/smolvla_base"
+
+
+def test_check_chunk_refuses_wrong_shapes_and_nan():
+    ok = check_chunk(np.zeros((2, 12, 7)), 10, "p")
+    assert ok.shape == (2, 10, 7) and ok.dtype == np.float32
+    with pytest.raises(ChunkShapeError, match="20-D"):
+        check_chunk(np.zeros((2, 10, 20)), 10, "xvla")  # X-VLA's default head
+    with pytest.raises(ChunkShapeError, match="8 steps"):
+        check_chunk(np.zeros((2, 8, 7)), 10, "p")
+    bad = np.zeros((1, 10, 7))
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ChunkShapeError, match="NaN"):
+        check_chunk(bad, 10, "p")
+
+
+def test_checkpoint_hash_changes_with_content(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "model.safetensors").write_bytes(b"1234")
+    h1 = checkpoint_hash(tmp_path / "a")
+    (tmp_path / "a" / "model.safetensors").write_bytes(b"1235")
+    assert checkpoint_hash(tmp_path / "a") != h1
