@@ -92,3 +92,14 @@ def test_actions_move_the_end_effector_and_gripper(env_cache):
     for _ in range(4):
         _, *_, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0]))
     assert env.controller.target_pos[2] == pytest.approx(0.30 - 4 * 0.025, abs=1e-3)
+
+
+def test_front_camera_pose_is_the_same_in_every_task(env_cache):
+    import mujoco
+
+    poses = set()
+    for name in task_names():
+        m = env_cache(name).model
+        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "front")
+        poses.add((tuple(np.round(m.cam_pos[cam], 9)), tuple(np.round(m.cam_quat[cam], 9)), float(m.cam_fovy[cam])))
+    assert len(poses) == 1
