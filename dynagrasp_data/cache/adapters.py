@@ -41,8 +41,13 @@ class FrozenLeRobotPolicy:
         self.horizon = horizon
         self._torch = torch
 
-    def chunk(self, batch: dict) -> np.ndarray:
-        """(B, H, 7) float32 chunks for a lerobot batch; raises ChunkShapeError on a wrong shape or NaN."""
+    def chunk(self, batch: dict, seed: int | None = None) -> np.ndarray:
+        """(B, H, 7) float32 chunks for a lerobot batch; raises ChunkShapeError on a wrong shape or NaN.
+
+        Flow-matching VLAs (SmolVLA, pi0, pi0.5, X-VLA) draw their initial noise from torch's global generator:
+        ``seed`` seeds it first, so a chunk is a function of (checkpoint, batch, seed)."""
+        if seed is not None:
+            self._torch.manual_seed(seed)
         with self._torch.inference_mode():
             self.policy.reset()
             b = self.pre(dict(batch))

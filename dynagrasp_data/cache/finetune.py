@@ -38,7 +38,7 @@ POLICY_FLAGS: dict[str, list[str]] = {
     "smolvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
     "pi0": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
     "pi05": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
-    "xvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+    "xvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.action_mode=auto"],
 }
 
 

@@ -57,6 +57,9 @@ class CacheConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.rows_per_shard % self.batch_size:
+            raise ValueError(f"batch_size ({self.batch_size}) must divide rows_per_shard ({self.rows_per_shard}) so "
+                             "that resumed and multi-rank runs form the same batches")
 
     @property
     def store_path(self) -> Path:
@@ -136,19 +139,24 @@ def _lerobot_shards(policy, refs, store: ChunkStore, shards: list[int], batch_si
         FrameSource(refs, index), batch_size=batch_size, shuffle=False, num_workers=num_workers,
         multiprocessing_context="spawn" if num_workers else None,
     )
+    rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
     pending: list[np.ndarray] = []
     have = 0
     k = 0
+    offset = 0
     for batch in loader:
-        chunks = policy.chunk(batch)
+        # Seeded by the batch's first row: batches start at shard starts, so with batch_size dividing the shard
+        # size a resumed or multi-rank run sees the same batches, hence the same noise, as a single run.
+        chunks = policy.chunk(batch, seed=int(rows[offset]))
+        offset += len(chunks)
         pending.append(chunks)
         have += len(chunks)
         on_batch(len(chunks))
         while k < len(shards) and have >= spans[k][1] - spans[k][0]:
-            rows = np.concatenate(pending)
+            done = np.concatenate(pending)
             n = spans[k][1] - spans[k][0]
-            store.write_shard(shards[k], rows[:n])
-            pending, have, k = [rows[n:]], have - n, k + 1
+            store.write_shard(shards[k], done[:n])
+            pending, have, k = [done[n:]], have - n, k + 1
 
 
 def _reactive_chunks(policy, refs, index: np.ndarray, on_batch: Callable[[int], None]) -> np.ndarray:

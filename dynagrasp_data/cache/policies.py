@@ -57,7 +57,7 @@ BASE_POLICIES: Registry[BasePolicySpec] = Registry("base policy")
 for _spec in (
     BasePolicySpec("smolvla", "lerobot", "smolvla", "lerobot/smolvla_base", 4.5, extra="smolvla"),
     BasePolicySpec("xvla", "lerobot", "xvla", "lerobot/xvla-base", 4.5, extra="xvla",
-                   note="X-VLA's default action head is 20-D (ee6d); fine-tune it with a 7-D action mode"),
+                   note="X-VLA's default action head is 20-D (ee6d); fine-tune with --policy.action_mode=auto"),
     BasePolicySpec("pi0", "lerobot", "pi0", "lerobot/pi0_base", 2.5, extra="pi"),
     BasePolicySpec("pi05", "lerobot", "pi05", "lerobot/pi05_base", 2.5, extra="pi"),
     BasePolicySpec("act", "lerobot", "act", None, 4.5),
@@ -133,7 +133,8 @@ def check_chunk(chunk, horizon: int, who: str) -> np.ndarray:
     if arr.shape[2] != ACTION_DIM:
         raise ChunkShapeError(
             f"{who} returned {arr.shape[2]}-D actions; dynagrasp needs {ACTION_DIM}-D {list(ACTION_NAMES)}. "
-            "(X-VLA's default head is 20-D: fine-tune it on the dynagrasp datasets so its action space is 7-D.)")
+            "(X-VLA's default action_mode 'ee6d' is 20-D: fine-tune it with --policy.action_mode=auto, which trims the "
+            "output to the dataset's 7-D action, or franka_joint7.)")
     if arr.shape[1] < horizon:
         raise ChunkShapeError(f"{who} returned a chunk of {arr.shape[1]} steps; at least H={horizon} are needed "
                               "(raise the policy's chunk_size / n_action_steps)")

@@ -1,0 +1,93 @@
+"""Chunk-cache throughput against the same policy's forward-only throughput, measured in one run.
+
+    cache        frames/s of `run_cache` end to end: decode 3 videos + state + instruction per frame,
+                 lerobot pre-processor, forward, post-processor, Zarr write
+    forward      frames/s of the same policy on batches already decoded and held in memory
+    ratio        cache / forward (target >= 0.9: decoding and writing hidden behind compute)
+
+Uses an ACT policy with lerobot's default architecture and random weights (ResNet-18 from scratch: nothing is
+downloaded) over a small dataset collected on the fly unless --root points at one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+
+def act_checkpoint(root: Path, task: str, out: Path) -> Path:
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    meta = LeRobotDatasetMetadata(f"dynagrasp/{task}", root=root / task)
+    feats = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)) for c in ("front", "side", "wrist")}
+    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
+    cfg = ACTConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                    chunk_size=10, n_action_steps=10, pretrained_backbone_weights=None, device="cpu")
+    torch.manual_seed(0)
+    policy = ACTPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(out)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, default=None, help="a collection root (default: collect base-2 x 2 here)")
+    p.add_argument("--task", default="base-2")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--repeats", type=int, default=3)
+    a = p.parse_args()
+
+    from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
+    from dynagrasp_data.cache.job import CacheConfig, FrameSource, dataset_refs, run_cache
+    from dynagrasp_data.cache.store import ChunkStore
+
+    work = Path(tempfile.mkdtemp(prefix="bench_cache_"))
+    root = a.root
+    if root is None:
+        from dynagrasp_data.collect.runner import CollectConfig, collect
+
+        root = work / "ds"
+        collect(CollectConfig(tasks=[a.task], episodes=2, root=root))
+    ckpt = act_checkpoint(root, a.task, work / "act")
+    cache_rates = []
+    for k in range(a.repeats):
+        cfg = CacheConfig(vla="act", ckpt="coarse", root=root, tasks=[a.task], out=work / f"c{k}", policy_path=str(ckpt),
+                          batch_size=a.batch_size)
+        r = run_cache(cfg)
+        cache_rates.append(r.frames_per_s)
+    store = ChunkStore.open(r.store)
+    policy = FrozenLeRobotPolicy(ckpt)
+    src = FrameSource(dataset_refs(root, [a.task]), store.index())
+    batches = [torch.utils.data.default_collate([src[i] for i in range(s, min(s + a.batch_size, len(src)))])
+               for s in range(0, len(src), a.batch_size)]
+    fwd_rates = []
+    for _ in range(a.repeats):
+        t = time.perf_counter()
+        n = sum(len(policy.chunk(b)) for b in batches)
+        fwd_rates.append(n / (time.perf_counter() - t))
+    cache, fwd = statistics.median(cache_rates), statistics.median(fwd_rates)
+    print(f"frames {store.num_rows}, batch {a.batch_size}, torch threads {torch.get_num_threads()}, repeats {a.repeats}")
+    print(f"cache   {cache:8.2f} frames/s   (runs: {', '.join(f'{x:.2f}' for x in cache_rates)})")
+    print(f"forward {fwd:8.2f} frames/s   (runs: {', '.join(f'{x:.2f}' for x in fwd_rates)})")
+    print(f"ratio cache / forward: {cache / fwd:.3f}  (target >= 0.9 -> {'MET' if cache / fwd >= 0.9 else 'NOT MET'})")
+    np.testing.assert_allclose(store.read(slice(0, len(batches[0]["task"]))), policy.chunk(batches[0]), atol=1e-5)
+
+
+if __name__ == "__main__":
+    main()
