@@ -11,7 +11,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
 
+from cli import cache as cache_cmds  # noqa: E402
+from cli import collect as collect_cmds  # noqa: E402
+from cli import eval as eval_cmds  # noqa: E402
 from cli import sim as sim_cmds  # noqa: E402
+from cli import train as train_cmds  # noqa: E402
 
 app = typer.Typer(
     add_completion=False,
@@ -21,6 +25,13 @@ app = typer.Typer(
 )
 app.command("tasks")(sim_cmds.tasks)
 app.command("render")(sim_cmds.render)
+app.command("collect")(collect_cmds.collect)
+app.command("info")(collect_cmds.info)
+app.command("finetune-base")(cache_cmds.finetune_base)
+app.command("cache-chunks")(cache_cmds.cache_chunks)
+app.command("eval")(eval_cmds.eval_cmd)
+app.command("report")(eval_cmds.report)
+app.command("train")(train_cmds.train)
 
 
 if __name__ == "__main__":  # pragma: no cover

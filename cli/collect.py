@@ -1,0 +1,141 @@
+"""``dynagrasp collect`` and ``dynagrasp info``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from cli.sim import bad_input, err
+from dynagrasp_data.registry import UnknownNameError
+
+console = Console()
+
+
+def collect(
+    task: str = typer.Option(..., "--task", "-t", help="all, a family, a task name, or a comma-separated list"),
+    episodes: int = typer.Option(50, "--episodes", "-n", help="successful episodes to keep per task"),
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="one LeRobot dataset per task under it"),
+    workers: int = typer.Option(1, "--workers", "-w", help="simulation processes (the writer is the main process)"),
+    seed_start: int = typer.Option(0, "--seed-start", help="first collection seed (collection range 0..899,999)"),
+    source: str = typer.Option("scripted", "--source", help="scripted (the expert) or teleop (keyboard, viewer)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="delete the tasks' existing datasets and start over"),
+    vcodec: str = typer.Option("h264", "--vcodec", help="h264 (fast) or av1 (smaller)"),
+    commit_every: float = typer.Option(10.0, "--commit-every", help="seconds between durable commits (0: every episode)"),
+) -> None:
+    """Collect successful episodes into LeRobot datasets (resumable: run it again to continue)."""
+    from dynagrasp_data.collect.recorder import DatasetError, check_root
+    from dynagrasp_data.collect.runner import CollectConfig, RichProgress, collect
+    from dynagrasp_data.sim.tasks import select_tasks
+
+    try:
+        names = select_tasks(task)
+        check_root(root)
+        cfg = CollectConfig(
+            tasks=names,
+            episodes=episodes,
+            root=root,
+            workers=workers,
+            seed_start=seed_start,
+            source=source,
+            overwrite=overwrite,
+            vcodec=vcodec,
+            commit_every_s=commit_every,
+        )
+    except (UnknownNameError, DatasetError, ValueError) as e:
+        raise bad_input(str(e)) from None
+    try:
+        report = collect(cfg, RichProgress(console))
+    except DatasetError as e:
+        raise bad_input(str(e)) from None
+    except RuntimeError as e:  # a busy root, a worker that kept dying, an expert that cannot solve the task
+        err.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(code=1) from None
+    table = Table(title=f"collected into {root} in {report.seconds:.0f} s")
+    for col in ("task", "episodes", "new", "attempts", "failed", "failed total", "seeds", "steps"):
+        table.add_column(col, justify="left" if col in ("task", "seeds") else "right")
+    for r in report.tasks:
+        seeds = f"{r.seeds[0]}..{r.seeds[1]}" if r.seeds else "-"
+        table.add_row(
+            r.task,
+            f"{r.saved}/{r.target}",
+            str(r.saved - r.saved_before),
+            str(r.attempts),
+            str(r.failures),
+            str(r.failed_total),
+            seeds,
+            str(r.steps),
+        )
+    console.print(table)
+    rate = report.steps / max(report.seconds, 1e-9)
+    console.print(
+        f"{report.steps} control steps simulated ({rate:.0f} steps/s), {report.frames} frames "
+        f"({3 * report.frames} images) written"
+    )
+    if report.stopped:
+        console.print("[yellow]stopped early[/yellow]: what was saved is committed; run the same command to continue")
+        raise typer.Exit(code=130)
+
+
+def info(
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="a collection root (one dataset per task)"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON instead of tables"),
+) -> None:
+    """Summarize the datasets under a root: episodes, frames, images, tasks, per family, disk size."""
+    import json
+
+    from dynagrasp_data.collect.info import summarize
+
+    if root.exists() and not root.is_dir():
+        raise bad_input(f"--root {root} is a file, not a directory")
+    if not root.is_dir():
+        raise bad_input(f"--root {root} does not exist")
+    s = summarize(root)
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+        return
+    if not s["tasks"]:
+        console.print(f"no datasets under {root}")
+        return
+    t = Table(title=f"{root}: {len(s['tasks'])} task datasets")
+    for col in ("task", "family", "episodes", "frames", "images", "instructions", "failed", "size", "note"):
+        t.add_column(col, justify="left" if col in ("task", "family", "note") else "right")
+    for r in s["tasks"]:
+        t.add_row(
+            r["task"],
+            r["family"],
+            f"{r['episodes']:,}",
+            f"{r['frames']:,}",
+            f"{r['images']:,}",
+            str(r["instructions"]),
+            str(r["failed"]),
+            _size(r["bytes"]),
+            r["note"],
+        )
+    console.print(t)
+    f = Table(title="per family")
+    for col in ("family", "tasks", "episodes", "frames", "images", "size"):
+        f.add_column(col, justify="left" if col == "family" else "right")
+    for fam, r in s["families"].items():
+        f.add_row(fam, str(r["tasks"]), f"{r['episodes']:,}", f"{r['frames']:,}", f"{r['images']:,}", _size(r["bytes"]))
+    tot = s["total"]
+    f.add_row("total", str(tot["tasks"]), f"{tot['episodes']:,}", f"{tot['frames']:,}", f"{tot['images']:,}", _size(tot["bytes"]))
+    console.print(f)
+    if "paper" in s:
+        p = Table(title="DynaGrasp-1600: this root vs the paper (all 32 tasks present)")
+        for col in ("", "here", "paper"):
+            p.add_column(col, justify="left" if not col else "right")
+        p.add_row("trajectories", f"{tot['episodes']:,}", f"{s['paper']['episodes']:,}")
+        p.add_row("steps", f"{tot['frames']:,}", f"~{s['paper']['frames']:,}")
+        p.add_row("images", f"{tot['images']:,}", f"~{s['paper']['images']:,}")
+        console.print(p)
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GB"

@@ -1,0 +1,86 @@
+"""``dynagrasp train``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from cli.sim import bad_input
+from dynagrasp_data.registry import UnknownNameError
+
+console = Console()
+
+
+def train(
+    vla: str = typer.Option(..., "--vla", help="the base policy whose cached chunks DynaWM conditions on"),
+    ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root (one dataset per task)"),
+    task: str = typer.Option("all", "--task", help="all (every dataset under --root), a family, a task, or a list"),
+    cache: Path = typer.Option(None, "--cache", help="chunk store (default caches/<vla>-<ckpt>.zarr)"),
+    size: str = typer.Option("small", "--size", help="DynaWM size: paper, small, debug"),
+    variant: str = typer.Option("full", "--variant", help="full, no-vision, direct-start, no-base-chunk"),
+    steps: int = typer.Option(30_000, "--steps", help="optimizer steps (the LR schedule spans them)"),
+    batch_size: int = typer.Option(32, "--batch-size", help="samples per step and process"),
+    lr: float = typer.Option(1e-4, "--lr", help="peak learning rate (AdamW)"),
+    weight_decay: float = typer.Option(0.01, "--weight-decay"),
+    warmup_steps: int = typer.Option(None, "--warmup-steps", help="linear warm-up (default min(1000, steps / 20))"),
+    grad_clip: float = typer.Option(1.0, "--grad-clip", help="global gradient L2-norm limit"),
+    out: Path = typer.Option(None, "--out", help="run directory (default runs/<vla>-<ckpt>-<variant>)"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out from its last checkpoint"),
+    seed: int = typer.Option(0, "--seed", help="model initialisation, data order and flow noise"),
+    val_fraction: float = typer.Option(0.1, "--val-fraction", help="episodes held out per dataset (0: none)"),
+    val_every: int = typer.Option(1000, "--val-every", help="steps between validations"),
+    val_samples: int = typer.Option(256, "--val-samples", help="validation samples (fixed, evenly spaced)"),
+    save_every: int = typer.Option(1000, "--save-every", help="steps between checkpoints"),
+    log_every: int = typer.Option(10, "--log-every", help="steps between metrics records"),
+    num_workers: int = typer.Option(2, "--num-workers", help="DataLoader processes decoding video (0: in-process)"),
+    norm_eps: float = typer.Option(1e-3, "--norm-eps", help="floor of the normalisers' std (action and state units)"),
+    stop_after: int = typer.Option(None, "--stop-after", help="end this invocation after this step (resume later)"),
+) -> None:
+    """Train DynaWM on one base policy's cached chunks and the demonstrations (resumable; multi-process with
+    `torchrun --nproc-per-node N -m cli.main train ...`)."""
+    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.model.train import TrainConfig, TrainJob, resolve_tasks
+
+    try:
+        cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
+                          variant=variant, steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+                          warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, seed=seed,
+                          val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
+                          log_every=log_every, num_workers=num_workers, norm_eps=norm_eps, stop_after=stop_after)
+        job = TrainJob(cfg)
+    except (UnknownNameError, StoreMismatchError, StoreSchemaError, ValueError, FileNotFoundError, FileExistsError) as e:
+        raise bad_input(str(e)) from None
+    if not job.is_main:
+        job.run()
+        return
+    columns = (TextColumn("[bold]train {task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("loss {task.fields[loss]}  lr {task.fields[lr]}  {task.fields[val]}"),
+               TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=False) as bar:
+        bar_id = bar.add_task(cfg.out.name, total=cfg.steps, completed=job.step, loss="-", lr="-", val="")
+
+        def on_event(rec: dict) -> None:
+            kind = rec["event"]
+            if kind == "start":
+                bar.console.print(f"{rec['train_samples']} training / {rec['val_samples']} held-out samples, "
+                                  f"steps {rec['step']} -> {rec['end']} of {rec['steps']}, run {cfg.out}")
+            elif kind == "step":
+                bar.update(bar_id, completed=rec["step"])
+            elif kind == "train":
+                bar.update(bar_id, loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
+            elif kind == "val":
+                bar.update(bar_id, val=f"val {rec['val_loss']:.4f}  err {rec['err_dynawm']:.4f} (base {rec['err_base']:.4f})")
+                bar.console.print(f"step {rec['step']}: validation ({rec['on']} episodes, {rec['samples']} samples) "
+                                  f"loss {rec['val_loss']:.4f}, action error DynaWM {rec['err_dynawm']:.4f} vs base "
+                                  f"chunk {rec['err_base']:.4f} (position {rec['pos_err_dynawm'] * 1e3:.2f} vs "
+                                  f"{rec['pos_err_base'] * 1e3:.2f} mm)")
+
+        result = job.run(on_event)
+    if result.status == "up-to-date":
+        console.print(f"{result.run_dir} is already trained to step {result.step}; nothing to do")
+    else:
+        console.print(f"{result.status} to step {result.step}; checkpoint {result.checkpoint}")

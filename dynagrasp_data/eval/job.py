@@ -1,0 +1,558 @@
+"""``dynagrasp eval``: tasks x episodes of one base policy, with or without DynaWM, in parallel and resumable.
+
+Episodes. Episode ``i`` of every task uses seed ``seed_start + i`` from the evaluation range ``EVAL_SEEDS``
+(disjoint from the collection and validation ranges, :mod:`dynagrasp_data.collect.runner`), and both arms (the
+frozen base alone, ``base``, and base + DynaWM, ``dynawm``) use the same seeds, so they face the same draws.
+``also_base`` runs both arms in one job; otherwise a job with ``dynawm`` runs the DynaWM arm and one without runs
+the base arm, and ``dynagrasp report`` pairs them.
+
+Determinism. An episode is a function of its seed: the env is reset from it, the base policy and DynaWM's flow noise
+are re-seeded from it (:mod:`dynagrasp_data.eval.bases`, :class:`~dynagrasp_data.eval.loop.Regenerator`), and every
+process runs torch on ``torch_threads`` threads (default 1; kernels may sum in another order on another thread
+count). So ``workers=N`` gives the records ``workers=1`` gives, timings aside; parallelism comes from ``workers``,
+spawned processes (each loads the base policy and DynaWM once, and keeps the environments of its last two tasks).
+
+Outputs, in ``out``::
+
+    config.json      the setting (base policy + checkpoint hash, DynaWM path + hash + variant + size, K, M, seeds,
+                     step limit, torch threads), the tasks and episodes asked for, seed ranges, code version
+    episodes.jsonl   one record per episode (fields: :data:`RECORD_FIELDS`), appended as episodes finish and
+                     rewritten in job order (arm-interleaved, task, seed) at the end
+    summary.json     per arm: success per task, per family (macro over its tasks) and overall (macro over tasks, and
+                     pooled), median ms per chunk of the base policy and of DynaWM, DynaWM's share of the loop's time;
+                     with both arms, the gain and Up/Tie/Down (:mod:`dynagrasp_data.eval.report`)
+    videos/<arm>/<task>-<seed>-<success|failure>.mp4   the first ``videos`` episodes of every task: the three views
+                     tiled (front | side | wrist), with a 0.7 s end card bordered green (success) or red (failure)
+
+Resume: run the same command again and the episodes already in ``episodes.jsonl`` are kept, the rest are run; a
+different setting in the same ``out`` is refused unless ``overwrite``. More tasks or episodes may be added to a
+results directory this way; ``summary.json`` covers every record in it.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue
+import shutil
+import signal
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from dynagrasp_data import __version__
+from dynagrasp_data.cache.policies import check_ckpt_kind
+from dynagrasp_data.collect.runner import EVAL_SEEDS, SEED_RANGES
+from dynagrasp_data.eval.bases import EVAL_BASES, BaseRef, resolve_base
+from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConfig, Regenerator, run_episode
+from dynagrasp_data.features import CAMERAS, FPS
+
+RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
+                 "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
+                 "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
+TIMING_FIELDS = ("base_ms", "dynawm_ms", "wall_s")  # differ between runs; everything else is a function of the seed
+
+
+class ResultsMismatchError(ValueError):
+    """``out`` holds results of a different setting."""
+
+
+@dataclass
+class EvalConfig:
+    """One ``dynagrasp eval`` run; the CLI maps its flags onto these fields one to one."""
+
+    vla: str
+    ckpt: str = "coarse"
+    tasks: list[str] = field(default_factory=list)  # empty: all 32
+    episodes: int = 50
+    policy_path: str | None = None
+    checkpoint_root: Path = Path("checkpoints")
+    dynawm: Path | None = None
+    also_base: bool = False
+    latency_steps: int = 0
+    n_action_steps: int = DEFAULT_N_ACTION_STEPS
+    workers: int = 1
+    videos: int = 0  # per task and arm, the first episodes
+    out: Path | None = None  # default results/<vla>-<ckpt>-<base|dynawm-<run name>>[-k<K>][-m<M>]
+    seed_start: int = EVAL_SEEDS.start
+    flow_steps: int | None = None  # DynaWM Euler steps (None: the checkpoint's)
+    max_steps: int | None = None  # step limit override (None: each task's own)
+    torch_threads: int = 1
+    device: str = "cpu"  # torch device of the base policy and DynaWM (bit-exact repeatability is a CPU property)
+    overwrite: bool = False
+    #: evaluate a DynaWM trained on another base policy's chunks (refused by default: weights are per base policy)
+    allow_base_mismatch: bool = False
+
+    def __post_init__(self) -> None:
+        from dynagrasp_data.sim.tasks import get_task, task_names
+
+        EVAL_BASES.get(self.vla)  # UnknownNameError with suggestions
+        check_ckpt_kind(self.ckpt)
+        self.tasks = list(self.tasks) or task_names()
+        for t in self.tasks:
+            get_task(t)
+        LoopConfig(n_action_steps=self.n_action_steps, latency_steps=self.latency_steps)  # validates both
+        for name in ("episodes", "workers", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.videos < 0:
+            raise ValueError(f"videos must be >= 0, got {self.videos}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.seed_start not in EVAL_SEEDS or self.seed_start + self.episodes > EVAL_SEEDS.stop:
+            raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the evaluation "
+                             f"range [{EVAL_SEEDS.start}, {EVAL_SEEDS.stop}) (collection and validation seeds are reserved)")
+        if self.also_base and self.dynawm is None:
+            raise ValueError("also_base needs a DynaWM checkpoint (--dynawm): without one only the base arm runs")
+        self.checkpoint_root = Path(self.checkpoint_root)
+        if self.dynawm is not None:
+            self.dynawm = Path(self.dynawm)
+        if self.out is None:
+            tag = "base"
+            if self.dynawm is not None:  # runs/act-coarse-full -> results/act-coarse-dynawm-full
+                tag = "dynawm-" + Path(self.dynawm).resolve().name.removeprefix(f"{self.vla}-{self.ckpt}-")
+            tag += f"-k{self.latency_steps}" if self.latency_steps else ""
+            tag += f"-m{self.n_action_steps}" if self.n_action_steps != DEFAULT_N_ACTION_STEPS else ""
+            self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"
+        self.out = Path(self.out)
+
+    @property
+    def arms(self) -> tuple[str, ...]:
+        if self.dynawm is None:
+            return ("base",)
+        return ("base", "dynawm") if self.also_base else ("dynawm",)
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """What every process needs: resolved checkpoints (paths and hashes) and the loop; picklable."""
+
+    base: BaseRef
+    dynawm: DynaWMRef | None
+    loop: LoopConfig
+    arms: tuple[str, ...]
+    max_steps: int | None
+    torch_threads: int
+    out: Path
+    device: str = "cpu"
+
+    def setting(self) -> dict:
+        """What must match for two runs' records to share a results directory."""
+        d = self.dynawm
+        return {
+            "vla": self.base.vla, "ckpt": self.base.ckpt, "policy_path": self.base.path, "policy_hash": self.base.hash,
+            "dynawm": None if d is None else {"path": d.path, "hash": d.hash, "variant": d.variant, "size": d.size,
+                                               "name": d.name, "trained_on": d.trained_on, "flow_steps": d.flow_steps},
+            "arms": list(self.arms), "latency_steps": self.loop.latency_steps, "n_action_steps": self.loop.n_action_steps,
+            "horizon": self.loop.horizon, "history": self.loop.history, "max_steps": self.max_steps,
+            "torch_threads": self.torch_threads, "device": self.device,
+        }
+
+
+def prepare_eval(cfg: EvalConfig) -> EvalPlan:
+    """Resolve the base checkpoint and DynaWM (``MissingCheckpointError`` / ``MissingDynaWMError`` / ``ValueError``
+    saying what is wrong) without loading weights."""
+    base = resolve_base(cfg.vla, cfg.ckpt, cfg.policy_path, cfg.checkpoint_root)
+    dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps) if cfg.dynawm is not None else None
+    if dynawm is None and cfg.flow_steps is not None:
+        raise ValueError("flow_steps is a DynaWM setting; pass --dynawm too")
+    if dynawm is not None and dynawm.trained_on is not None and not cfg.allow_base_mismatch:
+        t = dynawm.trained_on
+        if (t["name"], t["ckpt"], t["hash"]) != (base.vla, base.ckpt, base.hash):
+            raise ValueError(f"DynaWM at {dynawm.path} was trained on the chunks of {t['name']} {t['ckpt']} "
+                             f"(checkpoint {str(t['hash'])[:12]}), not of {base.vla} {base.ckpt} ({base.hash[:12]}); "
+                             "DynaWM's weights are per base policy (pass --allow-base-mismatch to evaluate it anyway)")
+    loop = LoopConfig(n_action_steps=cfg.n_action_steps, latency_steps=cfg.latency_steps)
+    return EvalPlan(base, dynawm, loop, cfg.arms, cfg.max_steps, cfg.torch_threads, cfg.out, cfg.device)
+
+
+# ---------------------------------------------------------------------------------------------- videos
+def tile(obs: dict) -> np.ndarray:
+    return np.concatenate([obs["pixels"][c] for c in CAMERAS], axis=1)  # (256, 768, 3)
+
+
+def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.45) -> None:
+    import cv2
+
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+class RolloutVideo:
+    """An H.264 MP4 written frame by frame (nothing buffered), finished with an end card marking the outcome."""
+
+    END_FRAMES = 20
+    BORDER = 8
+
+    def __init__(self, path: Path, title: str):
+        import av
+
+        self.final_stem = path.with_suffix("")
+        self.path = path.with_name(path.stem + "-running.mp4")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.title = title
+        self.container = av.open(str(self.path), "w", format="mp4")
+        self.stream = self.container.add_stream("libx264", rate=FPS)
+        self.stream.pix_fmt = "yuv420p"
+        self.stream.options = {"preset": "veryfast", "crf": "23"}
+        self.last: np.ndarray | None = None
+        self.n = 0
+
+    def _write(self, img: np.ndarray) -> None:
+        import av
+
+        if self.n == 0:
+            self.stream.height, self.stream.width = img.shape[:2]
+        for packet in self.stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+            self.container.mux(packet)
+        self.n += 1
+
+    def add(self, obs: dict, info: dict) -> None:
+        img = tile(obs).copy()
+        _text(img, f"{self.title}  step {info['step']}", (6, 16))
+        self.last = img
+        self._write(img)
+
+    def finish(self, success: bool) -> Path:
+        card = self.last.copy()
+        color = (0, 200, 0) if success else (220, 0, 0)
+        b = self.BORDER
+        card[:b], card[-b:], card[:, :b], card[:, -b:] = color, color, color, color
+        _text(card, "SUCCESS" if success else "FAILURE", (card.shape[1] // 2 - 60, card.shape[0] // 2), 1.0)
+        for _ in range(self.END_FRAMES):
+            self._write(card)
+        for packet in self.stream.encode():
+            self.container.mux(packet)
+        self.container.close()
+        final = self.final_stem.with_name(self.final_stem.name + ("-success.mp4" if success else "-failure.mp4"))
+        self.path.replace(final)
+        return final
+
+    def abort(self) -> None:
+        self.container.close()
+        self.path.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------------------------- episodes
+@dataclass(frozen=True)
+class Job:
+    index: int  # position in job order
+    arm: str
+    task: str
+    seed: int
+    episode: int
+    video: bool
+
+
+class EpisodeRunner:
+    """Runs jobs in one process: the base policy and DynaWM are loaded once, environments kept per task."""
+
+    def __init__(self, plan: EvalPlan):
+        self.plan = plan
+        self.base = plan.base.build(plan.device)
+        self.regen = Regenerator(plan.dynawm, plan.device) if "dynawm" in plan.arms else None
+        self.envs: dict = {}
+
+    def env(self, task: str):
+        from dynagrasp_data.sim.env import make_env
+
+        if task not in self.envs:
+            if len(self.envs) >= 2:
+                self.envs.pop(next(iter(self.envs))).close()
+            self.envs[task] = make_env(task, render_images=False, max_steps=self.plan.max_steps)
+        return self.envs[task]
+
+    def run(self, job: Job) -> dict:
+        plan = self.plan
+        env = self.env(job.task)
+        regen = self.regen if job.arm == "dynawm" else None
+        env.render_images = bool(self.base.needs_images or (regen is not None and regen.needs_images) or job.video)
+        video = None
+        if job.video:
+            path = plan.out / "videos" / job.arm / f"{job.task}-{job.seed}.mp4"
+            video = RolloutVideo(path, f"{job.task} seed {job.seed} {plan.base.vla}-{plan.base.ckpt} {job.arm}")
+        try:
+            r = run_episode(env, self.base, job.seed, plan.loop, regen, on_frame=video.add if video else None)
+        except BaseException:
+            if video is not None:
+                video.abort()
+            raise
+        video_path = video.finish(r.success) if video is not None else None
+        d = plan.dynawm if job.arm == "dynawm" else None
+        record = {
+            "arm": job.arm, "task": r.task, "family": r.family, "seed": r.seed, "episode": job.episode,
+            "success": r.success, "steps": r.steps, "target_speed": r.target_speed,
+            "latency_steps": plan.loop.latency_steps, "n_action_steps": plan.loop.n_action_steps,
+            "max_steps": plan.max_steps,  # the step-limit override (None: the task's own)
+            "vla": plan.base.vla, "ckpt": plan.base.ckpt, "policy_hash": plan.base.hash,
+            "dynawm_variant": d.variant if d else None, "dynawm_hash": d.hash if d else None,
+            "dynawm_name": d.name if d else None,
+            "chunks": r.chunks, "base_ms": round(r.base_ms, 3),
+            "dynawm_ms": round(r.dynawm_ms, 3) if r.dynawm_ms is not None else None, "wall_s": round(r.wall_s, 4),
+            "instruction": r.instruction,
+            "video": str(video_path.relative_to(plan.out)) if video_path is not None else None,
+        }
+        return {"index": job.index, "record": record}
+
+    def close(self) -> None:
+        for e in self.envs.values():
+            e.close()
+        self.envs.clear()
+
+
+def _worker_main(plan: EvalPlan, jobs, results, parent_pid: int) -> None:
+    """An episode process: :class:`Job` in, ``("ok", result)`` or ``("error", job, traceback)`` out; None ends it."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software rasterizer on one core per worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's: it stops the workers
+    job = None
+    try:
+        import torch
+
+        torch.set_num_threads(plan.torch_threads)
+        runner = EpisodeRunner(plan)
+        while True:
+            try:
+                job = jobs.get(timeout=1.0)
+            except queue.Empty:
+                if os.getppid() != parent_pid:
+                    results.cancel_join_thread()  # nobody will read what is still buffered: do not wait for it
+                    return
+                continue
+            if job is None:  # returning flushes the results put so far (the queue's feeder thread is joined)
+                runner.close()
+                return
+            results.put(("ok", runner.run(job)))
+    except Exception:
+        results.put(("error", job, traceback.format_exc()))
+
+
+# ---------------------------------------------------------------------------------------------- progress
+class NullProgress:
+    """What ``run_eval`` reports as it goes; the CLI draws a rich live table from it."""
+
+    def start(self, cfg: EvalConfig, done: list[dict]) -> None: ...
+
+    def episode(self, record: dict) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+# ---------------------------------------------------------------------------------------------- the job
+@dataclass
+class EvalOutcome:
+    out: Path
+    records: list[dict]  # every record in the results directory, in job order
+    summary: dict
+    ran: int  # episodes run by this call
+    seconds: float
+    stopped: bool = False
+
+
+def jobs_for(cfg: EvalConfig) -> list[Job]:
+    jobs = []
+    for task in cfg.tasks:
+        for i in range(cfg.episodes):
+            for arm in cfg.arms:
+                jobs.append(Job(len(jobs), arm, task, cfg.seed_start + i, i, i < cfg.videos))
+    return jobs
+
+
+def _read_records(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:  # a line cut short by a crash: that episode runs again
+            continue
+    return out
+
+
+def _identity(setting: dict) -> dict:
+    """The setting without where the checkpoints lie (they are identified by their hashes)."""
+    out = {k: v for k, v in setting.items() if k != "policy_path"}
+    if out.get("dynawm"):
+        out["dynawm"] = {k: v for k, v in out["dynawm"].items() if k not in ("path", "name")}
+    return out
+
+
+def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
+    """Create ``out`` or check that it holds this setting's results; returns the records already there."""
+    out = cfg.out
+    cfg_file = out / "config.json"
+    if cfg.overwrite and out.exists():
+        for name in ("config.json", "episodes.jsonl", "summary.json"):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "videos", ignore_errors=True)
+    if cfg_file.is_file():
+        old = json.loads(cfg_file.read_text())
+        there, now = _identity(old["setting"]), _identity(plan.setting())
+        diff = [k for k in set(there) | set(now) if there.get(k) != now.get(k)]
+        if diff:
+            what = ", ".join(f"{k}: {there.get(k)!r} there, {now.get(k)!r} now" for k in sorted(diff))
+            raise ResultsMismatchError(f"{out} holds results of another setting ({what}); pass --overwrite or another --out")
+        tasks = list(dict.fromkeys([*old["tasks"], *cfg.tasks]))
+        episodes = max(old["episodes"], cfg.episodes)
+    else:
+        tasks, episodes = cfg.tasks, cfg.episodes
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "setting": plan.setting(), "tasks": tasks, "episodes": episodes, "seed_start": cfg.seed_start,
+        "seed_ranges": SEED_RANGES, "workers": cfg.workers, "videos": cfg.videos, "code_version": __version__,
+        "updated": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    cfg_file.write_text(json.dumps(meta, indent=2))
+    return _read_records(out / "episodes.jsonl")
+
+
+def _summary(plan: EvalPlan, records: list[dict], config: dict) -> dict:
+    from dynagrasp_data.eval.report import macro, summarize, task_stats, up_tie_down
+
+    arms = {}
+    for arm in ("base", "dynawm"):
+        rs = [r for r in records if r["arm"] == arm]
+        if not rs:
+            continue
+        s = summarize(rs)
+        wall = sum(r["wall_s"] for r in rs)
+        dyn = [r["dynawm_ms"] * r["chunks"] / 1e3 for r in rs if r.get("dynawm_ms") is not None]
+        base = [r["base_ms"] * r["chunks"] / 1e3 for r in rs]
+        s["timing"] = {
+            "base_ms_per_chunk": float(np.median([r["base_ms"] for r in rs])),
+            "dynawm_ms_per_chunk": float(np.median([r["dynawm_ms"] for r in rs if r.get("dynawm_ms") is not None]))
+            if dyn else None,
+            "base_share": sum(base) / wall if wall else None,
+            "dynawm_share": sum(dyn) / wall if dyn and wall else None,
+            "steps_per_s": sum(r["steps"] for r in rs) / wall if wall else None,
+            "episode_s": wall / len(rs),
+        }
+        arms[arm] = s
+    summary = {"config": config, "arms": arms}
+    if len(arms) == 2:
+        b = task_stats(r for r in records if r["arm"] == "base")
+        n = task_stats(r for r in records if r["arm"] == "dynawm")
+        tasks = [t for t in b if t in n]
+        up, tie, down = up_tie_down(b, n, tasks)
+        gain = macro(n, tasks) - macro(b, tasks)
+        summary["comparison"] = {"tasks": len(tasks), "gain": float(gain * 100), "up": up, "tie": tie, "down": down}
+    return summary
+
+
+def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, progress: NullProgress | None = None,
+             on_record: Callable[[dict], None] | None = None) -> EvalOutcome:
+    """Run (or resume) the evaluation ``cfg`` describes; ``plan`` from :func:`prepare_eval` (made if None)."""
+    t0 = time.perf_counter()
+    plan = plan or prepare_eval(cfg)
+    progress = progress or NullProgress()
+    done = _open_results(cfg, plan)
+    have = {(r["arm"], r["task"], r["seed"]) for r in done}
+    jobs = [j for j in jobs_for(cfg) if (j.arm, j.task, j.seed) not in have]
+    results_file = cfg.out / "episodes.jsonl"
+    records = list(done)
+    stopped = False
+    progress.start(cfg, done)
+    with results_file.open("a") as fh:
+
+        def consume(res: dict) -> None:
+            fh.write(json.dumps(res["record"]) + "\n")
+            fh.flush()
+            records.append(res["record"])
+            progress.episode(res["record"])
+            if on_record is not None:
+                on_record(res["record"])
+
+        try:
+            if cfg.workers == 1 or len(jobs) <= 1:
+                _run_serial(plan, jobs, consume)
+            else:
+                _run_parallel(plan, jobs, min(cfg.workers, len(jobs)), consume)
+        except KeyboardInterrupt:
+            stopped = True
+        finally:
+            progress.stop()
+    order = {(j.arm, j.task, j.seed): j.index for j in jobs_for(cfg)}
+    records.sort(key=lambda r: (order.get((r["arm"], r["task"], r["seed"]), len(order)), r["task"], r["seed"], r["arm"]))
+    tmp = results_file.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+    tmp.replace(results_file)
+    config = json.loads((cfg.out / "config.json").read_text())
+    summary = _summary(plan, records, config)
+    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return EvalOutcome(cfg.out, records, summary, len(records) - len(done), time.perf_counter() - t0, stopped)
+
+
+def _run_serial(plan: EvalPlan, jobs: list[Job], consume: Callable[[dict], None]) -> None:
+    if not jobs:
+        return
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(plan.torch_threads)
+    runner = EpisodeRunner(plan)
+    try:
+        for job in jobs:
+            consume(runner.run(job))
+    finally:
+        runner.close()
+        torch.set_num_threads(threads)
+
+
+def _run_parallel(plan: EvalPlan, jobs: list[Job], workers: int, consume: Callable[[dict], None]) -> None:
+    """``workers`` spawned processes take jobs in order from one queue; results are consumed as they come."""
+    ctx = mp.get_context("spawn")
+    job_q, result_q = ctx.Queue(), ctx.Queue()
+    procs = [ctx.Process(target=_worker_main, args=(plan, job_q, result_q, os.getpid()), daemon=True, name=f"eval-{i}")
+             for i in range(workers)]
+    for p in procs:
+        p.start()
+    for j in jobs:
+        job_q.put(j)
+    for _ in procs:
+        job_q.put(None)
+    remaining = len(jobs)
+    try:
+        while remaining:
+            try:
+                msg = result_q.get(timeout=1.0)
+            except queue.Empty:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode != 0]
+                if dead:
+                    raise RuntimeError(f"evaluation worker {dead[0].name} died (exit code {dead[0].exitcode})") from None
+                if any(p.is_alive() for p in procs):
+                    continue
+                try:  # every worker has ended: what they put is in the pipe (or something was lost)
+                    msg = result_q.get(timeout=5.0)
+                except queue.Empty:
+                    raise RuntimeError(f"the evaluation workers ended with {remaining} episodes unreported") from None
+            if msg[0] == "error":
+                _, job, tb = msg
+                where = f"{job.arm} {job.task} seed {job.seed}" if job is not None else "start-up"
+                raise RuntimeError(f"an evaluation worker failed ({where}):\n{tb}")
+            consume(msg[1])
+            remaining -= 1
+    finally:
+        for p in procs:
+            p.join(timeout=0 if remaining else 5.0)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5.0)
+        job_q.close()
+        job_q.cancel_join_thread()
+        result_q.close()
+
+
+def comparable(record: dict) -> dict:
+    """A record without its timings: what must be equal between two runs of the same seeds."""
+    return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
+
+
+__all__ = ["EvalConfig", "EvalOutcome", "EvalPlan", "Job", "NullProgress", "RECORD_FIELDS", "ResultsMismatchError",
+           "comparable", "prepare_eval", "run_eval"]

@@ -1,0 +1,277 @@
+"""The closed loop of one evaluation episode: observe, chunk, (regenerate), execute, replan.
+
+Timeline, with latency ``K`` and ``M`` executed actions per chunk (H = 10 actions per chunk)::
+
+    step:    t          t+1  ...  t+K-1   t+K            ...  t+K+M-1   t+K+M
+    obs o_t  --> base chunk A_b (H, 7) from o_t, [DynaWM: A = g(A_b, V_t, s_t)]
+    action:  hold       hold ...  hold    A[0]           ...  A[M-1]    | replan from o_{t+K+M}
+
+* The base policy sees only the current observation o_t (three 256 x 256 views, the 9-D state, the instruction).
+* DynaWM sees the base chunk, V_t = the last L = 5 frames of the three views ending at o_t (at the start of an
+  episode, missing frames repeat the first one, as lerobot pads a history window at an episode's start) and the
+  state s_t. Without DynaWM the base chunk is executed.
+* ``K`` (``latency_steps``, default 0) models inference that takes K control steps: the arm *holds* meanwhile (zero
+  deltas, so the controller keeps its target pose, and the last gripper command), then the chunk computed from
+  o_t starts. The chunk is not shifted: its first action is executed first, K steps late.
+* ``M`` (``n_action_steps``) defaults to 5 (half the chunk, replanning at 6 Hz). Why not the whole chunk: a target
+  moving at up to 0.24 m/s travels 8 cm during a 10-step chunk but 4 cm during five; the second half of a chunk is
+  the most extrapolated part and the part a rebound invalidates, and both arms pay the same price for replanning
+  (they replan at the same steps), so M = 5 measures what the chunks contain rather than how stale they get.
+  ``M = 10`` executes whole chunks.
+* The episode ends on success (``terminated``) or at the task's step limit (``truncated``), mid-chunk if need be.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dynagrasp_data.cache.policies import checkpoint_hash
+from dynagrasp_data.cache.store import HORIZON
+from dynagrasp_data.features import ACTION_DIM, CAMERAS
+from dynagrasp_data.model.config import HISTORY
+
+DEFAULT_N_ACTION_STEPS = 5
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    n_action_steps: int = DEFAULT_N_ACTION_STEPS  # M: chunk actions executed before replanning
+    latency_steps: int = 0  # K: hold steps between an observation and the start of its chunk
+    horizon: int = HORIZON
+    history: int = HISTORY
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ValueError(f"n_action_steps must be in [1, {self.horizon}] (the chunk's length), got {self.n_action_steps}")
+        if self.latency_steps < 0:
+            raise ValueError(f"latency_steps must be >= 0, got {self.latency_steps}")
+
+
+# ---------------------------------------------------------------------------------------------- frame history
+class FrameHistory:
+    """The last ``length`` frames of every view; before ``length`` frames exist, the first one is repeated."""
+
+    def __init__(self, length: int = HISTORY):
+        self.length = length
+        self.frames: dict[str, deque] = {c: deque(maxlen=length) for c in CAMERAS}
+
+    def reset(self, obs: dict) -> None:
+        for c in CAMERAS:
+            self.frames[c].clear()
+            self.frames[c].extend([obs["pixels"][c]] * self.length)
+
+    def push(self, obs: dict) -> None:
+        for c in CAMERAS:
+            self.frames[c].append(obs["pixels"][c])
+
+    def video(self) -> np.ndarray:
+        """(1, K, L, 3, H, W) uint8, views in ``CAMERAS`` order, frames oldest to newest (the newest is o_t)."""
+        clip = np.stack([np.stack(self.frames[c]) for c in CAMERAS])  # (K, L, H, W, 3)
+        return np.ascontiguousarray(clip.transpose(0, 1, 4, 2, 3))[None]  # (1, K, L, 3, H, W)
+
+
+# ---------------------------------------------------------------------------------------------- DynaWM
+class MissingDynaWMError(FileNotFoundError):
+    """No DynaWM checkpoint where ``--dynawm`` points; the message says what was looked for."""
+
+
+#: Where a checkpoint may sit inside a ``dynagrasp train`` run directory, in order of preference.
+RUN_SUBDIRS = ("model", "checkpoint", "final", "last", "best", "checkpoints/last")
+
+
+def _is_dynawm_dir(d: Path) -> bool:
+    from dynagrasp_data.model.dynawm import CHECKPOINT_FORMAT, CONFIG_FILE, WEIGHTS_FILE
+
+    if not ((d / CONFIG_FILE).is_file() and (d / WEIGHTS_FILE).is_file()):
+        return False
+    try:
+        return json.loads((d / CONFIG_FILE).read_text()).get("format") == CHECKPOINT_FORMAT
+    except (json.JSONDecodeError, OSError):
+        return False
+
+
+def find_dynawm_dir(path: str | Path) -> Path:
+    """The DynaWM checkpoint directory (``config.json`` of format ``dynawm/1`` + ``model.safetensors``) at ``path``:
+    ``path`` itself, one of :data:`RUN_SUBDIRS` of a run directory, or the only checkpoint anywhere below it."""
+    p = Path(path)
+    if not p.exists():
+        raise MissingDynaWMError(f"--dynawm {p} does not exist; point it at a DynaWM checkpoint directory or a "
+                                 "`dynagrasp train` run directory")
+    if not p.is_dir():
+        raise MissingDynaWMError(f"--dynawm {p} is a file; point it at a directory")
+    for sub in ("", *RUN_SUBDIRS):
+        if _is_dynawm_dir(p / sub):
+            return p / sub if sub else p
+    found = sorted({c.parent for c in p.rglob("config.json") if _is_dynawm_dir(c.parent)})
+    if len(found) == 1:
+        return found[0]
+    if found:
+        shown = ", ".join(str(f) for f in found[:6])
+        raise MissingDynaWMError(f"--dynawm {p} holds {len(found)} DynaWM checkpoints ({shown}); point it at one")
+    raise MissingDynaWMError(f"--dynawm {p} holds no DynaWM checkpoint (a directory with config.json of format "
+                             f"'dynawm/1' and model.safetensors, itself or in {', '.join(RUN_SUBDIRS)})")
+
+
+@dataclass(frozen=True)
+class DynaWMRef:
+    """A resolved DynaWM checkpoint: where it is and what it is, read without loading the weights."""
+
+    path: str
+    hash: str
+    variant: str
+    size: str
+    vision: bool
+    name: str  # the run's name for a `dynagrasp train` checkpoint (<run>@<step>), else the directory's
+    trained_on: dict | None = None  # the base policy of the chunk store it was trained on (name, ckpt, hash), if recorded
+    flow_steps: int | None = None  # None: the checkpoint's own
+
+    @classmethod
+    def resolve(cls, path: str | Path, flow_steps: int | None = None) -> DynaWMRef:
+        from dynagrasp_data.model.config import DynaWMConfig
+        from dynagrasp_data.model.dynawm import CONFIG_FILE
+
+        d = find_dynawm_dir(path)
+        cfg = DynaWMConfig.from_dict(json.loads((d / CONFIG_FILE).read_text())["config"])
+        if cfg.horizon != HORIZON or cfg.action_dim != ACTION_DIM:
+            raise ValueError(f"DynaWM at {d} makes ({cfg.horizon}, {cfg.action_dim}) chunks; the loop needs "
+                             f"({HORIZON}, {ACTION_DIM})")
+        if cfg.variant_spec.vision and (cfg.video.num_views, cfg.video.num_frames) != (len(CAMERAS), HISTORY):
+            raise ValueError(f"DynaWM at {d} expects {cfg.video.num_views} views x {cfg.video.num_frames} frames; "
+                             f"the loop gives {len(CAMERAS)} x {HISTORY}")
+        if flow_steps is not None and flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1, got {flow_steps}")
+        real = d.resolve()
+        name = f"{real.parent.parent.name}@{real.name}" if real.parent.name == "checkpoints" else real.name
+        trained_on = None
+        prov = d / "provenance.json"  # written beside the weights by `dynagrasp train`
+        if prov.is_file():
+            policy = json.loads(prov.read_text()).get("store_provenance", {}).get("policy")
+            if policy:
+                trained_on = {k: policy.get(k) for k in ("name", "ckpt", "hash")}
+        return cls(str(d), checkpoint_hash(d), cfg.variant, cfg.size, cfg.variant_spec.vision, name, trained_on,
+                   flow_steps)
+
+
+class Regenerator:
+    """DynaWM at evaluation time: frozen, one torch generator seeded per episode for the flow's starting noise."""
+
+    def __init__(self, ref: DynaWMRef, device: str = "cpu"):
+        import torch
+
+        from dynagrasp_data.model.dynawm import DynaWM
+
+        self.ref = ref
+        self.model = DynaWM.from_pretrained(ref.path, device=device).eval().requires_grad_(False)
+        self.needs_images = ref.vision
+        self.device = device
+        self.generator = torch.Generator(device=device)
+        self._torch = torch
+
+    def reset(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    def regenerate(self, base_chunk: np.ndarray, video: np.ndarray | None, state: np.ndarray) -> np.ndarray:
+        """(1, H, 7) base chunk, (1, K, L, 3, H, W) uint8 video (None without vision), (9,) state -> (1, H, 7)."""
+        torch = self._torch
+        with torch.inference_mode():
+            out = self.model.generate(
+                torch.from_numpy(np.asarray(base_chunk, np.float32)).to(self.device),
+                torch.from_numpy(video).to(self.device) if video is not None and self.needs_images else None,
+                torch.from_numpy(np.asarray(state, np.float32))[None].to(self.device),
+                steps=self.ref.flow_steps,
+                generator=self.generator,
+            )
+        return out.cpu().numpy().astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------- one episode
+@dataclass
+class EpisodeResult:
+    task: str
+    family: str
+    seed: int
+    success: bool
+    steps: int
+    target_speed: float  # the first target's drawn speed (m/s)
+    chunks: int
+    base_ms: float  # mean per chunk
+    dynawm_ms: float | None  # mean per chunk, None without DynaWM
+    wall_s: float
+    instruction: str
+    actions: np.ndarray = field(repr=False)  # (steps, 7) float32, what was executed
+
+
+def hold(gripper: float) -> np.ndarray:
+    a = np.zeros(ACTION_DIM, np.float32)
+    a[6] = gripper
+    return a
+
+
+def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerator: Regenerator | None = None,
+                on_frame: Callable[[dict, dict], None] | None = None) -> EpisodeResult:
+    """One closed-loop episode of ``base`` (an adapter of :mod:`dynagrasp_data.eval.bases`), regenerated by DynaWM
+    when ``regenerator`` is given. ``env.render_images`` must be on where the base, DynaWM or ``on_frame`` (called
+    with every observation and info, the first included) reads pixels."""
+    t_start = time.perf_counter()
+    obs, info = env.reset(seed=seed)
+    base.reset(env, seed)
+    history = None
+    if regenerator is not None:
+        regenerator.reset(seed)
+        if regenerator.needs_images:
+            history = FrameHistory(cfg.history)
+            history.reset(obs)
+    if on_frame is not None:
+        on_frame(obs, info)
+    target = env.spec_task.targets[0]
+    speed = float(info["episode"].objects[target].speed)
+    executed: list[np.ndarray] = []
+    base_s, dynawm_s = [], []
+    gripper = 0.0
+    done = False
+    while not done:
+        t0 = time.perf_counter()
+        chunk = base.chunk(env, obs, info)  # (1, H, 7)
+        base_s.append(time.perf_counter() - t0)
+        if regenerator is not None:
+            t0 = time.perf_counter()
+            video = history.video() if history is not None else None
+            chunk = regenerator.regenerate(chunk, video, obs["agent_pos"])  # (1, H, 7)
+            dynawm_s.append(time.perf_counter() - t0)
+        plan = [hold(gripper)] * cfg.latency_steps + list(chunk[0, : cfg.n_action_steps])
+        n_chunk = 0
+        for k, a in enumerate(plan):
+            a = np.asarray(a, np.float32)
+            obs, _, terminated, truncated, info = env.step(a)
+            executed.append(a)
+            gripper = float(np.clip(a[6], 0.0, 1.0))
+            n_chunk += k >= cfg.latency_steps
+            if history is not None:
+                history.push(obs)
+            if on_frame is not None:
+                on_frame(obs, info)
+            if terminated or truncated:
+                done = True
+                break
+        base.advance(n_chunk)
+    return EpisodeResult(
+        task=env.spec_task.name,
+        family=env.spec_task.family,
+        seed=int(seed),
+        success=bool(info["success"]),
+        steps=int(env.steps),
+        target_speed=speed,
+        chunks=len(base_s),
+        base_ms=1e3 * float(np.mean(base_s)),
+        dynawm_ms=1e3 * float(np.mean(dynawm_s)) if dynawm_s else None,
+        wall_s=time.perf_counter() - t_start,
+        instruction=info["instruction"],
+        actions=np.stack(executed),
+    )

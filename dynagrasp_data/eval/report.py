@@ -1,0 +1,526 @@
+"""``dynagrasp report``: the paper's tables (Markdown + JSON) and plots from one or more eval results directories.
+
+Rates are kept exact (``fractions.Fraction`` of successes over episodes) until they are printed, so the way the
+paper computes them is reproduced literally:
+
+* a task's success rate is successes / episodes; a *system's* rate over a set of tasks is the macro average of its
+  task rates (the paper's "each value averages 32 tasks"; with the same episodes per task it equals the pooled
+  rate); a family's rate is the macro average over the family's tasks;
+* Gain = rate(+DynaWM) - rate(base) from the unrounded rates, *then* rounded, so it may differ in the last digit
+  from the difference of the two rounded numbers printed beside it;
+* Up/Tie/Down counts the tasks whose unrounded rate went up, stayed exactly equal, or went down.
+
+A *system* is what one arm of an evaluation ran: base policy, checkpoint kind and hash, latency K, executed
+actions M, step-limit override, and for the DynaWM arm the DynaWM variant and checkpoint hash. Systems with the same
+base policy, checkpoint, K, M and step limit form a *setting*; within a setting the base arm is compared with each
+DynaWM arm over the tasks both evaluated. Tables:
+
+* Table 1 (main results): per checkpoint kind and base policy, base SR, +DynaWM SR, gain, Up/Tie/Down, for the
+  ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean per
+  checkpoint kind;
+* Table 2 (families): per family, averaged within the family and then over the base policies of Table 1, fine vs
+  coarse side by side where both exist;
+* ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
+* per task, and success against the first target's drawn speed (binned).
+Plots (matplotlib): per-family bars base vs +DynaWM per setting, success rate against target speed.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+
+from dynagrasp_data.sim.tasks.spec import FAMILIES
+
+CKPT_LABEL = {"fine": "Fine-tuned", "coarse": "Coarse-tuned"}
+RESULTS_FILE = "episodes.jsonl"
+
+
+class ResultsError(ValueError):
+    """Results that cannot be reported: none found, unreadable, or two files with the same episode."""
+
+
+# ---------------------------------------------------------------------------------------------- statistics
+@dataclass
+class TaskStat:
+    family: str
+    successes: int = 0
+    episodes: int = 0
+
+    @property
+    def rate(self) -> Fraction:
+        return Fraction(self.successes, self.episodes)
+
+
+def task_stats(records: Iterable[dict]) -> dict[str, TaskStat]:
+    out: dict[str, TaskStat] = {}
+    for r in records:
+        s = out.setdefault(r["task"], TaskStat(r["family"]))
+        s.successes += bool(r["success"])
+        s.episodes += 1
+    return out
+
+
+def macro(stats: dict[str, TaskStat], tasks: Iterable[str] | None = None) -> Fraction | None:
+    """Mean of the task rates over ``tasks`` (default all of ``stats``); None over no task."""
+    names = list(stats if tasks is None else tasks)
+    return sum((stats[t].rate for t in names), Fraction(0)) / len(names) if names else None
+
+
+def family_rates(stats: dict[str, TaskStat], tasks: Iterable[str] | None = None) -> dict[str, Fraction]:
+    """Macro rate per family (families in the paper's order, those with no task left out)."""
+    names = list(stats if tasks is None else tasks)
+    out = {}
+    for fam in FAMILIES:
+        rate = macro(stats, [t for t in names if stats[t].family == fam])
+        if rate is not None:
+            out[fam] = rate
+    return out
+
+
+def up_tie_down(base: dict[str, TaskStat], new: dict[str, TaskStat], tasks: Iterable[str]) -> tuple[int, int, int]:
+    """Tasks whose unrounded rate went up, stayed equal, went down from ``base`` to ``new``."""
+    up = tie = down = 0
+    for t in tasks:
+        a, b = base[t].rate, new[t].rate
+        up, tie, down = up + (b > a), tie + (b == a), down + (b < a)
+    return up, tie, down
+
+
+def pct(x: Fraction | None) -> float | None:
+    return None if x is None else float(x * 100)
+
+
+def fmt(x: Fraction | None, sign: bool = False) -> str:
+    if x is None:
+        return "-"
+    return f"{float(x * 100):+.2f}" if sign else f"{float(x * 100):.2f}"
+
+
+def summarize(records: list[dict]) -> dict:
+    """Per task, per family and overall success of one arm's records (unrounded rates, in percent)."""
+    stats = task_stats(records)
+    return {
+        "overall": {
+            "success_rate": pct(macro(stats)),
+            "pooled_success_rate": pct(Fraction(sum(s.successes for s in stats.values()), len(records))) if records else None,
+            "episodes": len(records),
+            "successes": sum(s.successes for s in stats.values()),
+            "tasks": len(stats),
+        },
+        "families": {f: pct(r) for f, r in family_rates(stats).items()},
+        "tasks": {t: {"family": s.family, "episodes": s.episodes, "successes": s.successes, "success_rate": pct(s.rate)}
+                  for t, s in stats.items()},
+    }
+
+
+# ---------------------------------------------------------------------------------------------- systems
+@dataclass(frozen=True)
+class SettingKey:
+    vla: str
+    ckpt: str
+    policy_hash: str
+    latency_steps: int
+    n_action_steps: int
+    max_steps: int | None = None  # a step-limit override (None: every task's own)
+
+
+@dataclass
+class System:
+    setting: SettingKey
+    arm: str  # "base" | "dynawm"
+    variant: str | None
+    dynawm_hash: str | None
+    dynawm_name: str | None
+    records: list[dict] = field(default_factory=list)
+
+    @property
+    def stats(self) -> dict[str, TaskStat]:
+        return task_stats(self.records)
+
+    @property
+    def label(self) -> str:
+        return "frozen base" if self.arm == "base" else f"+ DynaWM ({self.variant})"
+
+
+def load_records(paths: Iterable[str | Path]) -> list[dict]:
+    """Every episode record under ``paths``: a results directory (holding ``episodes.jsonl``), a folder of them
+    (searched recursively) or an ``episodes.jsonl`` file. The same episode of the same system twice is an error."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_file():
+            files.append(p)
+        elif (p / RESULTS_FILE).is_file():
+            files.append(p / RESULTS_FILE)
+        elif p.is_dir():
+            files += sorted(p.rglob(RESULTS_FILE))
+        else:
+            raise ResultsError(f"--results {p} does not exist")
+    if not files:
+        raise ResultsError(f"no {RESULTS_FILE} under {', '.join(map(str, paths))}; run `dynagrasp eval` first")
+    records, seen = [], {}
+    for f in dict.fromkeys(files):
+        for n, line in enumerate(f.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                raise ResultsError(f"{f}:{n} is not a JSON line") from None
+            missing = {"task", "family", "seed", "success", "arm", "vla", "ckpt"} - set(r)
+            if missing:
+                raise ResultsError(f"{f}:{n} lacks {sorted(missing)}")
+            key = (*_system_key(r), r["task"], r["seed"])
+            if key in seen:
+                raise ResultsError(f"{r['task']} seed {r['seed']} of the same system is in both {seen[key]} and {f}")
+            seen[key] = f
+            records.append({**r, "source": str(f.parent)})
+    return records
+
+
+def _setting(r: dict) -> SettingKey:
+    return SettingKey(r["vla"], r["ckpt"], r.get("policy_hash", ""), int(r.get("latency_steps", 0)),
+                      int(r.get("n_action_steps", 0)), r.get("max_steps"))
+
+
+def _system_key(r: dict) -> tuple:
+    dyn = r["arm"] == "dynawm"
+    return (_setting(r), r["arm"], r.get("dynawm_variant") if dyn else None, r.get("dynawm_hash") if dyn else None)
+
+
+def group_systems(records: list[dict]) -> list[System]:
+    systems: dict[tuple, System] = {}
+    for r in records:
+        k = _system_key(r)
+        if k not in systems:
+            systems[k] = System(k[0], k[1], k[2], k[3], r.get("dynawm_name") if k[1] == "dynawm" else None)
+        systems[k].records.append(r)
+    order = {n: i for i, n in enumerate(_vla_order())}
+    return sorted(systems.values(), key=lambda s: (
+        list(CKPT_LABEL).index(s.setting.ckpt) if s.setting.ckpt in CKPT_LABEL else 9, order.get(s.setting.vla, 99),
+        s.setting.vla, s.setting.latency_steps, s.setting.n_action_steps, s.arm != "base", s.variant != "full",
+        s.variant or "", s.dynawm_hash or ""))
+
+
+def _vla_order() -> list[str]:
+    from dynagrasp_data.eval.bases import EVAL_BASES
+
+    return EVAL_BASES.names()
+
+
+@dataclass
+class Pair:
+    """The base arm and one DynaWM arm of a setting, compared over the tasks both evaluated."""
+
+    base: System
+    new: System
+
+    def __post_init__(self) -> None:
+        b, n = self.base.stats, self.new.stats
+        self.tasks = [t for t in b if t in n]
+        self.b_stats, self.n_stats = b, n
+        self.b_rate, self.n_rate = macro(b, self.tasks), macro(n, self.tasks)
+        self.gain = None if self.b_rate is None else self.n_rate - self.b_rate
+        self.utd = up_tie_down(b, n, self.tasks)
+        bs = {(r["task"], r["seed"]) for r in self.base.records if r["task"] in self.tasks}
+        ns = {(r["task"], r["seed"]) for r in self.new.records if r["task"] in self.tasks}
+        self.same_seeds = bs == ns
+
+
+def make_pairs(systems: list[System]) -> list[Pair]:
+    bases = {s.setting: s for s in systems if s.arm == "base"}
+    new = [s for s in systems if s.arm == "dynawm" and s.setting in bases]
+    main = [s for s in new if s.variant == "full"] or new
+    return [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
+
+
+# ---------------------------------------------------------------------------------------------- tables
+def _md(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
+    align = align or "l" + "r" * (len(header) - 1)
+    sep = ["---:" if a == "r" else "---" for a in align]
+    return "\n".join("| " + " | ".join(r) + " |" for r in [header, sep, *rows])
+
+
+def _setting_label(k: SettingKey, show_km: bool) -> str:
+    if not show_km:
+        return k.vla
+    limit = f", {k.max_steps} steps" if k.max_steps is not None else ""
+    return f"{k.vla} (K={k.latency_steps}, M={k.n_action_steps}{limit})"
+
+
+def _show_km(systems: list[System]) -> bool:
+    """Whether the loop settings (K, M, step limit) differ between systems, so labels must show them."""
+    return len({(s.setting.latency_steps, s.setting.n_action_steps, s.setting.max_steps) for s in systems}) > 1
+
+
+def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
+    show_variant = len({p.new.variant for p in pairs}) > 1 or any(p.new.variant != "full" for p in pairs)
+    header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Base SR (%)", "+ DynaWM (%)",
+              "Gain (%)", "Up/Tie/Down", "Tasks", "Episodes/task"]
+    rows, data = [], []
+    for kind in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]:
+        group = [p for p in pairs if p.base.setting.ckpt == kind]
+        for i, p in enumerate(group):
+            u, t, d = p.utd
+            per_task = sorted({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
+            episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
+            rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", _setting_label(p.base.setting, show_km),
+                         *([p.new.variant or "-"] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
+                         fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
+                         episodes + ("" if p.same_seeds else " (seeds differ)")])
+            data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,
+                         "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
+                         "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds})
+        if len(group) > 1:
+            b = sum((p.b_rate for p in group), Fraction(0)) / len(group)
+            n = sum((p.n_rate for p in group), Fraction(0)) / len(group)
+            rows.append(["", "**mean**", *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", ""])
+            data.append({"ckpt": kind, "vla": "mean", "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
+    return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrr"), data
+
+
+def table_families(pairs: list[Pair]) -> tuple[str, dict]:
+    kinds = [k for k in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]
+             if any(p.base.setting.ckpt == k for p in pairs)]
+    header = ["Family"]
+    for k in kinds:
+        header += [f"{CKPT_LABEL.get(k, k)}: Base", "+ DynaWM", "Gain"]
+    rows, data = [], {}
+    for fam in FAMILIES:
+        row, any_value = [fam.capitalize()], False
+        for k in kinds:
+            b, n = [], []
+            for p in pairs:
+                if p.base.setting.ckpt != k:
+                    continue
+                fb, fn = family_rates(p.b_stats, p.tasks), family_rates(p.n_stats, p.tasks)
+                if fam in fb:
+                    b.append(fb[fam])
+                    n.append(fn[fam])
+            if b:
+                mb, mn = sum(b, Fraction(0)) / len(b), sum(n, Fraction(0)) / len(n)
+                row += [fmt(mb), fmt(mn), fmt(mn - mb, sign=True)]
+                data.setdefault(fam, {})[k] = {"base_sr": pct(mb), "dynawm_sr": pct(mn), "gain": pct(mn - mb),
+                                               "base_policies": len(b)}
+                any_value = True
+            else:
+                row += ["-", "-", "-"]
+        if any_value:
+            rows.append(row)
+    return _md(header, rows), data
+
+
+def table_ablation(systems: list[System], setting: SettingKey) -> tuple[str, list[dict]]:
+    mine = [s for s in systems if s.setting == setting]
+    fams = [f for f in FAMILIES if any(r["family"] == f for s in mine for r in s.records)]
+    header = ["Configuration", "All", *[f.capitalize() for f in fams], "Tasks"]
+    variants = [s.variant for s in mine if s.arm == "dynawm"]
+    rows, data = [], []
+    for s in mine:
+        st = s.stats
+        fr = family_rates(st)
+        label = s.label
+        if s.arm == "dynawm" and variants.count(s.variant) > 1:  # two checkpoints of one variant: name them
+            label += f" `{s.dynawm_name}` `{(s.dynawm_hash or '')[:8]}`"
+        rows.append([label, fmt(macro(st)), *[fmt(fr.get(f)) for f in fams], str(len(st))])
+        data.append({"system": s.label, "variant": s.variant, "dynawm_hash": s.dynawm_hash, "dynawm_name": s.dynawm_name,
+                     "all": pct(macro(st)), "families": {f: pct(v) for f, v in fr.items()}, "tasks": len(st)})
+    return _md(header, rows), data
+
+
+def table_tasks(systems: list[System], setting: SettingKey) -> tuple[str, dict]:
+    mine = [s for s in systems if s.setting == setting]
+    tasks: dict[str, str] = {}
+    for s in mine:
+        for t, st in s.stats.items():
+            tasks.setdefault(t, st.family)
+    from dynagrasp_data.sim.tasks import task_names
+
+    order = {t: i for i, t in enumerate(task_names())}
+    names = sorted(tasks, key=lambda t: order.get(t, 999))
+    header = ["Task", "Family", *[s.label for s in mine]]
+    rows, data = [], {}
+    for t in names:
+        cells = []
+        for s in mine:
+            st = s.stats.get(t)
+            cells.append("-" if st is None else f"{fmt(st.rate)} ({st.successes}/{st.episodes})")
+            if st is not None:
+                data.setdefault(t, {})[s.label] = pct(st.rate)
+        rows.append([t, tasks[t], *cells])
+    return _md(header, rows, "ll" + "r" * len(mine)), data
+
+
+def speed_bins(records: list[dict], n_bins: int = 6) -> list[float]:
+    speeds = [float(r["target_speed"]) for r in records if r.get("target_speed") is not None]
+    if not speeds:
+        return []
+    lo, hi = min(speeds), max(speeds)
+    if hi - lo < 1e-9:
+        return [lo, hi + 1e-9]
+    step = (hi - lo) / n_bins
+    return [lo + i * step for i in range(n_bins)] + [hi + 1e-9]
+
+
+def speed_curve(records: list[dict], edges: list[float]) -> list[dict]:
+    """Pooled success per speed bin [edges[i], edges[i+1])."""
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        rs = [r for r in records if r.get("target_speed") is not None and lo <= float(r["target_speed"]) < hi]
+        out.append({"lo": lo, "hi": min(hi, edges[-1]), "episodes": len(rs),
+                    "success_rate": pct(Fraction(sum(bool(r["success"]) for r in rs), len(rs))) if rs else None})
+    return out
+
+
+def _key_json(k: SettingKey) -> dict:
+    return {"vla": k.vla, "ckpt": k.ckpt, "policy_hash": k.policy_hash, "latency_steps": k.latency_steps,
+            "n_action_steps": k.n_action_steps, "max_steps": k.max_steps}
+
+
+def _system_name(s: System, show_km: bool) -> str:
+    k = s.setting
+    return f"{_setting_label(k, show_km)} {k.ckpt} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}")
+
+
+# ---------------------------------------------------------------------------------------------- plots
+def plot_families(systems: list[System], path: Path, show_km: bool) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    settings = list(dict.fromkeys(s.setting for s in systems))
+    if not settings:
+        return None
+    cols = min(2, len(settings))
+    rows = -(-len(settings) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(7 * cols, 3.6 * rows), squeeze=False)
+    for ax, k in zip(axes.flat, settings, strict=False):
+        mine = [s for s in systems if s.setting == k]
+        fams = [f for f in FAMILIES if any(r["family"] == f for s in mine for r in s.records)]
+        x = np.arange(len(fams))
+        w = 0.8 / len(mine)
+        for i, s in enumerate(mine):
+            fr = family_rates(s.stats)
+            vals = [pct(fr.get(f)) or 0.0 for f in fams]
+            bars = ax.bar(x + (i - (len(mine) - 1) / 2) * w, vals, w, label=s.label)
+            ax.bar_label(bars, fmt="%.0f", fontsize=7)
+        ax.set_xticks(x, [f.capitalize() for f in fams])
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("success rate (%)")
+        ax.set_title(f"{_setting_label(k, show_km)} {k.ckpt}")
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[len(settings):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_speed(systems: list[System], edges: list[float], path: Path, show_km: bool) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not edges:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4))
+    settings = list(dict.fromkeys(s.setting for s in systems))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for s in systems:
+        curve = speed_curve(s.records, edges)
+        xs = [(c["lo"] + c["hi"]) / 2 for c in curve if c["success_rate"] is not None]
+        ys = [c["success_rate"] for c in curve if c["success_rate"] is not None]
+        variants = [v.variant for v in systems if v.setting == s.setting and v.arm == "dynawm"]
+        marker = "o" if s.arm == "base" else "so^vD"[variants.index(s.variant) % 5]
+        ax.plot(xs, ys, marker=marker, linestyle="--" if s.arm == "base" else "-",
+                color=colors[settings.index(s.setting) % len(colors)], label=_system_name(s, show_km))
+    ax.set_xlabel("first target's drawn speed (m/s)")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- the report
+@dataclass
+class Report:
+    markdown: str
+    data: dict
+    files: list[Path]
+
+
+def build_report(paths: Iterable[str | Path], out: str | Path | None = None, speed_bins_n: int = 6,
+                 plots: bool = True) -> Report:
+    """Tables (and, with ``out``, ``report.md``, ``report.json`` and the PNG plots) from eval results."""
+    paths = list(paths)
+    records = load_records(paths)
+    systems = group_systems(records)
+    pairs = make_pairs(systems)
+    show_km = _show_km(systems)
+    settings = list(dict.fromkeys(s.setting for s in systems))
+    md = ["# DynaGrasp-32 evaluation report", "",
+          f"{len(records)} episodes, {len(systems)} systems, from: " + ", ".join(f"`{p}`" for p in paths), "",
+          "Success rates in %, the macro average over tasks; gains from unrounded rates; Up/Tie/Down over tasks.", ""]
+    data: dict = {"systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [], "speed": {}}
+    for s in systems:
+        data["systems"].append({**_key_json(s.setting), "arm": s.arm, "variant": s.variant, "dynawm_hash": s.dynawm_hash,
+                                "dynawm_name": s.dynawm_name, **summarize(s.records),
+                                "sources": sorted({r["source"] for r in s.records})})
+    if pairs:
+        t1, data["table1"] = table_main(pairs, show_km)
+        t2, data["table2"] = table_families(pairs)
+        md += ["## Table 1: success rate, base policy vs + DynaWM", "", t1, "",
+               "## Table 2: success rate per family (averaged within the family, then over base policies)", "", t2, ""]
+        if not all(p.same_seeds for p in pairs):
+            md += ["**Note:** some pairs were evaluated on different seeds (marked); compare with care.", ""]
+    else:
+        md += ["No setting has both a base arm and a DynaWM arm: Tables 1 and 2 need both "
+               "(`dynagrasp eval` without and with `--dynawm`, or with `--also-base`).", ""]
+    md += ["## Ablations: frozen base and DynaWM variants, per setting", ""]
+    for k in settings:
+        t, d = table_ablation(systems, k)
+        h = k.policy_hash if len(k.policy_hash) < 24 else k.policy_hash[:12]
+        md += [f"### {_setting_label(k, show_km)}, {k.ckpt} (`{h}`)", "", t, ""]
+        data["ablations"].append({**_key_json(k), "rows": d})
+    md += ["## Per task", ""]
+    for k in settings:
+        t, d = table_tasks(systems, k)
+        md += [f"### {_setting_label(k, show_km)}, {k.ckpt}", "", t, ""]
+        data["tasks"].append({**_key_json(k), "rates": d})
+    edges = speed_bins(records, speed_bins_n)
+    if edges:
+        header = ["System", *[f"{lo:.3f}-{hi:.3f}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]]
+        rows = []
+        data["speed"] = {"edges": edges, "systems": []}
+        for s in systems:
+            curve = speed_curve(s.records, edges)
+            rows.append([_system_name(s, show_km), *[("-" if c["success_rate"] is None else
+                                                      f"{c['success_rate']:.1f} ({c['episodes']})") for c in curve]])
+            data["speed"]["systems"].append({"system": _system_name(s, show_km), "bins": curve})
+        md += ["## Success against the first target's drawn speed (m/s; episodes in brackets)", "", _md(header, rows), ""]
+    files: list[Path] = []
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        if plots:
+            for f in (plot_families(systems, out / "family_bars.png", show_km),
+                      plot_speed(systems, edges, out / "success_vs_speed.png", show_km)):
+                if f is not None:
+                    files.append(f)
+                    md += [f"![]({f.name})", ""]
+        (out / "report.md").write_text("\n".join(md))
+        (out / "report.json").write_text(json.dumps(data, indent=2))
+        files[:0] = [out / "report.md", out / "report.json"]
+    return Report("\n".join(md), data, files)
+

@@ -1,0 +1,293 @@
+"""DynaWM training samples, read directly from the LeRobot task datasets and one base policy's chunk store.
+
+A sample is one row ``r`` of the chunk store, i.e. one frame ``t`` of episode ``e`` of dataset ``d``
+(``store.index[r] == (d, e, t)``; rows follow the datasets, episodes and frames in order)::
+
+    action             (H, 7)  float32  demonstrated actions t .. t+H-1 (action units); past the episode's end the
+                                        last action is repeated
+    action_is_pad      (H,)    bool     True where t + k >= episode length (those steps carry no loss)
+    base_chunk         (H, 7)  float32  the frozen base policy's chunk predicted at t (store row r), action units
+    observation.state  (9,)    float32  the state at t
+    video              (K, L, 3, 256, 256) uint8   views front, side, wrist; frames t-L+1 .. t (only for variants
+                                        with vision); before the episode's start the first frame is repeated
+    video_is_pad       (L,)    bool     True for those repeated frames
+    row, dataset_index, episode_index, frame_index   int64  where the sample comes from
+
+Padding follows lerobot's ``delta_timestamps`` (indices clamped to the episode, ``*_is_pad`` masks): the video comes
+from ``LeRobotDataset(delta_timestamps={camera: [-4/fps, ..., 0]})``; the actions and the state are sliced from the
+same dataset's parquet table (``hf_dataset``), because a ``LeRobotDataset`` item always decodes every camera and the
+``no-vision`` variant must not pay for that (``tests/model/test_data.py`` checks the slice against lerobot's own
+``delta_timestamps`` action window). Every read checks that the frame found is the one the store row names.
+
+Nothing is loaded into memory up front: items are decoded on demand, the chunk store is read per batch
+(``__getitems__``: one Zarr selection for all rows of a batch), and only the (rows, 4) sample table travels to the
+DataLoader workers. Each process opens its own datasets and store on first use (decoders and Zarr's I/O thread do
+not survive a fork); the training job starts workers with the ``spawn`` context.
+
+Split: by episode, never by frame (:func:`split_episodes`), recorded in the run directory.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dynagrasp_data.cache.store import HORIZON, ChunkStore, DatasetRef, StoreMismatchError, provenance_diff
+from dynagrasp_data.features import ACTION, CAMERAS, FPS, OBS_IMAGES, OBS_STATE, STATE_DIM
+from dynagrasp_data.model.config import HISTORY
+
+BASE_CHUNK = "base_chunk"
+VIDEO = "video"
+ACTION_IS_PAD = f"{ACTION}_is_pad"
+VIDEO_IS_PAD = f"{VIDEO}_is_pad"
+SOURCE_KEYS = ("row", "dataset_index", "episode_index", "frame_index")
+
+
+def image_delta_timestamps(history: int = HISTORY, fps: int = FPS) -> dict[str, list[float]]:
+    """lerobot ``delta_timestamps`` of the L-frame history ending at t, for every camera."""
+    return {OBS_IMAGES[c]: [k / fps for k in range(-history + 1, 1)] for c in CAMERAS}
+
+
+# ---------------------------------------------------------------------------------------------- split
+def split_episodes(names: Sequence[str], episode_counts: Sequence[int], val_fraction: float,
+                   seed: int = 0) -> dict[str, dict[str, list[int]]]:
+    """Held-out episodes per dataset: ``{name: {"train": [...], "val": [...]}}``.
+
+    Per dataset, ``floor(val_fraction * E)`` episodes (at least one when ``val_fraction > 0`` and E >= 2, never all)
+    drawn by a generator seeded with ``(seed, crc32(name))``, so a task's split does not depend on which other tasks
+    are selected, nor on the training seed. ``val_fraction == 0`` holds nothing out.
+    """
+    if not 0 <= val_fraction < 1:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction!r}")
+    out = {}
+    for name, n in zip(names, episode_counts, strict=True):
+        k = 0 if val_fraction == 0 or n < 2 else min(n - 1, max(1, math.floor(val_fraction * n)))
+        rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
+        val = sorted(int(e) for e in rng.choice(n, size=k, replace=False)) if k else []
+        out[name] = {"train": sorted(set(range(n)) - set(val)), "val": val}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- the sources
+@dataclass
+class TrainingSources:
+    """The selected datasets, the store rows that belong to them, and the split.
+
+    ``refs[i]`` is the dataset with store id ``store_ids[i]``; ``samples`` tables are (n, 4) int64
+    ``(row, store dataset id, episode, frame)``.
+    """
+
+    store_path: Path
+    refs: list[DatasetRef]
+    store_ids: list[int]
+    provenance: dict[str, Any]
+    split: dict[str, dict[str, list[int]]]
+    train: np.ndarray
+    val: np.ndarray
+
+    def describe(self) -> dict[str, Any]:
+        """What a run records about its data."""
+        return {
+            "store": str(self.store_path),
+            "store_provenance": self.provenance,
+            "datasets": [{**r.to_json(), "store_id": i} for r, i in zip(self.refs, self.store_ids, strict=True)],
+            "split": self.split,
+            "train_samples": len(self.train),
+            "val_samples": len(self.val),
+        }
+
+
+def check_store(store: ChunkStore, refs: list[DatasetRef], vla: str, ckpt: str) -> list[int]:
+    """The store's dataset id of every ref; raises :class:`StoreMismatchError` listing every difference between the
+    store's provenance and the datasets on disk (fingerprint, episodes, frames), the policy and the checkpoint."""
+    prov = store.provenance
+    stored = [d["name"] for d in prov.get("datasets", [])]
+    problems = [f"the store has no chunks for dataset {r.name!r} (it holds {stored})" for r in refs if r.name not in stored]
+    if not store.complete:
+        problems.append(f"the store is incomplete ({len(store.pending_shards())} of {store.num_shards} shards not "
+                        "written); finish it with `dynagrasp cache-chunks`")
+    chosen = sorted((r for r in refs if r.name in stored), key=lambda r: stored.index(r.name))
+    have = {**prov, "datasets": [d for d in prov.get("datasets", []) if d["name"] in {r.name for r in chosen}]}
+    want = {"policy": {**prov.get("policy", {}), "name": vla, "ckpt": ckpt}, "horizon": HORIZON,
+            "datasets": [r.to_json() for r in chosen]}
+    problems += provenance_diff(have, want)
+    if problems:
+        raise StoreMismatchError(f"chunk store {store.path} does not match the datasets and base policy to train on:\n  "
+                                 + "\n  ".join(problems)
+                                 + f"\nrebuild it: `dynagrasp cache-chunks --vla {vla} --ckpt {ckpt} --overwrite`")
+    return [stored.index(r.name) for r in refs]
+
+
+def open_sources(refs: list[DatasetRef], store_path: str | Path, vla: str, ckpt: str, val_fraction: float,
+                 split_seed: int = 0) -> TrainingSources:
+    """Check the store against ``refs`` and build the train / validation sample tables (split by episode)."""
+    store = ChunkStore.open(store_path)
+    ids = check_store(store, refs, vla, ckpt)
+    split = split_episodes([r.name for r in refs], [len(r.episode_lengths) for r in refs], val_fraction, split_seed)
+    index = store.index().astype(np.int64)  # (N, 3): dataset id, episode, frame
+    table = np.concatenate([np.arange(len(index))[:, None], index], axis=1)  # (N, 4)
+    parts: dict[str, list[np.ndarray]] = {"train": [], "val": []}
+    for ref, d in zip(refs, ids, strict=True):
+        mine = table[table[:, 1] == d]
+        for part in parts:
+            parts[part].append(mine[np.isin(mine[:, 2], split[ref.name][part])])
+    train, val = (np.concatenate(parts[p]) if parts[p] else np.zeros((0, 4), np.int64) for p in ("train", "val"))
+    if not len(train):
+        raise ValueError("no training samples: the selected datasets are empty")
+    return TrainingSources(Path(store_path), refs, ids, store.provenance, split, train, val)
+
+
+# ---------------------------------------------------------------------------------------------- the dataset
+class _DatasetHandle:
+    """One task dataset opened in this process: its LeRobotDataset (for video) and a numpy view of its table."""
+
+    def __init__(self, ref: DatasetRef, vision: bool):
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        self.ds = LeRobotDataset(f"dynagrasp/{ref.name}", root=ref.root,
+                                 delta_timestamps=image_delta_timestamps() if vision else None, return_uint8=True)
+        self.low = self.ds.hf_dataset.with_format("numpy", columns=[ACTION, OBS_STATE, "episode_index", "frame_index"])
+        self.start = np.asarray(self.ds.meta.episodes["dataset_from_index"], np.int64)
+        self.length = np.asarray(self.ds.meta.episodes["length"], np.int64)
+        if tuple(self.length) != tuple(ref.episode_lengths):
+            raise StoreMismatchError(f"{ref.root}: episode lengths changed since the store was made")
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Map-style dataset of training samples (see the module docstring); ``samples`` is an (n, 4) table of
+    ``(row, store dataset id, episode, frame)``, ``refs`` maps a store dataset id to its :class:`DatasetRef`."""
+
+    def __init__(self, store_path: str | Path, refs: dict[int, DatasetRef], samples: np.ndarray, vision: bool = True,
+                 horizon: int = HORIZON):
+        self.store_path, self.refs, self.vision, self.horizon = Path(store_path), dict(refs), vision, horizon
+        self.samples = np.ascontiguousarray(samples, dtype=np.int64)
+        if self.samples.ndim != 2 or self.samples.shape[1] != 4:
+            raise ValueError(f"samples must be an (n, 4) table, got shape {self.samples.shape}")
+        missing = set(np.unique(self.samples[:, 1]).tolist()) - set(self.refs)
+        if missing:
+            raise ValueError(f"samples name store datasets {sorted(missing)} that have no ref")
+        self._opened: tuple[int, ChunkStore, dict[int, _DatasetHandle]] | None = None
+
+    @classmethod
+    def from_sources(cls, sources: TrainingSources, part: str, vision: bool = True) -> WindowDataset:
+        return cls(sources.store_path, dict(zip(sources.store_ids, sources.refs, strict=True)),
+                   getattr(sources, part), vision)
+
+    def __getstate__(self) -> dict[str, Any]:  # what goes to a worker: paths and the sample table, no handles
+        return {**self.__dict__, "_opened": None}
+
+    def _open(self) -> tuple[ChunkStore, dict[int, _DatasetHandle]]:
+        if self._opened is None or self._opened[0] != os.getpid():
+            store = ChunkStore.open(self.store_path)
+            handles = {d: _DatasetHandle(ref, self.vision) for d, ref in self.refs.items()}
+            self._opened = (os.getpid(), store, handles)
+        return self._opened[1], self._opened[2]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return self.__getitems__([i])[0]
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
+        """A batch of samples; the base chunks of all its rows come from one Zarr selection."""
+        store, handles = self._open()
+        picked = self.samples[np.asarray(indices, dtype=np.int64)]  # (b, 4)
+        rows, inverse = np.unique(picked[:, 0], return_inverse=True)
+        chunks = store.read(rows)[inverse]  # (b, H, 7)
+        return [self._item(handles[int(d)], int(r), int(d), int(e), int(t), chunks[k])
+                for k, (r, d, e, t) in enumerate(picked)]
+
+    def _item(self, h: _DatasetHandle, row: int, d: int, ep: int, t: int, chunk: np.ndarray) -> dict[str, torch.Tensor]:
+        H = self.horizon
+        if not 0 <= t < h.length[ep]:
+            raise IndexError(f"frame {t} outside episode {ep} ({h.length[ep]} frames)")
+        i, end = int(h.start[ep] + t), int(h.start[ep] + h.length[ep])
+        low = h.low[i:min(i + H, end)]
+        if int(low["episode_index"][0]) != ep or int(low["frame_index"][0]) != t:
+            raise StoreMismatchError(f"store row {row} names episode {ep} frame {t}, but the dataset has episode "
+                                     f"{int(low['episode_index'][0])} frame {int(low['frame_index'][0])} there")
+        n = len(low[ACTION])  # valid steps
+        action = np.concatenate([low[ACTION], np.repeat(low[ACTION][-1:], H - n, axis=0)])  # (H, 7)
+        out = {
+            ACTION: torch.from_numpy(action.astype(np.float32)),
+            ACTION_IS_PAD: torch.arange(H) >= n,
+            BASE_CHUNK: torch.from_numpy(np.ascontiguousarray(chunk, dtype=np.float32)),
+            OBS_STATE: torch.from_numpy(np.asarray(low[OBS_STATE][0], np.float32)),
+            "row": torch.tensor(row), "dataset_index": torch.tensor(d),
+            "episode_index": torch.tensor(ep), "frame_index": torch.tensor(t),
+        }
+        if self.vision:
+            item = h.ds[i]
+            if int(item["episode_index"]) != ep or int(item["frame_index"]) != t:
+                raise StoreMismatchError(f"store row {row}: LeRobotDataset item {i} is not episode {ep} frame {t}")
+            out[VIDEO] = torch.stack([item[OBS_IMAGES[c]] for c in CAMERAS])  # (K, L, 3, H, W) uint8
+            out[VIDEO_IS_PAD] = item[f"{OBS_IMAGES[CAMERAS[0]]}_is_pad"]  # (L,)
+        return out
+
+    # ------------------------------------------------------------------ normaliser statistics
+    def statistics_arrays(self, max_rows: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(base chunks (n, H, 7), demonstrated actions at the unpadded steps of the same rows' chunks (m, 7),
+        states (n, 9)) over ``max_rows`` samples evenly spaced through the table (all when None or fewer).
+
+        Reads the low-dimensional columns only (no video); in the calling process."""
+        store, handles = self._open()
+        n = len(self.samples)
+        take = self.samples if max_rows is None or n <= max_rows else \
+            self.samples[np.unique(np.linspace(0, n - 1, max_rows).round().astype(np.int64))]
+        take = take[np.argsort(take[:, 0], kind="stable")]
+        base = store.read(take[:, 0])  # (n, H, 7)
+        actions, states = [], np.empty((len(take), STATE_DIM), np.float32)
+        for d in np.unique(take[:, 1]):
+            h, mine = handles[int(d)], take[:, 1] == d
+            ep, t = take[mine, 2], take[mine, 3]
+            cols = h.low[:]  # this dataset's low-dimensional columns, transiently
+            i = h.start[ep] + t  # (n_d,)
+            steps = i[:, None] + np.arange(self.horizon)[None]  # (n_d, H)
+            valid = steps < (h.start[ep] + h.length[ep])[:, None]  # (n_d, H)
+            actions.append(np.asarray(cols[ACTION], np.float32)[steps[valid]])  # (m_d, 7)
+            states[mine] = np.asarray(cols[OBS_STATE], np.float32)[i]  # (n_d, 9)
+        return base, np.concatenate(actions), states
+
+
+# ---------------------------------------------------------------------------------------------- sampling
+class StepBatchSampler(torch.utils.data.Sampler[list[int]]):
+    """The batches of steps ``start_step .. total_steps - 1`` for one rank, deterministic in ``seed``.
+
+    The global sample stream is epoch after epoch, epoch ``k`` a permutation drawn from ``(seed, k)``; step ``s``
+    takes the global batch at positions ``[s * B * W, (s + 1) * B * W)`` and rank ``r`` its ``r``-th slice of ``B``.
+    So a run resumed at step ``s`` sees exactly the batches a run that never stopped sees, on any rank.
+    """
+
+    def __init__(self, num_samples: int, batch_size: int, seed: int, total_steps: int, start_step: int = 0,
+                 rank: int = 0, world_size: int = 1):
+        if num_samples < 1 or batch_size < 1:
+            raise ValueError(f"need samples and a positive batch size, got {num_samples} and {batch_size}")
+        self.n, self.b, self.seed, self.total, self.start = num_samples, batch_size, seed, total_steps, start_step
+        self.rank, self.world = rank, world_size
+        self._perm: tuple[int, np.ndarray] | None = None
+
+    def _epoch(self, k: int) -> np.ndarray:
+        if self._perm is None or self._perm[0] != k:
+            self._perm = (k, np.random.default_rng([self.seed, k]).permutation(self.n))
+        return self._perm[1]
+
+    def batch(self, step: int) -> list[int]:
+        lo = (step * self.world + self.rank) * self.b
+        pos = np.arange(lo, lo + self.b)
+        return [int(self._epoch(int(p // self.n))[p % self.n]) for p in pos]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for s in range(self.start, self.total):
+            yield self.batch(s)
+
+    def __len__(self) -> int:
+        return max(0, self.total - self.start)

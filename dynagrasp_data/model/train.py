@@ -1,0 +1,517 @@
+"""``dynagrasp train``: fit DynaWM to one frozen base policy, from its chunk store and the demonstrations.
+
+Inputs are read directly (no export step): the LeRobot task datasets under ``root`` and the chunk store
+``caches/<vla>-<ckpt>.zarr``, whose provenance must match the datasets on disk (fingerprint, episodes, frames) and the
+``--vla`` / ``--ckpt`` asked for, or the job refuses to start (:func:`dynagrasp_data.model.data.check_store`).
+Samples and the split by episode: :mod:`dynagrasp_data.model.data`.
+
+Recipe, one for every base policy (separate weights per base policy: the run directory is per vla-ckpt-variant):
+  * flow matching as in ``dynawm.py`` (tau = 1 is data), loss on the unpadded action steps only;
+  * AdamW (betas 0.9 / 0.95; weight decay on weight matrices only, not on biases, norms or 1-D tokens), linear
+    warm-up over ``warmup_steps`` then cosine decay to ``min_lr_ratio * lr`` at ``steps`` (:func:`lr_factor`);
+  * gradient clipping at ``grad_clip`` (global L2 norm); bf16 autocast where CUDA supports bf16, fp32 elsewhere
+    (CPU autocast is left off);
+  * ``batch_size`` is per process: the global batch is ``batch_size x processes``.
+
+Normalisation convention (stated once, here): DynaWM's per-dimension normalisers ``(x - mean) / std`` are fitted once,
+before step 0, on the TRAINING episodes only: the action normaliser on the cached base chunks (all H steps) together
+with the demonstrated chunks (their unpadded steps) at the same rows, the state normaliser on the states at those
+rows; at most ``stats_rows`` rows, evenly spaced through the training rows; std floored at ``norm_eps`` (1e-3, see
+:class:`TrainConfig`). The statistics are buffers of the model (saved in ``model.safetensors``) and are also written,
+readable, to ``normalization.json``.
+
+Validation (every ``val_every`` steps and at the end): on a fixed set of held-out rows (``--val-fraction`` of each
+dataset's episodes; with 0, on training rows, marked ``"on": "train"``), the flow loss with seeded noise and the
+action error of the regenerated chunk against the demonstration next to the same error of the raw base chunk
+(:meth:`TrainJob.validate`). Loading: ``num_workers`` DataLoader workers started with the ``spawn`` context (a worker
+forked from a process that has decoded video fails), ``prefetch_factor`` batches each.
+
+Several processes: ``torchrun --nproc-per-node N -m cli.main train ...`` or
+``accelerate launch --multi_gpu --num_processes N -m cli.main train ...`` (DDP through accelerate; on a machine
+without CUDA the processes use gloo on the CPU). Each rank reads its own slice of every global batch.
+
+Run directory (``runs/<vla>-<ckpt>-<variant>``)::
+
+    run.json           recipe, world size, precision, model config, data (store provenance, datasets, split)
+    metrics.jsonl      one JSON object per line: {"event": "train", step, loss, lr, grad_norm, samples_per_s, ...}
+                       and {"event": "val", step, on, val_loss, err_dynawm, err_base, pos_err_dynawm, pos_err_base}
+    checkpoints/step-NNNNNNN/
+        config.json, model.safetensors    DynaWM.save_pretrained (weights + normaliser buffers)
+        normalization.json                the normaliser statistics and the convention
+        provenance.json                   the chunk store's provenance, the datasets, the split, the recipe
+        training_state.pt                 step, optimizer and LR-scheduler state (for --resume)
+    checkpoints/last -> step-NNNNNNN
+
+Determinism and resume: the model is initialised from ``seed``; the batches of step ``s`` are a function of
+``(seed, s, rank)`` (:class:`~dynagrasp_data.model.data.StepBatchSampler`) and so is the flow noise of step ``s``,
+so a run stopped after a checkpoint and resumed with ``--resume`` continues the step count, the LR schedule, the
+data order and the losses of a run that never stopped. Resuming refuses a changed recipe or changed data.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from dynagrasp_data.cache.policies import BASE_POLICIES, check_ckpt_kind
+from dynagrasp_data.features import ACTION, ACTION_NAMES, OBS_STATE, STATE_NAMES
+from dynagrasp_data.model.config import SIZES, VARIANTS, DynaWMConfig, make_config
+from dynagrasp_data.model.data import (
+    ACTION_IS_PAD,
+    BASE_CHUNK,
+    VIDEO,
+    StepBatchSampler,
+    TrainingSources,
+    WindowDataset,
+    open_sources,
+)
+from dynagrasp_data.model.dynawm import DynaWM
+
+RUN_FORMAT = "dynawm-run/1"
+RUN_FILE, METRICS_FILE, CHECKPOINTS = "run.json", "metrics.jsonl", "checkpoints"
+STATE_FILE, NORM_FILE, PROVENANCE_FILE = "training_state.pt", "normalization.json", "provenance.json"
+NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); actions: cached base chunks (all H "
+                 "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
+                 "only, at most stats_rows rows evenly spaced")
+#: Recipe fields a resumed run must share with the run it continues.
+RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "steps", "batch_size", "lr", "weight_decay", "warmup_steps",
+          "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows", "norm_eps")
+
+
+@dataclass
+class TrainConfig:
+    """One ``dynagrasp train`` run; the CLI maps its flags onto these fields one to one."""
+
+    vla: str
+    ckpt: str = "coarse"
+    root: Path = Path("data/dynagrasp")
+    tasks: list[str] = field(default_factory=list)  # task names; empty: every dataset under root
+    cache: Path | None = None  # the chunk store; None: caches/<vla>-<ckpt>.zarr
+    size: str = "small"
+    variant: str = "full"
+    steps: int = 30_000
+    batch_size: int = 32  # per process
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    warmup_steps: int | None = None  # None: min(1000, steps // 20)
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    seed: int = 0
+    split_seed: int = 0  # the held-out episodes depend on this, not on seed
+    val_fraction: float = 0.1  # of each dataset's episodes, held out; 0: validate on the training episodes
+    val_every: int = 1000
+    val_samples: int = 256  # evenly spaced through the held-out rows, the same at every validation
+    save_every: int = 1000
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    #: DataLoader worker processes (spawned) decoding video; 0 decodes in the training process.
+    num_workers: int = 2
+    prefetch_factor: int = 2  # batches in flight per worker
+    stats_rows: int = 20_000
+    #: Floor of the normalisers' std (overrides the size's ``norm_eps``, saved in the model config). Some action
+    #: dimensions are almost constant (on base-2 / speed-1 the yaw command is 0 at 98 % of the steps and at most
+    #: 6.5e-4 rad): a floor of 1e-6 turns those rare values into |z| ~ 45 and the flow loss into a loss on them;
+    #: 1e-3 (1 mm or 1 mrad per 33 ms step) keeps them at unit scale and leaves every dimension that moves untouched.
+    norm_eps: float = 1e-3
+    out: Path | None = None  # None: runs/<vla>-<ckpt>-<variant>
+    resume: bool = False
+    stop_after: int | None = None  # end this invocation (with a checkpoint) after this step; resume later
+
+    def __post_init__(self) -> None:
+        BASE_POLICIES.get(self.vla)
+        check_ckpt_kind(self.ckpt)
+        SIZES.get(self.size)
+        VARIANTS.get(self.variant)
+        self.root = Path(self.root)
+        self.tasks = list(self.tasks)
+        self.cache = Path(self.cache) if self.cache is not None else Path("caches") / f"{self.vla}-{self.ckpt}.zarr"
+        self.out = Path(self.out) if self.out is not None else Path("runs") / f"{self.vla}-{self.ckpt}-{self.variant}"
+        if self.warmup_steps is None:
+            self.warmup_steps = min(1000, self.steps // 20)
+        for name in ("steps", "batch_size", "val_every", "val_samples", "save_every", "keep_checkpoints", "log_every",
+                     "prefetch_factor", "stats_rows"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("lr", "grad_clip", "norm_eps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        if not 0 <= self.warmup_steps < self.steps:
+            raise ValueError(f"warmup_steps must be in [0, steps={self.steps}), got {self.warmup_steps!r}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers!r}")
+        if self.stop_after is not None and not 1 <= self.stop_after <= self.steps:
+            raise ValueError(f"stop_after must be in [1, steps={self.steps}], got {self.stop_after!r}")
+
+    def recipe(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in RECIPE}
+
+    def model_config(self) -> DynaWMConfig:
+        return make_config(self.size, self.variant, norm_eps=self.norm_eps)
+
+
+def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    """LR multiplier of optimizer step ``step`` (0-based): linear warm-up to 1 over ``warmup`` steps, then cosine
+    decay to ``min_ratio`` at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def noise_seed(seed: int, step: int, rank: int, stream: int = 0) -> int:
+    """The seed of the flow noise of one step on one rank (stream 1: validation batch ``step``)."""
+    return int(np.random.SeedSequence([seed, stream, step, rank]).generate_state(1, np.uint64)[0] >> 1)
+
+
+def resolve_tasks(root: Path, selector: str = "all") -> list[str]:
+    """Task names for a CLI selector: ``all`` is every task with a dataset under ``root``."""
+    from dynagrasp_data.collect.recorder import dataset_dirs
+    from dynagrasp_data.sim.tasks import select_tasks
+
+    names = select_tasks(selector)
+    if selector == "all":
+        present = {p.name for p in dataset_dirs(root)}
+        names = [n for n in names if n in present]
+        if not names:
+            raise FileNotFoundError(f"no task datasets under {root}; collect some with `dynagrasp collect`")
+    return names
+
+
+def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
+    rest = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}],
+                             lr=cfg.lr, betas=(0.9, 0.95))
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, partial(lr_factor, warmup=cfg.warmup_steps, total=cfg.steps, min_ratio=cfg.min_lr_ratio))
+
+
+class FlowObjective(nn.Module):
+    """The training forward pass (what DDP wraps): a batch of samples -> DynaWM's flow-matching loss."""
+
+    def __init__(self, model: DynaWM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
+                               action_is_pad=batch[ACTION_IS_PAD], generator=generator)
+
+
+def _worker_init(_: int) -> None:
+    torch.set_num_threads(1)  # a decoding worker does not need torch's thread pool
+
+
+def _collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    return torch.utils.data.default_collate(items)
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    checkpoint: Path | None
+    step: int
+    status: str  # "trained" | "stopped" (stop_after) | "up-to-date" (a resumed run that was already complete)
+    train: dict[str, Any] | None = None  # the last train record
+    val: dict[str, Any] | None = None  # the last validation record
+    model: DynaWM | None = None
+
+
+class TrainJob:
+    """Set up (everything that can be refused is checked here) and :meth:`run` one training run."""
+
+    def __init__(self, cfg: TrainConfig):
+        from accelerate import Accelerator
+
+        from dynagrasp_data.cache.job import dataset_refs
+
+        self.cfg = cfg
+        cuda = torch.cuda.is_available()
+        self.precision = "bf16" if cuda and torch.cuda.is_bf16_supported() else "no"
+        self.acc = Accelerator(cpu=not cuda, mixed_precision=self.precision)
+        self.rank, self.world = self.acc.process_index, self.acc.num_processes
+        self.run_dir = cfg.out
+        tasks = cfg.tasks or resolve_tasks(cfg.root)
+        self.sources: TrainingSources = open_sources(dataset_refs(cfg.root, tasks), cfg.cache, cfg.vla, cfg.ckpt,
+                                                     cfg.val_fraction, cfg.split_seed)
+        self.recipe = {**cfg.recipe(), "tasks": tasks}
+        self.data_record = self.sources.describe()
+        self.step = 0
+        resume_from = self._check_run_dir()
+        self.acc.wait_for_everyone()  # every rank has checked the run directory before the main one writes to it
+
+        if resume_from is not None:
+            model = DynaWM.from_pretrained(resume_from)
+            if model.config.to_dict() != cfg.model_config().to_dict():
+                raise ValueError(f"{resume_from}: the checkpoint's model config differs from size {cfg.size!r} / "
+                                 f"variant {cfg.variant!r}")
+        else:
+            torch.manual_seed(cfg.seed)
+            model = DynaWM(cfg.model_config())
+            base, actions, states = WindowDataset.from_sources(self.sources, "train", vision=False).statistics_arrays(
+                cfg.stats_rows)
+            model.fit_normalizers(torch.from_numpy(base), torch.from_numpy(actions), torch.from_numpy(states))
+            self.stats_counts = {"rows": len(base), "base_chunk_steps": int(base.shape[0] * base.shape[1]),
+                                 "demonstrated_steps": len(actions), "states": len(states)}
+        self.model = model.to(self.acc.device)
+        self.vision = model.variant.vision
+        optimizer = make_optimizer(self.model, cfg)
+        self.scheduler = make_scheduler(optimizer, cfg)
+        if resume_from is not None:
+            state = torch.load(resume_from / STATE_FILE, map_location="cpu", weights_only=True)
+            optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            self.step = int(state["step"])
+            self.stats_counts = state.get("stats_counts", {})
+        self.objective, self.optimizer = self.acc.prepare(FlowObjective(self.model), optimizer)
+        self._val_data: WindowDataset | None = None
+        if self.acc.is_main_process:
+            self._start_files(resumed=resume_from is not None)
+        self.acc.wait_for_everyone()
+
+    @property
+    def is_main(self) -> bool:
+        return self.acc.is_main_process
+
+    # ------------------------------------------------------------------ run directory
+    def _check_run_dir(self) -> Path | None:
+        """The checkpoint to resume from (None: a fresh run); refuses what must not be overwritten or continued."""
+        run = self.run_dir / RUN_FILE
+        if not self.cfg.resume:
+            if run.exists():
+                raise FileExistsError(f"{self.run_dir} holds a run already; pass --resume to continue it, or --out "
+                                      "to train elsewhere")
+            return None
+        last = self.run_dir / CHECKPOINTS / "last"
+        if not run.is_file() or not (last / STATE_FILE).is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint to resume in {self.run_dir} (needs {RUN_FILE} and "
+                                    f"{CHECKPOINTS}/last/; a run that ended before its first checkpoint has nothing "
+                                    "to continue: delete the directory and start again)")
+        saved = json.loads(run.read_text())
+        diffs = [f"{k}: run has {saved['recipe'].get(k)!r}, now {v!r}" for k, v in self.recipe.items()
+                 if saved["recipe"].get(k) != v]
+        if saved.get("world_size") != self.world:
+            diffs.append(f"processes: run has {saved.get('world_size')}, now {self.world} (the data order depends on it)")
+
+        def same(d: dict) -> list:  # the datasets by content, wherever they now live
+            return [{k: v for k, v in x.items() if k != "root"} for x in d["datasets"]] + [d["split"]]
+
+        if same(saved["data"]) != same(json.loads(json.dumps(self.data_record))):
+            diffs.append("data: the datasets (fingerprints, episodes) or the split changed since the run started")
+        if saved["data"]["store_provenance"].get("policy") != self.data_record["store_provenance"].get("policy"):
+            diffs.append("the chunk store's base policy changed since the run started")
+        if diffs:
+            raise ValueError(f"--resume: {self.run_dir} was started with another recipe or data:\n  " + "\n  ".join(diffs))
+        return last.resolve()
+
+    def _start_files(self, resumed: bool) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        metrics = self.run_dir / METRICS_FILE
+        if resumed:  # drop records written after the checkpoint we continue from (they will be written again)
+            keep = [ln for ln in metrics.read_text().splitlines() if ln and json.loads(ln)["step"] <= self.step] \
+                if metrics.exists() else []
+            metrics.write_text("".join(ln + "\n" for ln in keep))
+            return
+        record = {
+            "format": RUN_FORMAT,
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            "recipe": self.recipe,
+            "world_size": self.world,
+            "global_batch": self.cfg.batch_size * self.world,
+            "mixed_precision": self.precision,
+            "model": self.model.config.to_dict(),
+            "normalization": NORMALIZATION,
+            "data": self.data_record,
+        }
+        _write_json(self.run_dir / RUN_FILE, record)
+        metrics.write_text("")
+
+    def _log(self, record: dict[str, Any], on_event: Callable[[dict], None] | None) -> None:
+        with open(self.run_dir / METRICS_FILE, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if on_event:
+            on_event(record)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self) -> Path:
+        """Write the checkpoint of the current step (main process) and point ``last`` at it."""
+        ckpts = self.run_dir / CHECKPOINTS
+        final = ckpts / f"step-{self.step:07d}"
+        tmp = ckpts / f".{final.name}.tmp"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        self.model.save_pretrained(tmp)
+        norm = {"convention": NORMALIZATION, "fitted_on": self.stats_counts}
+        for name, n, names in (("action", self.model.action_norm, ACTION_NAMES), ("state", self.model.state_norm, STATE_NAMES)):
+            norm[name] = {"names": list(names), "mean": n.mean.tolist(), "std": n.std.tolist()}
+        _write_json(tmp / NORM_FILE, norm)
+        _write_json(tmp / PROVENANCE_FILE, {**self.data_record, "recipe": self.recipe, "step": self.step})
+        torch.save({"step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                    "world_size": self.world, "stats_counts": self.stats_counts}, tmp / STATE_FILE)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        link = ckpts / ".last.tmp"
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        link.symlink_to(final.name)
+        os.replace(link, ckpts / "last")
+        for old in sorted(p for p in ckpts.glob("step-*") if p.is_dir())[:-self.cfg.keep_checkpoints]:
+            shutil.rmtree(old)
+        return final
+
+    # ------------------------------------------------------------------ validation
+    def _val_rows(self) -> tuple[str, np.ndarray]:
+        on, table = ("val", self.sources.val) if len(self.sources.val) else ("train", self.sources.train)
+        pick = np.unique(np.linspace(0, len(table) - 1, min(len(table), self.cfg.val_samples)).round().astype(np.int64))
+        return on, table[pick]
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, Any]:
+        """Flow loss and action errors on the fixed validation rows, sharded over the ranks and summed.
+
+        ``err_*``: mean over the unpadded steps of the L2 norm of (chunk - demonstration), 7-D, in action units;
+        ``pos_err_*``: the same over dx, dy, dz (m). ``dynawm``: the regenerated chunk (10 Euler steps from seeded
+        noise); ``base``: the raw base chunk."""
+        on, rows = self._val_rows()
+        if self._val_data is None:
+            self._val_data = WindowDataset(self.sources.store_path, dict(zip(self.sources.store_ids, self.sources.refs,
+                                                                             strict=True)), rows, vision=self.vision)
+        mine = np.arange(len(rows))[self.rank::self.world]
+        model, dev = self.model, self.acc.device
+        model.eval()
+        sums = torch.zeros(6, dtype=torch.float64, device=dev)  # loss*steps, steps, err dyn, err base, pos dyn, pos base
+        for k, lo in enumerate(range(0, len(mine), self.cfg.batch_size)):
+            batch = _collate(self._val_data.__getitems__(mine[lo:lo + self.cfg.batch_size].tolist()))
+            batch = {key: v.to(dev) for key, v in batch.items()}
+            g = torch.Generator(device=dev).manual_seed(noise_seed(self.cfg.seed, k, self.rank, stream=1))
+            with self.acc.autocast():
+                loss = model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
+                                  action_is_pad=batch[ACTION_IS_PAD], generator=g)
+                pred = model.generate(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], generator=g)
+            valid = ~batch[ACTION_IS_PAD]  # (b, H)
+            act = batch[ACTION].double()  # (b, H, 7)
+            d_pred, d_base = pred.double() - act, batch[BASE_CHUNK].double() - act  # (b, H, 7)
+            n = valid.sum()
+            sums += torch.stack([loss.double() * n, n.double(),
+                                 d_pred.norm(dim=-1)[valid].sum(), d_base.norm(dim=-1)[valid].sum(),
+                                 d_pred[..., :3].norm(dim=-1)[valid].sum(), d_base[..., :3].norm(dim=-1)[valid].sum()])
+        model.train()
+        sums = self.acc.reduce(sums, "sum") if self.world > 1 else sums
+        s = sums.tolist()
+        steps = max(s[1], 1.0)
+        return {"event": "val", "step": self.step, "on": on, "samples": len(rows), "val_loss": s[0] / steps,
+                "err_dynawm": s[2] / steps, "err_base": s[3] / steps,
+                "pos_err_dynawm": s[4] / steps, "pos_err_base": s[5] / steps}
+
+    # ------------------------------------------------------------------ training
+    def loader(self, start: int, end: int) -> torch.utils.data.DataLoader:
+        """This rank's training batches of steps ``start .. end - 1``."""
+        cfg = self.cfg
+        data = WindowDataset.from_sources(self.sources, "train", vision=self.vision)
+        sampler = StepBatchSampler(len(data), cfg.batch_size, cfg.seed, end, start, self.rank, self.world)
+        extra: dict[str, Any] = {}
+        if cfg.num_workers:
+            extra = {"multiprocessing_context": "spawn", "prefetch_factor": cfg.prefetch_factor,
+                     "worker_init_fn": _worker_init}
+        return torch.utils.data.DataLoader(data, batch_sampler=sampler, num_workers=cfg.num_workers,
+                                           collate_fn=_collate, pin_memory=self.acc.device.type == "cuda", **extra)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """One optimizer step on ``batch`` (already on the device): (loss, grad norm before clipping, lr used)."""
+        g = torch.Generator(device=self.acc.device).manual_seed(noise_seed(self.cfg.seed, self.step, self.rank))
+        with self.acc.autocast():
+            loss = self.objective(batch, g)
+        self.acc.backward(loss)
+        grad_norm = self.acc.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        lr = self.scheduler.get_last_lr()[0]
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        return loss.detach(), grad_norm.detach(), lr
+
+    def run(self, on_event: Callable[[dict], None] | None = None) -> TrainResult:
+        """Train from the current step to ``steps`` (or ``stop_after``); ``on_event(record)`` on the main process
+        for every metrics record and, without writing it, ``{"event": "step", "step": s}`` after every step."""
+        cfg, acc = self.cfg, self.acc
+        end = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
+        on_event = on_event if self.is_main else None
+        last_ckpt = (self.run_dir / CHECKPOINTS / "last").resolve() if self.step else None
+        if self.step >= end:
+            return TrainResult(self.run_dir, last_ckpt, self.step, "up-to-date", model=self.model)
+        if on_event:
+            on_event({"event": "start", "step": self.step, "steps": cfg.steps, "end": end,
+                      "train_samples": len(self.sources.train), "val_samples": len(self.sources.val)})
+        self.model.train()
+        train_rec = val_rec = None
+        loss_sum, n, t_log = torch.zeros((), device=acc.device), 0, time.perf_counter()
+        for batch in self.loader(self.step, end):
+            batch = {k: v.to(acc.device, non_blocking=True) for k, v in batch.items()}
+            loss, grad_norm, lr = self.update(batch)
+            loss_sum += loss
+            n += 1
+            if on_event:
+                on_event({"event": "step", "step": self.step})
+            if self.step % cfg.log_every == 0 or self.step == end:
+                mean = (acc.reduce(loss_sum, "mean") if self.world > 1 else loss_sum).item() / n
+                if not math.isfinite(mean):
+                    raise FloatingPointError(f"training loss is {mean} at step {self.step}; last checkpoint "
+                                             f"{last_ckpt}")
+                dt = time.perf_counter() - t_log
+                train_rec = {"event": "train", "step": self.step, "loss": mean, "lr": lr, "grad_norm": grad_norm.item(),
+                             "samples_per_s": n * cfg.batch_size * self.world / dt,
+                             "epoch": self.step * cfg.batch_size * self.world / len(self.sources.train)}
+                if self.is_main:
+                    self._log(train_rec, on_event)
+                loss_sum, n, t_log = torch.zeros((), device=acc.device), 0, time.perf_counter()
+            if self.step % cfg.val_every == 0 or self.step == cfg.steps:
+                val_rec = self.validate()
+                if self.is_main:
+                    self._log(val_rec, on_event)
+                t_log = time.perf_counter()
+            if self.step % cfg.save_every == 0 or self.step == end:
+                if self.is_main:
+                    last_ckpt = self.save()
+                    if on_event:
+                        on_event({"event": "checkpoint", "step": self.step, "path": str(last_ckpt)})
+                t_log = time.perf_counter()
+        acc.wait_for_everyone()
+        status = "trained" if self.step >= cfg.steps else "stopped"
+        return TrainResult(self.run_dir, last_ckpt, self.step, status, train_rec, val_rec, self.model)
+
+
+def run_train(cfg: TrainConfig, on_event: Callable[[dict], None] | None = None) -> TrainResult:
+    """Set up and run ``cfg`` (see :class:`TrainJob`)."""
+    return TrainJob(cfg).run(on_event)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+__all__ = ["TrainConfig", "TrainJob", "TrainResult", "lr_factor", "make_optimizer", "make_scheduler", "run_train"]

@@ -1,0 +1,179 @@
+"""The eval job: sanity bases, determinism (same seeds, workers), latency in the outputs, resume, videos, DynaWM dirs."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dynagrasp_data.collect.runner import EVAL_SEEDS
+from dynagrasp_data.eval.job import RECORD_FIELDS, EvalConfig, ResultsMismatchError, comparable, prepare_eval, run_eval
+from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
+from tests.eval.conftest import save_tiny_dynawm
+
+
+def records(out):
+    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+
+
+def test_expert_succeeds_random_never(tmp_path):
+    tasks = ["base-1", "objects-2", "obstacle-2"]
+    ok = run_eval(EvalConfig(vla="expert", tasks=tasks, episodes=2, out=tmp_path / "expert"))
+    base = ok.summary["arms"]["base"]
+    assert base["overall"]["successes"] >= 5 and base["overall"]["episodes"] == 6
+    rs = records(tmp_path / "expert")
+    assert [r["seed"] for r in rs] == [EVAL_SEEDS.start, EVAL_SEEDS.start + 1] * 3
+    assert set(rs[0]) == set(RECORD_FIELDS) and all(r["arm"] == "base" and r["vla"] == "expert" for r in rs)
+    speeds = [r["target_speed"] for r in rs]
+    assert all(0.0 < s < 0.5 for s in speeds) and len(set(speeds)) == 6
+
+    bad = run_eval(EvalConfig(vla="random", tasks=["base-1", "objects-2"], episodes=2, out=tmp_path / "random"))
+    assert bad.summary["arms"]["base"]["overall"]["successes"] == 0
+    assert all(r["steps"] == 300 or r["task"] != "base-1" for r in records(tmp_path / "random"))
+
+
+def test_videos_of_the_first_episodes_mark_the_outcome(tmp_path):
+    import av
+
+    out = run_eval(EvalConfig(vla="expert", tasks=["base-1"], episodes=2, videos=1, out=tmp_path / "v"))
+    first, second = out.records
+    assert first["video"] == f"videos/base/base-1-{EVAL_SEEDS.start}-{'success' if first['success'] else 'failure'}.mp4"
+    assert second["video"] is None and len(list((tmp_path / "v" / "videos" / "base").iterdir())) == 1
+    with av.open(str(tmp_path / "v" / first["video"])) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == first["steps"] + 1 + 20 and frames[0].shape == (256, 768, 3)  # every step + the end card
+    border = frames[-1][:4, 300:400].reshape(-1, 3).mean(0)
+    assert (border[1] > 150 and border[0] < 80) if first["success"] else (border[0] > 150 and border[1] < 80)
+
+
+def test_same_seeds_same_results_reactive(tmp_path):
+    kw = dict(vla="reactive", ckpt="coarse", tasks=["base-1", "speed-2"], episodes=2, max_steps=90)
+    a = run_eval(EvalConfig(**kw, out=tmp_path / "a"))
+    b = run_eval(EvalConfig(**kw, out=tmp_path / "b"))
+    assert [comparable(r) for r in a.records] == [comparable(r) for r in b.records]
+    assert len({r["steps"] for r in a.records}) > 1  # the episodes are not all the same
+    fine = run_eval(EvalConfig(**{**kw, "ckpt": "fine"}, out=tmp_path / "fine"))
+    assert [r["steps"] for r in fine.records] != [r["steps"] for r in a.records]  # the noise does something
+
+
+def test_same_seeds_same_results_with_dynawm_and_latency_recorded(tmp_path, tiny_dynawm):
+    kw = dict(vla="reactive", ckpt="fine", tasks=["speed-1"], episodes=2, max_steps=30, dynawm=tiny_dynawm, also_base=True,
+              latency_steps=2)
+    a = run_eval(EvalConfig(**kw, out=tmp_path / "a"))
+    b = run_eval(EvalConfig(**kw, out=tmp_path / "b"))
+    assert [comparable(r) for r in a.records] == [comparable(r) for r in b.records]
+    assert [r["arm"] for r in a.records] == ["base", "dynawm"] * 2
+    dyn = [r for r in a.records if r["arm"] == "dynawm"]
+    assert all(r["dynawm_variant"] == "full" and r["dynawm_ms"] > 0 and len(r["dynawm_hash"]) == 64 for r in dyn)
+    assert all(r["latency_steps"] == 2 and r["n_action_steps"] == 5 and r["chunks"] == 5 for r in a.records)
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["config"]["setting"]["latency_steps"] == 2
+    assert summary["config"]["setting"]["dynawm"]["hash"] == dyn[0]["dynawm_hash"]
+    assert summary["arms"]["dynawm"]["timing"]["dynawm_share"] > 0 and "comparison" in summary
+
+
+def test_workers_two_equal_workers_one(tmp_path, tiny_dynawm):
+    kw = dict(vla="reactive", ckpt="coarse", tasks=["base-2", "speed-3"], episodes=2, max_steps=25, dynawm=tiny_dynawm,
+              also_base=True)
+    one = run_eval(EvalConfig(**kw, out=tmp_path / "one", workers=1))
+    two = run_eval(EvalConfig(**kw, out=tmp_path / "two", workers=2))
+    assert len(one.records) == 8
+    assert [comparable(r) for r in one.records] == [comparable(r) for r in two.records]
+    assert (tmp_path / "one" / "summary.json").is_file()
+    s1, s2 = (json.loads((tmp_path / d / "summary.json").read_text())["arms"] for d in ("one", "two"))
+    assert {a: s1[a]["tasks"] for a in s1} == {a: s2[a]["tasks"] for a in s2}
+
+
+def test_resume_runs_only_what_is_missing_and_refuses_another_setting(tmp_path):
+    kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
+    assert run_eval(EvalConfig(**kw, episodes=2)).ran == 2
+    again = run_eval(EvalConfig(**kw, episodes=3))
+    assert again.ran == 1 and [r["seed"] for r in again.records] == [EVAL_SEEDS.start + i for i in range(3)]
+    assert run_eval(EvalConfig(**kw, episodes=3)).ran == 0
+    with pytest.raises(ResultsMismatchError, match="latency_steps"):
+        run_eval(EvalConfig(**kw, episodes=3, latency_steps=1))
+    assert run_eval(EvalConfig(**kw, episodes=1, latency_steps=1, overwrite=True)).ran == 1
+    assert len(records(tmp_path / "r")) == 1
+
+
+def test_config_validation(tmp_path):
+    with pytest.raises(ValueError, match="evaluation range"):
+        EvalConfig(vla="random", seed_start=0)
+    with pytest.raises(ValueError, match="n_action_steps"):
+        EvalConfig(vla="random", n_action_steps=0)
+    with pytest.raises(ValueError, match="also_base"):
+        EvalConfig(vla="random", also_base=True)
+    with pytest.raises(KeyError, match="did you mean 'reactive'"):
+        EvalConfig(vla="reactiv")
+    assert EvalConfig(vla="act", latency_steps=2).out.name == "act-coarse-base-k2"
+    assert EvalConfig(vla="act", dynawm=Path("runs/act-coarse-full")).out == Path("results/act-coarse-dynawm-full")
+
+
+def test_dynawm_found_in_a_run_dir_and_checked_against_the_base(tmp_path, tiny_dynawm):
+    run = tmp_path / "runs" / "reactive-fine-full"
+    save_tiny_dynawm(run / "checkpoints" / "step-0000010")
+    os.symlink("step-0000010", run / "checkpoints" / "last")
+    (run / "run.json").write_text("{}")
+    d = find_dynawm_dir(run)
+    assert d == run / "checkpoints" / "last"
+    plan = prepare_eval(EvalConfig(vla="reactive", ckpt="fine", dynawm=run, out=tmp_path / "o"))
+    assert plan.dynawm.name == "reactive-fine-full@step-0000010" and plan.dynawm.variant == "full"
+    # the model dir itself, and a run dir with one checkpoint and no `last`
+    assert find_dynawm_dir(tiny_dynawm) == tiny_dynawm
+    other = tmp_path / "other"
+    save_tiny_dynawm(other / "deep" / "ckpt")
+    assert find_dynawm_dir(other) == other / "deep" / "ckpt"
+    save_tiny_dynawm(other / "deep" / "ckpt2")
+    with pytest.raises(MissingDynaWMError, match="holds 2 DynaWM checkpoints"):
+        find_dynawm_dir(other)
+    with pytest.raises(MissingDynaWMError, match="does not exist"):
+        find_dynawm_dir(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(MissingDynaWMError, match="holds no DynaWM checkpoint"):
+        find_dynawm_dir(tmp_path / "empty")
+    # trained on another base policy's chunks: refused unless asked for
+    prov = {"store_provenance": {"policy": {"name": "act", "ckpt": "coarse", "hash": "ab" * 32}}}
+    (run / "checkpoints" / "step-0000010" / "provenance.json").write_text(json.dumps(prov))
+    with pytest.raises(ValueError, match="trained on the chunks of act coarse"):
+        prepare_eval(EvalConfig(vla="reactive", ckpt="fine", dynawm=run, out=tmp_path / "o"))
+    plan = prepare_eval(EvalConfig(vla="reactive", ckpt="fine", dynawm=run, out=tmp_path / "o", allow_base_mismatch=True))
+    assert plan.dynawm.trained_on["name"] == "act"
+
+
+def test_no_vision_dynawm_does_not_render(tmp_path, monkeypatch):
+    from dynagrasp_data.sim.env import DynaGraspEnv
+
+    def no_render(self, cam):
+        raise AssertionError("rendered although nothing reads pixels")
+
+    monkeypatch.setattr(DynaGraspEnv, "render_camera", no_render)
+    save_tiny_dynawm(tmp_path / "nv", variant="no-vision")
+    out = run_eval(EvalConfig(vla="reactive", ckpt="fine", tasks=["base-1"], episodes=1, max_steps=20, dynawm=tmp_path / "nv",
+                              out=tmp_path / "o"))
+    r = out.records[0]
+    assert r["arm"] == "dynawm" and r["dynawm_variant"] == "no-vision" and r["steps"] == 20
+    assert np.isfinite(r["dynawm_ms"])
+
+
+@pytest.mark.slow
+def test_a_failing_worker_is_reported_not_waited_for(tmp_path):
+    (tmp_path / "broken").mkdir()  # exists, so it resolves; loading it fails inside the workers
+    (tmp_path / "broken" / "config.json").write_text("{}")
+    cfg = EvalConfig(vla="act", policy_path=str(tmp_path / "broken"), tasks=["base-1"], episodes=2, workers=2,
+                     out=tmp_path / "o")
+    with pytest.raises(RuntimeError, match=r"an evaluation worker failed \(start-up\)"):
+        run_eval(cfg)
+
+
+def test_resume_identifies_checkpoints_by_hash_not_path(tmp_path):
+    import shutil
+
+    save_tiny_dynawm(tmp_path / "a", variant="no-vision")
+    shutil.copytree(tmp_path / "a", tmp_path / "moved")
+    kw = dict(vla="reactive", ckpt="fine", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
+    assert run_eval(EvalConfig(**kw, episodes=1, dynawm=tmp_path / "a")).ran == 1
+    assert run_eval(EvalConfig(**kw, episodes=2, dynawm=tmp_path / "moved")).ran == 1
+    save_tiny_dynawm(tmp_path / "other", variant="no-vision", seed=1)
+    with pytest.raises(ResultsMismatchError, match="dynawm"):
+        run_eval(EvalConfig(**kw, episodes=2, dynawm=tmp_path / "other"))

@@ -1,0 +1,146 @@
+"""The closed loop: the expert wrapped as a base policy, latency holds, the frame history, DynaWM regeneration."""
+
+import numpy as np
+import pytest
+import torch
+
+from dynagrasp_data.collect.experts import make_expert
+from dynagrasp_data.eval.bases import ExpertBase, RandomBase, ReactiveBase, lerobot_batch
+from dynagrasp_data.eval.loop import DynaWMRef, FrameHistory, LoopConfig, Regenerator, hold, run_episode
+from tests.eval.conftest import save_tiny_act
+
+SEED = 1_000_000
+
+
+def expert_actions(env, seed):
+    env.reset(seed=seed)
+    expert = make_expert(env)
+    expert.reset()
+    out = []
+    while True:
+        a = np.asarray(expert.act(), np.float32)
+        out.append(a)
+        _, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            return np.stack(out), info["success"]
+
+
+@pytest.mark.parametrize("m", [3, 10])
+def test_expert_chunks_reproduce_the_expert_step_for_step(env_cache, m):
+    env = env_cache("obstacle-2", render_images=False)
+    direct, ok = expert_actions(env, SEED)
+    r = run_episode(env, ExpertBase(), SEED, LoopConfig(n_action_steps=m))
+    assert ok and r.success
+    np.testing.assert_array_equal(r.actions, direct)  # bit for bit: the look-ahead is undone exactly
+    assert r.chunks == -(-len(direct) // m)
+
+
+def test_expert_lookahead_leaves_the_env_untouched(env_cache):
+    env = env_cache("amount-1", render_images=False)
+    env.reset(seed=SEED)
+    for _ in range(30):
+        env.step(np.zeros(7))
+    base = ExpertBase()
+    base.reset(env, SEED)
+    before = (env.data.qpos.copy(), env.data.qvel.copy(), env.data.xpos.copy(), env.controller.target_pos.copy(), env.steps)
+    chunk = base.chunk(env, None, None)
+    after = (env.data.qpos, env.data.qvel, env.data.xpos, env.controller.target_pos, env.steps)
+    assert chunk.shape == (1, 10, 7) and np.abs(chunk[0, :, :3]).max() > 0
+    for a, b in zip(before[:4], after[:4], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert before[4] == after[4]
+
+
+def test_random_base_fails_and_is_seeded(env_cache):
+    env = env_cache("base-1", render_images=False)
+    r1 = run_episode(env, RandomBase(), SEED, LoopConfig())
+    r2 = run_episode(env, RandomBase(), SEED, LoopConfig())
+    assert not r1.success and r1.steps == env.max_steps
+    np.testing.assert_array_equal(r1.actions, r2.actions)
+
+
+def test_latency_holds_then_executes_the_stale_chunk(env_cache):
+    env = env_cache("speed-2", render_images=False, max_steps=40)
+    k, m = 3, 5
+    obs, info = env.reset(seed=SEED)
+    base = ReactiveBase(0.0)
+    base.reset(env, SEED)
+    first = base.chunk(env, obs, info)[0]  # what the policy plans from the first observation
+    late = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=m, latency_steps=k))
+    now = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=m, latency_steps=0))
+    np.testing.assert_array_equal(late.actions[:k], np.stack([hold(0.0)] * k))
+    np.testing.assert_array_equal(late.actions[k : k + m], first[:m])
+    # the next cycle holds again, with the last gripper command of the chunk before
+    np.testing.assert_array_equal(late.actions[k + m : 2 * k + m], np.stack([hold(first[m - 1, 6])] * k))
+    np.testing.assert_array_equal(now.actions[:m], first[:m])
+    assert late.chunks == -(-40 // (k + m)) and now.chunks == 40 // m
+    assert not np.array_equal(late.actions[2 * k + m : 2 * k + 2 * m], now.actions[m : 2 * m])
+
+
+def test_frame_history_pads_with_the_first_frame():
+    def obs(v):
+        return {"pixels": {c: np.full((4, 4, 3), v, np.uint8) for c in ("front", "side", "wrist")}}
+
+    h = FrameHistory(5)
+    h.reset(obs(1))
+    h.push(obs(2))
+    h.push(obs(3))
+    v = h.video()
+    assert v.shape == (1, 3, 5, 3, 4, 4) and v.dtype == np.uint8
+    assert v[0, :, :, 0, 0, 0].tolist() == [[1, 1, 1, 2, 3]] * 3  # oldest .. newest, in every view
+    for x in (4, 5, 6):
+        h.push(obs(x))
+    assert h.video()[0, 1, :, 2, 3, 3].tolist() == [2, 3, 4, 5, 6]
+
+
+def test_dynawm_regenerates_the_executed_chunk(env_cache, tiny_dynawm):
+    """The first executed actions are DynaWM's output for the base chunk, the padded first-frame clip and the state."""
+    from dynagrasp_data.model import DynaWM
+
+    env = env_cache("base-2", render_images=True, max_steps=12)
+    ref = DynaWMRef.resolve(tiny_dynawm)
+    r = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=5), Regenerator(ref))
+    obs, info = env.reset(seed=SEED)
+    base = ReactiveBase(0.0)
+    base.reset(env, SEED)
+    chunk = base.chunk(env, obs, info)
+    video = np.stack([np.stack([obs["pixels"][c]] * 5) for c in ("front", "side", "wrist")]).transpose(0, 1, 4, 2, 3)
+    model = DynaWM.from_pretrained(tiny_dynawm).eval()
+    want = model.generate(torch.from_numpy(chunk), torch.from_numpy(video)[None], torch.from_numpy(obs["agent_pos"])[None],
+                          generator=torch.Generator().manual_seed(SEED))[0, :5].numpy()
+    np.testing.assert_allclose(r.actions[:5], want, atol=1e-6)
+    assert not np.allclose(r.actions[:5], chunk[0, :5])  # it is not the base chunk
+    assert r.dynawm_ms is not None and r.dynawm_ms > 0 and r.chunks == 3
+
+
+@pytest.mark.slow
+def test_lerobot_base_executes_the_policy_chunk_of_the_current_observation(env_cache, tmp_path):
+    from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
+    from dynagrasp_data.eval.bases import resolve_base
+
+    ckpt = save_tiny_act(tmp_path / "act")
+    ref = resolve_base("act", "coarse", policy_path=ckpt)
+    base = ref.build()
+    assert base.hash == ref.hash and len(ref.hash) == 64 and base.needs_images
+    env = env_cache("base-1", render_images=True, max_steps=12)
+    r = run_episode(env, base, SEED, LoopConfig(n_action_steps=5))
+    obs, info = env.reset(seed=SEED)
+    direct = FrozenLeRobotPolicy(ckpt).chunk(lerobot_batch(obs, info["instruction"]))
+    np.testing.assert_allclose(r.actions[:5], direct[0, :5], atol=1e-6)
+    assert r.chunks == 3 and r.base_ms > 0
+    np.testing.assert_array_equal(run_episode(env, base, SEED, LoopConfig(n_action_steps=5)).actions, r.actions)
+
+
+def test_lerobot_batch_layout():
+    obs = {"pixels": {c: np.full((256, 256, 3), 255, np.uint8) for c in ("front", "side", "wrist")},
+           "agent_pos": np.arange(9, dtype=np.float32)}
+    b = lerobot_batch(obs, "pick it")
+    assert b["observation.images.wrist"].shape == (1, 3, 256, 256) and b["observation.images.front"].max() == 1.0
+    assert b["observation.state"].shape == (1, 9) and b["task"] == ["pick it"]
+
+
+def test_loop_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="n_action_steps"):
+        LoopConfig(n_action_steps=11)
+    with pytest.raises(ValueError, match="latency_steps"):
+        LoopConfig(latency_steps=-1)

@@ -1,0 +1,138 @@
+"""Report arithmetic on hand-made result files: unrounded gains, Up/Tie/Down, families, ablations, speed bins."""
+
+import json
+from fractions import Fraction
+
+import pytest
+
+from dynagrasp_data.eval.report import (
+    ResultsError,
+    TaskStat,
+    build_report,
+    fmt,
+    macro,
+    up_tie_down,
+)
+
+
+def rec(task, family, seed, success, arm="base", vla="act", ckpt="coarse", variant=None, speed=0.1, dyn_hash=None, **kw):
+    r = {"task": task, "family": family, "seed": seed, "success": success, "arm": arm, "vla": vla, "ckpt": ckpt,
+         "policy_hash": f"{vla}-{ckpt}-hash", "latency_steps": 0, "n_action_steps": 5, "target_speed": speed,
+         "dynawm_variant": variant, "dynawm_hash": dyn_hash or (f"h-{variant}" if variant else None),
+         "dynawm_name": f"run-{variant}" if variant else None, "steps": 10}
+    r.update(kw)
+    return r
+
+
+def episodes(task, family, successes, n, **kw):
+    return [rec(task, family, 1_000_000 + i, i < successes, **kw) for i in range(n)]
+
+
+def write(d, records):
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    return d
+
+
+def pair_results(tmp_path, vla="act", ckpt="coarse"):
+    """base: base-1 1/3, objects-1 1/2; +DynaWM: base-1 2/3, objects-1 1/2 (same seeds)."""
+    base = episodes("base-1", "base", 1, 3, vla=vla, ckpt=ckpt) + episodes("objects-1", "objects", 1, 2, vla=vla, ckpt=ckpt)
+    new = episodes("base-1", "base", 2, 3, vla=vla, ckpt=ckpt, arm="dynawm", variant="full") + \
+        episodes("objects-1", "objects", 1, 2, vla=vla, ckpt=ckpt, arm="dynawm", variant="full")
+    return write(tmp_path / f"{vla}-{ckpt}-base", base), write(tmp_path / f"{vla}-{ckpt}-dynawm", new)
+
+
+def test_gain_is_computed_from_unrounded_rates(tmp_path):
+    # base (1/3 + 1/2) / 2 = 41.666..%, +DynaWM (2/3 + 1/2) / 2 = 58.333..%: the gain is 16.666..% -> +16.67, while
+    # the rounded rates printed beside it differ by 58.33 - 41.67 = 16.66
+    rep = build_report(pair_results(tmp_path), plots=False)
+    row = rep.data["table1"][0]
+    assert row["base_sr"] == pytest.approx(100 * 5 / 12) and row["dynawm_sr"] == pytest.approx(100 * 7 / 12)
+    assert row["gain"] == pytest.approx(100 / 6)
+    assert (row["up"], row["tie"], row["down"]) == (1, 1, 0) and row["same_seeds"]
+    line = next(x for x in rep.markdown.splitlines() if x.startswith("| Coarse-tuned"))
+    assert "| 41.67 | 58.33 | +16.67 | 1/1/0 |" in line
+    assert round(58.33 - 41.67, 2) == 16.66  # what rounding first would have printed
+
+
+def test_up_tie_down_on_unrounded_rates():
+    # 2/3 = 66.67 % and 667/1000 = 66.70 %; 1/3 and 333/1000 both print as 33.3x; equality is exact
+    base = {"a": TaskStat("base", 2, 3), "b": TaskStat("base", 1, 3), "c": TaskStat("base", 1, 2), "d": TaskStat("base", 3, 4)}
+    new = {"a": TaskStat("base", 667, 1000), "b": TaskStat("base", 333, 1000), "c": TaskStat("base", 2, 4),
+           "d": TaskStat("base", 1, 4)}
+    assert up_tie_down(base, new, ["a", "b", "c", "d"]) == (1, 1, 2)
+    assert macro(base) == (Fraction(2, 3) + Fraction(1, 3) + Fraction(1, 2) + Fraction(3, 4)) / 4
+    assert fmt(Fraction(1, 6), sign=True) == "+16.67" and fmt(Fraction(-1, 3), sign=True) == "-33.33"
+
+
+def test_families_fine_vs_coarse_and_means(tmp_path):
+    pair_results(tmp_path, "act", "coarse")
+    pair_results(tmp_path, "reactive", "coarse")
+    fine_base = episodes("base-1", "base", 3, 3, ckpt="fine") + episodes("objects-1", "objects", 0, 2, ckpt="fine")
+    fine_new = episodes("base-1", "base", 2, 3, ckpt="fine", arm="dynawm", variant="full") + \
+        episodes("objects-1", "objects", 2, 2, ckpt="fine", arm="dynawm", variant="full")
+    write(tmp_path / "fine" / "b", fine_base)
+    write(tmp_path / "fine" / "d", fine_new)
+    rep = build_report([tmp_path], plots=False)  # a folder of results dirs
+    t1 = rep.data["table1"]
+    assert [(r["ckpt"], r["vla"]) for r in t1] == [("fine", "act"), ("coarse", "act"), ("coarse", "reactive"),
+                                                    ("coarse", "mean")]
+    assert (t1[0]["up"], t1[0]["tie"], t1[0]["down"]) == (1, 0, 1)
+    fam = rep.data["table2"]
+    assert set(fam["base"]) == {"fine", "coarse"}
+    assert fam["base"]["fine"]["base_sr"] == pytest.approx(100.0) and fam["base"]["fine"]["dynawm_sr"] == pytest.approx(200 / 3)
+    assert fam["base"]["coarse"]["gain"] == pytest.approx(100 / 3) and fam["base"]["coarse"]["base_policies"] == 2
+    assert fam["objects"]["coarse"]["gain"] == pytest.approx(0.0)
+    header = next(x for x in rep.markdown.splitlines() if x.startswith("| Family"))
+    assert "Fine-tuned: Base" in header and "Coarse-tuned: Base" in header
+
+
+def test_ablation_variants_and_main_table_uses_full(tmp_path):
+    base_dir, _ = pair_results(tmp_path)
+    nv = episodes("base-1", "base", 0, 3, arm="dynawm", variant="no-vision") + \
+        episodes("objects-1", "objects", 2, 2, arm="dynawm", variant="no-vision")
+    write(tmp_path / "nv", nv)
+    rep = build_report([tmp_path], plots=False)
+    assert [r["variant"] for r in rep.data["table1"]] == ["full"]
+    rows = rep.data["ablations"][0]["rows"]
+    assert [r["system"] for r in rows] == ["frozen base", "+ DynaWM (full)", "+ DynaWM (no-vision)"]
+    assert rows[2]["all"] == pytest.approx(50.0) and rows[2]["families"] == {"base": 0.0, "objects": 100.0}
+    # only a non-full variant evaluated: it becomes the main comparison, labelled
+    only = tmp_path / "only"
+    write(only / "b", [json.loads(x) for x in (base_dir / "episodes.jsonl").read_text().splitlines()])
+    write(only / "n", nv)
+    rep2 = build_report([only], plots=False)
+    assert [r["variant"] for r in rep2.data["table1"]] == ["no-vision"] and "| DynaWM |" in rep2.markdown
+
+
+def test_speed_bins_and_plots(tmp_path):
+    rs = [rec("speed-1", "speed", 1_000_000 + i, i % 2 == 0, speed=0.04 + 0.02 * i) for i in range(10)]
+    rs += [rec("speed-1", "speed", 1_000_000 + i, i < 5, arm="dynawm", variant="full", speed=0.04 + 0.02 * i) for i in range(10)]
+    write(tmp_path / "r", rs)
+    rep = build_report([tmp_path / "r"], out=tmp_path / "rep", speed_bins_n=2)
+    edges = rep.data["speed"]["edges"]
+    assert edges[0] == pytest.approx(0.04) and edges[-1] == pytest.approx(0.22, abs=1e-6)
+    base, new = rep.data["speed"]["systems"]
+    assert [b["episodes"] for b in base["bins"]] == [5, 5]
+    assert [b["success_rate"] for b in base["bins"]] == [60.0, 40.0]  # speeds 0.04..0.12: seeds 0, 2, 4 succeed
+    assert [b["success_rate"] for b in new["bins"]] == [100.0, 0.0]
+    for name in ("report.md", "report.json", "family_bars.png", "success_vs_speed.png"):
+        assert (tmp_path / "rep" / name).is_file()
+    assert (tmp_path / "rep" / "family_bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((tmp_path / "rep" / "report.json").read_text())["table1"][0]["gain"] == pytest.approx(0.0)
+
+
+def test_bad_results(tmp_path):
+    with pytest.raises(ResultsError, match="does not exist"):
+        build_report([tmp_path / "nope"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ResultsError, match="no episodes.jsonl"):
+        build_report([tmp_path / "empty"])
+    a = write(tmp_path / "a", episodes("base-1", "base", 1, 2))
+    b = write(tmp_path / "b", episodes("base-1", "base", 1, 2))
+    with pytest.raises(ResultsError, match="same system is in both"):
+        build_report([a, b])
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "episodes.jsonl").write_text('{"task": "base-1"}\n')
+    with pytest.raises(ResultsError, match="lacks"):
+        build_report([tmp_path / "c"])

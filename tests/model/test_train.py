@@ -1,0 +1,179 @@
+"""``dynagrasp train`` on tiny data: overfitting, seeded repeats, checkpoints, resume, refusals, CLI, two processes."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli.main import app
+from dynagrasp_data.cache.job import dataset_refs
+from dynagrasp_data.cache.store import ChunkStore
+from dynagrasp_data.features import OBS_STATE
+from dynagrasp_data.model import DynaWM
+from dynagrasp_data.model.data import BASE_CHUNK, VIDEO, WindowDataset, open_sources
+from dynagrasp_data.model.train import STATE_FILE, TrainConfig, TrainJob, lr_factor, run_train
+from tests.model.test_data import TASK, build_tiny
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return build_tiny(tmp_path_factory.getbasetemp() / "dynawm-tiny")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """The debug model's tiny matmuls run faster on one thread on a busy 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def config(tiny, out: Path, **kw) -> TrainConfig:
+    root, store = tiny
+    base = dict(vla="reactive", ckpt="coarse", root=root, cache=store, size="debug", variant="no-vision", steps=6,
+                batch_size=4, warmup_steps=2, val_fraction=0.5, val_every=1000, val_samples=8, save_every=1000,
+                log_every=1, num_workers=0, out=out)
+    return TrainConfig(**{**base, **kw})
+
+
+def records(run_dir: Path, event: str = "train") -> list[dict]:
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["event"] == event]
+
+
+def without_timing(recs: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in recs]
+
+
+def sources(tiny, val_fraction: float):
+    root, store = tiny
+    return open_sources(dataset_refs(root, [TASK]), store, "reactive", "coarse", val_fraction)
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    f = [lr_factor(s, warmup=10, total=110, min_ratio=0.1) for s in range(111)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0) and f[10] == pytest.approx(1.0)
+    assert all(a < b for a, b in zip(f[:10], f[1:10], strict=False))
+    assert all(a > b for a, b in zip(f[10:110], f[11:111], strict=True))
+    assert f[60] == pytest.approx(0.55) and f[110] == pytest.approx(0.1)
+
+
+def test_overfits_a_tiny_dataset(tiny, tmp_path):
+    cfg = config(tiny, tmp_path / "run", steps=400, batch_size=32, lr=1e-2, warmup_steps=10, weight_decay=0.0,
+                 min_lr_ratio=0.0, val_fraction=0.0, val_every=400, val_samples=256, log_every=10)
+    result = run_train(cfg)
+    losses = [r["loss"] for r in records(result.run_dir)]
+    assert losses[0] / losses[-1] >= 10, losses
+    (val,) = records(result.run_dir, "val")
+    assert val["on"] == "train" and val["samples"] == len(sources(tiny, 0.0).train)  # every training sample
+    assert val["err_dynawm"] < 0.5 * val["err_base"], val  # the regenerated chunk beats the base chunk
+
+
+@pytest.fixture(scope="module")
+def seeded(tiny, tmp_path_factory):
+    """A short run of the full model (vision included), in-process loading."""
+    out = tmp_path_factory.mktemp("seeded") / "run"
+    return run_train(config(tiny, out, variant="full", steps=4, val_every=4))
+
+
+def test_seeded_runs_repeat_with_or_without_loader_workers(tiny, seeded, tmp_path):
+    again = run_train(config(tiny, tmp_path / "again", variant="full", steps=4, val_every=4, num_workers=1))
+    a, b = records(seeded.run_dir), records(again.run_dir)
+    assert len(a) == 4 and without_timing(a) == without_timing(b)  # identical losses, lr, grad norms
+    assert records(seeded.run_dir, "val") == records(again.run_dir, "val")
+    other = run_train(config(tiny, tmp_path / "other", variant="full", steps=4, val_every=4, seed=1))
+    assert [r["loss"] for r in records(other.run_dir)] != [r["loss"] for r in a]
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(tiny, seeded):
+    ckpt = seeded.checkpoint
+    assert ckpt.name == "step-0000004" and (ckpt.parent / "last").resolve() == ckpt
+    loaded = DynaWM.from_pretrained(ckpt)
+    live = seeded.model.eval()
+    assert live.state_dict().keys() == loaded.state_dict().keys()
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in live.state_dict().items())
+    data = WindowDataset.from_sources(sources(tiny, 0.5), "val", vision=True)
+    batch = torch.utils.data.default_collate(data.__getitems__([0, len(data) - 1]))
+    outs = [m.generate(batch[BASE_CHUNK], batch[VIDEO], batch[OBS_STATE], generator=torch.Generator().manual_seed(7))
+            for m in (live, loaded)]
+    assert torch.equal(outs[0], outs[1]) and torch.isfinite(outs[0]).all()
+    norm = json.loads((ckpt / "normalization.json").read_text())
+    assert norm["action"]["mean"] == loaded.action_norm.mean.tolist()
+    assert norm["state"]["std"] == loaded.state_norm.std.tolist()
+    run = json.loads((seeded.run_dir / "run.json").read_text())
+    prov = json.loads((ckpt / "provenance.json").read_text())
+    assert prov["store_provenance"] == ChunkStore.open(tiny[1]).provenance and prov["split"] == run["data"]["split"]
+    state = torch.load(ckpt / STATE_FILE, weights_only=True)
+    assert state["step"] == 4 and state["scheduler"]["last_epoch"] == 4 and state["optimizer"]["state"]
+
+
+def test_resume_continues_the_step_count_lr_schedule_and_losses(tiny, tmp_path):
+    kw = dict(steps=8, warmup_steps=3, val_every=4)
+    straight = run_train(config(tiny, tmp_path / "straight", **kw))
+    stopped = run_train(config(tiny, tmp_path / "split", stop_after=5, **kw))
+    assert stopped.status == "stopped" and stopped.step == 5 and stopped.checkpoint.name == "step-0000005"
+    job = TrainJob(config(tiny, tmp_path / "split", resume=True, **kw))
+    assert job.step == 5 and job.scheduler.last_epoch == 5
+    resumed = job.run()
+    assert resumed.status == "trained" and resumed.step == 8
+    a, b = records(straight.run_dir), records(resumed.run_dir)
+    assert [r["step"] for r in b] == list(range(1, 9))
+    assert [r["lr"] for r in a] == [r["lr"] for r in b]  # the LR at every step k, continuous vs stopped-and-resumed
+    assert [r["lr"] for r in a][5] == pytest.approx(1e-4 * lr_factor(5, 3, 8, 0.1))
+    assert without_timing(a) == without_timing(b)  # and the very same losses: same data order and noise
+    assert records(straight.run_dir, "val") == records(resumed.run_dir, "val")
+    assert run_train(config(tiny, tmp_path / "split", resume=True, **kw)).status == "up-to-date"
+    with pytest.raises(ValueError, match="lr: run has 0.0001, now 0.001"):
+        TrainJob(config(tiny, tmp_path / "split", resume=True, lr=1e-3, **kw))
+    with pytest.raises(FileExistsError, match="--resume"):
+        TrainJob(config(tiny, tmp_path / "split", **kw))
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        TrainJob(config(tiny, tmp_path / "nothing", resume=True, **kw))
+
+
+def test_cli_trains_and_refuses_bad_input(tiny, tmp_path):
+    root, store = tiny
+    args = ["train", "--vla", "reactive", "--root", str(root), "--cache", str(store), "--size", "debug",
+            "--variant", "no-vision", "--steps", "3", "--batch-size", "2", "--num-workers", "0", "--val-samples", "4"]
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    assert "trained to step 3" in r.output and "base chunk" in r.output
+    assert (tmp_path / "run/checkpoints/last/model.safetensors").is_file()
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "run")])
+    assert r.exit_code == 2 and "--resume" in r.output
+    r = runner.invoke(app, [*args, "--variant", "no-visoin"])
+    assert r.exit_code == 2 and "did you mean 'no-vision'" in r.output
+    r = runner.invoke(app, [*args, "--size", "smal"])
+    assert r.exit_code == 2 and "did you mean 'small'" in r.output
+    r = runner.invoke(app, [*args, "--vla", "act"])
+    assert r.exit_code == 2 and "policy name: store has 'reactive', expected 'act'" in r.output
+    r = runner.invoke(app, [*args, "--task", "base-7", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "base-7" in r.output
+
+
+def test_two_processes(tiny, tmp_path):
+    root, store = tiny
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "-m", "cli.main", "train",
+           "--vla", "reactive", "--root", str(root), "--cache", str(store), "--size", "debug", "--steps", "3",
+           "--batch-size", "2", "--num-workers", "0", "--val-every", "3", "--val-samples", "6", "--log-every", "1",
+           "--out", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=Path(__file__).parents[2])
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["world_size"] == 2 and run["global_batch"] == 4
+    train = records(out)
+    assert [r["step"] for r in train] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in train)
+    (val,) = records(out, "val")
+    assert val["samples"] == 6 and math.isfinite(val["err_dynawm"])
+    assert DynaWM.from_pretrained(out / "checkpoints/last").config.variant == "full"
