@@ -8,12 +8,10 @@ OUT ?= outputs/demo
 setup:
 	@bash scripts/setup.sh
 
-## The main job on the embedded default: list the 32 tasks, render a 3-view preview and a short rollout.
+## The main job on the embedded default, at smoke scale: collect -> finetune-base -> cache-chunks -> train ->
+## eval (both arms) -> report, on 2 tasks with a few episodes (~10-15 min on 2 cores; see scripts/demo.sh).
 demo: setup
-	$(VENV)/dynagrasp tasks
-	$(VENV)/dynagrasp render --task obstacle-2 --seed 0 --out $(OUT)/obstacle-2.png
-	$(VENV)/dynagrasp render --task obstacle-2 --seed 0 --steps 90 --out $(OUT)/obstacle-2.mp4
-	@echo "demo: wrote $(OUT)/obstacle-2.png and $(OUT)/obstacle-2.mp4"
+	OUT=$(OUT) bash scripts/demo.sh
 
 ## The test suite (slow end-to-end checks included; `make test-fast` skips them).
 test: setup
@@ -27,3 +25,8 @@ lint: setup
 
 bench: setup
 	taskset -c 0 $(VENV)/python bench/bench_env.py
+	$(VENV)/python bench/bench_collect.py
+	$(VENV)/python bench/bench_cache.py
+	$(VENV)/python bench/bench_model.py
+	$(VENV)/python bench/bench_train.py
+	LP_NUM_THREADS=1 taskset -c 0 $(VENV)/python bench/bench_eval.py
