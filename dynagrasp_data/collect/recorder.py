@@ -373,9 +373,12 @@ class TaskStore:
         self.sidecar = sidecar
         journal = path / JOURNAL
         if journal.is_dir():
-            j = json.loads((journal / "journal.json").read_text())
-            if j["session"] != sidecar.get("session"):
-                self._rollback(j, journal)
+            # journal.json is written before the directory is moved into place, so a journal without it can
+            # only be a committed one whose removal was cut short by an older version: nothing to roll back.
+            if (journal / "journal.json").is_file():
+                j = json.loads((journal / "journal.json").read_text())
+                if j["session"] != sidecar.get("session"):
+                    self._rollback(j, journal)
             shutil.rmtree(journal)
         for tmp in path.glob(JOURNAL + ".tmp*"):
             shutil.rmtree(tmp)
@@ -488,7 +491,11 @@ class TaskStore:
         self.sidecar["failed"] += self._pending_failed
         self.sidecar["session"] = self._session
         _write_json_atomic(self.path / SIDECAR, self.sidecar)  # <- the commit point
-        shutil.rmtree(self.path / JOURNAL)
+        # Retire the journal atomically (a kill inside rmtree would leave a journal without journal.json):
+        # the renamed directory matches JOURNAL.tmp*, which the next open deletes.
+        retired = self.path / f"{JOURNAL}.tmp-done{os.getpid()}"
+        os.replace(self.path / JOURNAL, retired)
+        shutil.rmtree(retired)
         self._pending, self._pending_failed, self._session = [], [], None
         self._opened_at = time.monotonic()
 
