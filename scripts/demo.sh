@@ -13,9 +13,9 @@ rm -rf "$D"
 echo "== dynagrasp demo (SMOKE SCALE: numbers are not results; see docs/reproduce.md for the full run) =="
 $dg tasks --task "$TASKS"
 $dg render --task obstacle-2 --seed 0 --out "$D/obstacle-2.png"
-$dg collect --task "$TASKS" --episodes 3 --root "$D/data"
+$dg collect --task "$TASKS" --episodes 2 --root "$D/data"
 $dg info --root "$D/data"
-$dg finetune-base --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --out "$D/checkpoints" --steps 20 --batch-size 4
+$dg finetune-base --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --out "$D/checkpoints" --steps 10 --batch-size 4
 $dg cache-chunks --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --checkpoints "$D/checkpoints" --out "$D/caches"
 $dg train --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --cache "$D/caches/act-coarse.zarr" --size small \
   --steps 30 --batch-size 4 --val-every 30 --val-samples 32 --save-every 30 --num-workers 0 --out "$D/runs/act-coarse-full"
