@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dynagrasp_data.sim.tasks.spec import BasketSpec, ObjectSpec, Range, Shape, const
+from dynagrasp_data.sim.tasks.spec import BasketSpec, Family, Goal, ObjectSpec, Range, Shape, SuccessSpec, TaskSpec, const
 
 BALL = 0.025  # default object size (m): ball radius, cube half-edge, cylinder radius
 ALL_SLOTS = (0, 1, 2, 3)
@@ -38,3 +38,13 @@ def moving(
 def baskets(*colors: str) -> tuple[BasketSpec, ...]:
     """Baskets of ``colors``, each episode drawing distinct slots for them among the four basket slots."""
     return tuple(BasketSpec(c, ALL_SLOTS) for c in colors)
+
+
+def place_task(family: Family, index: int, objects: tuple[ObjectSpec, ...], basket: int, motion: str,
+               max_steps: int = 360, **fields) -> TaskSpec:
+    """A single-goal placing task: ``objects[0]`` into basket ``basket`` of a green/blue pair (``fields`` adds
+    obstacles, a scene, ...)."""
+    return TaskSpec(
+        name=f"{family}-{index}", family=family, index=index, max_steps=max_steps, motion=motion, objects=objects,
+        baskets=baskets("green", "blue"), success=SuccessSpec("place", (Goal(0, basket),)), **fields,
+    )

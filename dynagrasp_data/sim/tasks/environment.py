@@ -4,25 +4,15 @@ appearance, and distractor objects (static props and a moving non-target)."""
 from __future__ import annotations
 
 from dynagrasp_data.sim.tasks import task
-from dynagrasp_data.sim.tasks.common import baskets, moving
-from dynagrasp_data.sim.tasks.spec import Goal, Range, SceneSpec, SuccessSpec, TaskSpec
+from dynagrasp_data.sim.tasks.common import moving, place_task
+from dynagrasp_data.sim.tasks.spec import Range, SceneSpec, TaskSpec
 
 _SPEED = Range(0.07, 0.11)
 
 
 def _place(index: int, scene: SceneSpec, basket: int, motion: str, extra=()) -> TaskSpec:
     target = moving("ball", "red", "left" if index % 2 else "right", _SPEED)
-    return TaskSpec(
-        name=f"environment-{index}",
-        family="environment",
-        index=index,
-        max_steps=360,
-        motion=motion,
-        objects=(target, *extra),
-        baskets=baskets("green", "blue"),
-        scene=scene,
-        success=SuccessSpec("place", (Goal(0, basket),)),
-    )
+    return place_task("environment", index, (target, *extra), basket, motion, scene=scene)
 
 
 @task

@@ -4,23 +4,14 @@ instructed basket (two baskets, whose slots are drawn per episode)."""
 from __future__ import annotations
 
 from dynagrasp_data.sim.tasks import task
-from dynagrasp_data.sim.tasks.common import baskets, moving
-from dynagrasp_data.sim.tasks.spec import Goal, Range, SuccessSpec, TaskSpec
+from dynagrasp_data.sim.tasks.common import moving, place_task
+from dynagrasp_data.sim.tasks.spec import Range, TaskSpec
 
 _SPEED = Range(0.07, 0.11)
 
 
 def _place(index: int, obj, basket: int, motion: str) -> TaskSpec:
-    return TaskSpec(
-        name=f"objects-{index}",
-        family="objects",
-        index=index,
-        max_steps=360,
-        motion=motion,
-        objects=(obj,),
-        baskets=baskets("green", "blue"),
-        success=SuccessSpec("place", (Goal(0, basket),)),
-    )
+    return place_task("objects", index, (obj,), basket, motion)
 
 
 @task

@@ -4,22 +4,12 @@ obstacle is a stiff, lightly damped contact (``scene.BOUNCE_SOLREF``), so the ta
 from __future__ import annotations
 
 from dynagrasp_data.sim.tasks import task
-from dynagrasp_data.sim.tasks.common import BALL, baskets, moving
-from dynagrasp_data.sim.tasks.spec import Goal, ObstacleSpec, Range, SuccessSpec, TaskSpec, const
+from dynagrasp_data.sim.tasks.common import BALL, moving, place_task
+from dynagrasp_data.sim.tasks.spec import ObstacleSpec, Range, TaskSpec, const
 
 
 def _place(index: int, obj, obstacles: tuple[ObstacleSpec, ...], basket: int, motion: str) -> TaskSpec:
-    return TaskSpec(
-        name=f"obstacle-{index}",
-        family="obstacle",
-        index=index,
-        max_steps=360,
-        motion=motion,
-        objects=(obj,),
-        baskets=baskets("green", "blue"),
-        obstacles=obstacles,
-        success=SuccessSpec("place", (Goal(0, basket),)),
-    )
+    return place_task("obstacle", index, (obj,), basket, motion, obstacles=obstacles)
 
 
 @task

@@ -4,21 +4,12 @@ ends), so a policy must read the motion, not assume it."""
 from __future__ import annotations
 
 from dynagrasp_data.sim.tasks import task
-from dynagrasp_data.sim.tasks.common import baskets, moving
-from dynagrasp_data.sim.tasks.spec import Goal, Range, SuccessSpec, TaskSpec
+from dynagrasp_data.sim.tasks.common import moving, place_task
+from dynagrasp_data.sim.tasks.spec import Range, TaskSpec
 
 
 def _speed(index: int, obj, basket: int, motion: str) -> TaskSpec:
-    return TaskSpec(
-        name=f"speed-{index}",
-        family="speed",
-        index=index,
-        max_steps=360,
-        motion=motion,
-        objects=(obj,),
-        baskets=baskets("green", "blue"),
-        success=SuccessSpec("place", (Goal(0, basket),)),
-    )
+    return place_task("speed", index, (obj,), basket, motion)
 
 
 @task
