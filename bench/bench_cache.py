@@ -25,26 +25,6 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 
-def act_checkpoint(root: Path, task: str, out: Path) -> Path:
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
-
-    meta = LeRobotDatasetMetadata(f"dynagrasp/{task}", root=root / task)
-    feats = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)) for c in ("front", "side", "wrist")}
-    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
-    cfg = ACTConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                    chunk_size=10, n_action_steps=10, pretrained_backbone_weights=None, device="cpu")
-    torch.manual_seed(0)
-    policy = ACTPolicy(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return out
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=None, help="a collection root (default: collect base-2 x 2 here)")
@@ -54,6 +34,7 @@ def main() -> None:
     a = p.parse_args()
 
     from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
+    from dynagrasp_data.cache.finetune import init_act_checkpoint
     from dynagrasp_data.cache.job import CacheConfig, FrameSource, dataset_refs, run_cache
     from dynagrasp_data.cache.store import ChunkStore
 
@@ -64,7 +45,7 @@ def main() -> None:
 
         root = work / "ds"
         collect(CollectConfig(tasks=[a.task], episodes=2, root=root))
-    ckpt = act_checkpoint(root, a.task, work / "act")
+    ckpt = init_act_checkpoint(root / a.task, work / "act")
     cache_rates = []
     for k in range(a.repeats):
         cfg = CacheConfig(vla="act", ckpt="coarse", root=root, tasks=[a.task], out=work / f"c{k}", policy_path=str(ckpt),

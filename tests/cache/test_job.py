@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from cli.main import app
 from dynagrasp_data.cache import job as job_mod
 from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy, ReactivePolicy
+from dynagrasp_data.cache.finetune import init_act_checkpoint
 from dynagrasp_data.cache.job import CacheConfig, FrameSource, dataset_refs, episode_seeds, run_cache
 from dynagrasp_data.cache.store import ChunkStore, StoreMismatchError
 from dynagrasp_data.sim.env import make_env
@@ -94,31 +95,10 @@ def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path):
     np.testing.assert_array_equal(dist.read(slice(None)), one.read(slice(None)))
 
 
-def _tiny_act_checkpoint(root, out):
-    """A randomly initialised ACT (small transformer, ResNet-18 from scratch) saved in lerobot's layout."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
-
-    meta = LeRobotDatasetMetadata("dynagrasp/base-2", root=root / "base-2")
-    feats = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)) for c in ("front", "side", "wrist")}
-    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
-    cfg = ACTConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                    chunk_size=10, n_action_steps=10, dim_model=32, dim_feedforward=64, n_heads=2,
-                    n_encoder_layers=1, n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, device="cpu")
-    torch.manual_seed(0)
-    policy = ACTPolicy(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return out
-
-
 @pytest.mark.slow
 def test_act_cache_equals_direct_calls(tiny_root, tmp_path):
-    ckpt = _tiny_act_checkpoint(tiny_root, tmp_path / "act")
+    ckpt = init_act_checkpoint(tiny_root / "base-2", tmp_path / "act", dim_model=32, dim_feedforward=64, n_heads=2,
+                               n_encoder_layers=1, n_decoder_layers=1, use_vae=False)
     cfg = CacheConfig(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, policy_path=str(ckpt),
                       batch_size=32, rows_per_shard=64)
     r = run_cache(cfg)
