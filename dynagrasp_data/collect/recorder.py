@@ -384,7 +384,7 @@ class TaskStore:
             shutil.rmtree(tmp)
         for tmp in path.glob(SIDECAR + ".tmp*"):
             tmp.unlink()
-        for p in path.iterdir():  # streaming-encoder temp dirs (tmpXXXX) of a killed session
+        for p in path.iterdir():  # streaming-encoder temp dirs (tmp + random suffix) of a killed session
             if p.is_dir() and p.name not in ("meta", "data", "videos"):
                 shutil.rmtree(p)
         info = read_info(path)

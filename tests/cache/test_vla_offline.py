@@ -23,8 +23,7 @@ What lerobot reads besides the checkpoint, and how each test provides it offline
   (:func:`dynagrasp_data.cache.tiny_vlm.write_tiny_smolvlm`: 2-layer Llama text model of width 64, 1-layer
   vision encoder on 32 px images, word-level tokenizer with SmolVLM's special tokens, ``SmolVLMProcessor``) and
   points ``vlm_model_name`` at it. Fully real code path, nothing patched. Needs ``num2words`` (transformers'
-  ``SmolVLMProcessor`` refuses to start without it; it comes with lerobot's ``smolvla`` extra, which the project
-  does not depend on) — skipped, with that reason, where it is missing.
+  ``SmolVLMProcessor`` refuses to start without it), a dependency of this project for that reason.
 * **pi0 / pi0.5** — two things cannot be configured:
   (1) the tokenizer name ``google/paligemma-3b-pt-224`` is hard-coded in lerobot's pi0/pi0.5 pre-processor
   (a gated Hub repository). The test serves a tiny stand-in tokenizer under that id from a *private* Hugging Face
@@ -174,7 +173,6 @@ def _save_load_and_check(tmp_path, policy, stats, tokenizer_name: str) -> Frozen
 
 
 def test_tiny_smolvlm_directory_loads_with_the_auto_classes(tmp_path):
-    pytest.importorskip("num2words", reason="transformers' SmolVLMProcessor needs num2words (lerobot[smolvla] extra)")
     from transformers import AutoConfig, AutoProcessor, AutoTokenizer
 
     d = write_tiny_smolvlm(tmp_path / "vlm", image_size=32, patch_size=8, scale_factor=2)
@@ -192,7 +190,6 @@ def test_tiny_smolvlm_directory_loads_with_the_auto_classes(tmp_path):
 
 
 def test_smolvla_through_frozen_policy(tmp_path):
-    pytest.importorskip("num2words", reason="transformers' SmolVLMProcessor needs num2words (lerobot[smolvla] extra)")
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
