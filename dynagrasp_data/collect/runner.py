@@ -684,12 +684,19 @@ class RichProgress(NullProgress):
         self._ids: dict[str, Any] = {}
         self._t0 = time.monotonic()
         self._steps = 0
+        # A task's clock (its bar's elapsed time, ETA and steps/s) starts when its work starts, not when the run
+        # does: tasks run one after another, so timing them from the run's start made later tasks look ever slower.
+        # Its start is taken as the previous finished attempt of any task (when a worker became free for it).
+        self._task_t0: dict[str, float] = {}
+        self._task_t1: dict[str, float] = {}  # when a task finished
+        self._last_event = self._t0
 
     def start(self, plans) -> None:
         self._t0 = time.monotonic()
         for p in plans:
             self._ids[p.store.task] = self.progress.add_task(
-                p.store.task, total=p.target, completed=min(p.target, len(p.store.episodes)), ok=0, att=0, sps=0.0
+                p.store.task, total=p.target, completed=min(p.target, len(p.store.episodes)), ok=0, att=0, sps=0.0,
+                start=False,
             )
         already = sum(min(p.target, len(p.store.episodes)) for p in plans)
         self._total = self.progress.add_task("all", total=sum(p.target for p in plans), completed=already, ok=0, att=0, sps=0.0)
@@ -699,17 +706,32 @@ class RichProgress(NullProgress):
     def steps(self, plan, n: int) -> None:
         self._steps += n
         self.update(plan)
+        self._last_event = time.monotonic()
 
     def update(self, plan) -> None:
         r = plan.result
+        task = plan.store.task
+        if task not in self._task_t0:
+            self._task_t0[task] = self._last_event
+            self.progress.start_task(self._ids[task])
         self.progress.update(
-            self._ids[plan.store.task],
+            self._ids[task],
             completed=min(plan.target, len(plan.store.episodes)),
             ok=r.attempts - r.failures,
             att=r.attempts,
-            sps=r.steps / max(1e-9, time.monotonic() - self._t0),
+            sps=self.task_rate(plan),
         )
         self._refresh()
+
+    def task_rate(self, plan) -> float:
+        """Control steps/s of one task since its work started (0 before it started)."""
+        t0 = self._task_t0.get(plan.store.task)
+        if t0 is None:
+            return 0.0
+        if len(plan.store.episodes) >= plan.target:  # finished: its rate stops at its last attempt
+            self._task_t1.setdefault(plan.store.task, time.monotonic())
+        t1 = self._task_t1.get(plan.store.task, time.monotonic())
+        return plan.result.steps / max(1e-9, t1 - t0)
 
     def _refresh(self) -> None:
         sps = self._steps / max(1e-9, time.monotonic() - self._t0)

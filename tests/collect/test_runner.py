@@ -346,3 +346,39 @@ def test_sigterm_stops_cleanly_and_commits(tmp_path):
     assert 1 <= n < 20 and not (ds_dir / JOURNAL).exists()  # what was saved got committed on the way out
     assert LeRobotDataset("dynagrasp/base-2", root=ds_dir).num_episodes == n
     assert_group_gone(p.pid)  # no worker left behind
+
+
+def test_rich_progress_times_each_task_from_its_own_start(monkeypatch):
+    """A task that starts late is timed from when its work started, not from the run's start."""
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from dynagrasp_data.collect import runner
+
+    clock = [100.0]
+    monkeypatch.setattr(runner.time, "monotonic", lambda: clock[0])
+
+    def plan(task):
+        return SimpleNamespace(store=SimpleNamespace(task=task, episodes=[]), target=2,
+                               result=SimpleNamespace(steps=0, attempts=0, failures=0))
+
+    a, b = plan("a"), plan("b")
+    prog = runner.RichProgress(console=Console(file=open(os.devnull, "w")))
+    prog.start([a, b])
+    try:
+        assert prog.task_rate(b) == 0.0  # not started
+        for p in (a, b):  # task a runs 100 -> 110 s, then task b 110 -> 115 s, 100 steps each
+            clock[0] += 5 if p is b else 10
+            p.result.steps, p.result.attempts = 100, 1
+            p.store.episodes.append(0)
+            prog.steps(p, 100)
+        assert prog.task_rate(a) == pytest.approx(100 / 15)  # a's clock still runs: 15 s since it began
+        assert prog.task_rate(b) == pytest.approx(100 / 5)  # b began when a's attempt ended, 5 s ago
+        assert prog.progress.tasks[prog._ids["b"]].started
+        b.store.episodes.append(1)
+        prog.update(b)  # b finished at 115 s: its rate no longer decays
+        clock[0] += 60
+        assert prog.task_rate(b) == pytest.approx(100 / 5)
+    finally:
+        prog.stop()

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The measured protocol of docs/results.md (issue 6) for one frozen base policy, stage by stage:
+#   collect demos -> [finetune-base, lerobot policies only] -> cache-chunks -> train DynaWM -> eval both arms at
+#   every latency -> report.
+# Every stage resumes: run the script again after an interruption (or on a bigger machine with the same W) and it
+# continues where it stopped; a finished stage costs a few seconds. Nothing here is smoke scale: on the 2-core CPU
+# machine the reactive base takes ~3 h at the defaults, ACT ~16 h (its ResNet-18 costs ~0.3 s per chunk on one
+# core); on one GPU both take well under an hour. Settings (environment variables):
+#   VLA=reactive|act|smolvla|...  CKPT=coarse|fine  TASKS=base,speed  DEMOS=20 (per task)  EPISODES=50 (per task)
+#   LATENCIES="0 3"  STEPS=600 (DynaWM optimiser steps)  BATCH=8  WORKERS=$(nproc)  DEVICE=cpu|cuda  W=outputs/measured
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
+VLA=${VLA:-reactive}
+CKPT=${CKPT:-coarse}
+TASKS=${TASKS:-base,speed}
+DEMOS=${DEMOS:-20}
+EPISODES=${EPISODES:-50}
+LATENCIES=${LATENCIES:-"0 3"}
+STEPS=${STEPS:-600}
+BATCH=${BATCH:-8}
+WORKERS=${WORKERS:-$(nproc)}
+DEVICE=${DEVICE:-cpu}
+W=${W:-outputs/measured}
+dg=.venv/bin/dynagrasp
+[ -x "$dg" ] || scripts/setup.sh
+tag="$VLA-$CKPT"
+run="$W/runs/$tag-full"
+stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
+
+stage "collect $DEMOS demonstrations per task of $TASKS"
+$dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$WORKERS" --root "$W/data"
+case "$VLA" in
+  reactive|expert|random) ;;  # built-in bases: nothing to fine-tune
+  *)
+    if [ ! -f "$W/checkpoints/$VLA/$CKPT/pretrained_model/config.json" ]; then
+      stage "finetune-base $VLA ($CKPT budget)"
+      $dg finetune-base --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --out "$W/checkpoints" --device "$DEVICE"
+    fi ;;
+esac
+stage "cache-chunks $tag"
+$dg cache-chunks --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --checkpoints "$W/checkpoints" \
+  --out "$W/caches"
+stage "train DynaWM (small, $STEPS steps x $BATCH) on $tag's chunks"
+resume=()
+if [ -f "$run/run.json" ] && [ -d "$run/checkpoints/last" ]; then resume=(--resume); else rm -rf "$run"; fi  # no checkpoint yet: start over
+$dg train --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --cache "$W/caches/$tag.zarr" --size small \
+  --steps "$STEPS" --batch-size "$BATCH" --val-every 200 --val-samples 128 --save-every 200 --num-workers 1 \
+  --out "$run" "${resume[@]}"
+for K in $LATENCIES; do
+  stage "eval $tag, both arms, $EPISODES episodes per task, latency $K"
+  $dg eval --vla "$VLA" --ckpt "$CKPT" --checkpoints "$W/checkpoints" --dynawm "$run" --also-base --task "$TASKS" \
+    --episodes "$EPISODES" --latency-steps "$K" --workers "$WORKERS" --device "$DEVICE" \
+    --out "$W/results/$tag-dynawm-K$K"
+  $dg report --results "$W/results/$tag-dynawm-K$K" --out "$W/report-$tag-K$K"
+done
+stage "done: tables in $W/report-$tag-K*/report.md"
