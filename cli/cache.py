@@ -32,6 +32,7 @@ def finetune_base(
     device: str = typer.Option("cpu", "--device"),
     policy_path: str = typer.Option(None, "--policy-path", help="register this checkpoint (dir or hub id) instead"),
     imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
+    save_every: int = typer.Option(None, "--save-every", help="checkpoint every N steps; a killed run resumes from the last"),
     overwrite: bool = typer.Option(False, "--overwrite"),
 ) -> None:
     """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
@@ -40,7 +41,7 @@ def finetune_base(
     try:
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
-                             imagenet_backbone=imagenet, overwrite=overwrite)
+                             imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None

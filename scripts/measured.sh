@@ -4,10 +4,11 @@
 #   every latency -> report.
 # Every stage resumes: run the script again after an interruption (or on a bigger machine with the same W) and it
 # continues where it stopped; a finished stage costs a few seconds. Nothing here is smoke scale: on the 2-core CPU
-# machine the reactive base takes ~3 h at the defaults, ACT ~16 h (its ResNet-18 costs ~0.3 s per chunk on one
-# core); on one GPU both take well under an hour. Settings (environment variables):
+# machine the reactive base takes ~2.5 h at the defaults, ACT ~6-7 h (its ResNet-18 costs 0.24 s per chunk on one
+# core, a fine-tune step of 8 samples 3 s); on one GPU both take well under an hour. Settings (environment variables):
 #   VLA=reactive|act|smolvla|...  CKPT=coarse|fine  TASKS=base,speed  DEMOS=20 (per task)  EPISODES=50 (per task)
 #   LATENCIES="0 3"  STEPS=600 (DynaWM optimiser steps)  BATCH=8  WORKERS=$(nproc)  DEVICE=cpu|cuda  W=outputs/measured
+#   FT_SAVE_EVERY=300 (fine-tune checkpoint interval: an ACT checkpoint with its optimiser state is ~0.6 GB)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
@@ -20,6 +21,7 @@ LATENCIES=${LATENCIES:-"0 3"}
 STEPS=${STEPS:-600}
 BATCH=${BATCH:-8}
 WORKERS=${WORKERS:-$(nproc)}
+FT_SAVE_EVERY=${FT_SAVE_EVERY:-300}
 DEVICE=${DEVICE:-cpu}
 W=${W:-outputs/measured}
 dg=.venv/bin/dynagrasp
@@ -35,7 +37,8 @@ case "$VLA" in
   *)
     if [ ! -f "$W/checkpoints/$VLA/$CKPT/pretrained_model/config.json" ]; then
       stage "finetune-base $VLA ($CKPT budget)"
-      $dg finetune-base --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --out "$W/checkpoints" --device "$DEVICE"
+      $dg finetune-base --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --out "$W/checkpoints" \
+        --device "$DEVICE" --save-every "$FT_SAVE_EVERY"  # a killed fine-tune resumes from its last checkpoint
     fi ;;
 esac
 stage "cache-chunks $tag"

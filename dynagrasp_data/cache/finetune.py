@@ -58,6 +58,7 @@ class FinetuneConfig:
     imagenet_backbone: bool = False  # ACT/Diffusion: start the ResNet from ImageNet weights (needs a download)
     extra_args: list[str] = field(default_factory=list)
     overwrite: bool = False
+    save_every: int | None = None  # lerobot checkpoint interval in steps (None: only the last); a killed run resumes
 
     def __post_init__(self) -> None:
         spec = BASE_POLICIES.get(self.vla)
@@ -70,6 +71,8 @@ class FinetuneConfig:
             raise ValueError(f"steps must be positive, got {self.steps}")
         if self.epochs is not None and self.epochs <= 0:
             raise ValueError(f"epochs must be positive, got {self.epochs}")
+        if self.save_every is not None and self.save_every <= 0:
+            raise ValueError(f"save_every must be positive, got {self.save_every}")
         self.root, self.out = Path(self.root), Path(self.out)
 
     @property
@@ -112,7 +115,7 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     cmd += [
         f"--dataset.repo_id={repo_id}", f"--dataset.root={ds_root}", f"--steps={steps}",
         f"--batch_size={cfg.batch_size}", f"--output_dir={run_dir}", "--policy.push_to_hub=false",
-        "--wandb.enable=false", f"--policy.device={cfg.device}", f"--save_freq={steps}",
+        "--wandb.enable=false", f"--policy.device={cfg.device}", f"--save_freq={min(steps, cfg.save_every or steps)}",
         f"--log_freq={max(1, min(100, steps // 10))}", f"--num_workers={cfg.num_workers}",
         *POLICY_FLAGS.get(spec.lerobot_type, []),
     ]
@@ -153,11 +156,22 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     repo_id, ds_root = merged_dataset(cfg.root, tasks)
     run_dir = dest / "run"
     cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
+    resumed_from = _resume_point(run_dir, cmd)
+    if resumed_from is None:
+        if run_dir.exists():  # a run killed before its first checkpoint: nothing in it to keep
+            shutil.rmtree(run_dir)
+        run_cmd = cmd
+    else:
+        # lerobot resumes from the checkpoint's own train config; only the step budget and intervals are passed again
+        keep = ("--steps=", "--save_freq=", "--log_freq=", "--policy.device=")
+        run_cmd = [*cmd[:3], f"--config_path={run_dir / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",
+                   "--resume=true", *(a for a in cmd[3:] if a.startswith(keep))]
     log(f"lerobot-train: {steps} steps x batch {cfg.batch_size} = {steps * cfg.batch_size / frames:.2f} epochs "
-        f"of {frames} frames ({len(tasks)} tasks)")
+        f"of {frames} frames ({len(tasks)} tasks)"
+        + (f"; resuming the interrupted run at step {resumed_from}" if resumed_from is not None else ""))
     log_path = dest / "train.log"
-    with log_path.open("w") as fh:
-        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env())
+    with log_path.open("a" if resumed_from is not None else "w") as fh:
+        proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env())
     if proc.returncode != 0:
         tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
         raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
@@ -169,10 +183,30 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         "epochs": steps * cfg.batch_size / frames, "budget_epochs": cfg.budget_epochs, "frames": frames,
         "datasets": [r.to_json() for r in refs], "train_dataset": str(ds_root), "device": cfg.device,
         "wall_time_s": round(time.time() - t0, 1), "last_loss": float(losses[-1]) if losses else None,
-        "hash": checkpoint_hash(model_dir), "action_key": ACTION,
+        "hash": checkpoint_hash(model_dir), "action_key": ACTION, "resumed_from_step": resumed_from,
     }
     (dest / "training_record.json").write_text(json.dumps(record, indent=2))
     return model_dir
+
+
+def _resume_point(run_dir: Path, cmd: list[str]) -> int | None:
+    """The step of the last checkpoint of an interrupted ``lerobot-train`` run in ``run_dir`` that this fine-tune
+    can continue, None when there is none. A checkpoint of another fine-tune (other dataset, batch size or policy
+    type) is refused, never resumed into or deleted."""
+    last = run_dir / "checkpoints" / "last"
+    config = last / "pretrained_model" / "train_config.json"
+    if not config.is_file():
+        return None
+    saved = json.loads(config.read_text())
+    wanted = dict(a[2:].split("=", 1) for a in cmd if a.startswith("--") and "=" in a)
+    have = {"dataset.repo_id": saved.get("dataset", {}).get("repo_id"), "batch_size": str(saved.get("batch_size")),
+            "policy.type": (saved.get("policy") or {}).get("type")}
+    differ = [k for k, v in have.items() if k in wanted and wanted[k] != v]
+    if differ:
+        raise FileExistsError(f"{run_dir} holds an interrupted fine-tune of another setting ({', '.join(differ)}); "
+                              "pass --overwrite to start over")
+    state = last / "training_state" / "training_step.json"
+    return int(json.loads(state.read_text())["step"]) if state.is_file() else int(last.resolve().name)
 
 
 def _offline_env() -> dict[str, str]:

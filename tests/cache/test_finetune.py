@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import pytest
 
@@ -34,3 +35,32 @@ def test_finetune_act_two_steps_through_lerobot_train(tiny_root, tmp_path):
     assert policy.hash == record["hash"]
     with pytest.raises(FileExistsError):
         run_finetune(cfg)
+
+
+@pytest.mark.slow
+def test_interrupted_finetune_resumes_from_its_last_checkpoint(tiny_root, tmp_path):
+    tiny = ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+            "--policy.n_decoder_layers=1"]
+    dest = tmp_path / "act" / "coarse"
+    (dest / "run").mkdir(parents=True)
+    (dest / "run" / "stray.txt").write_text("a run killed before its first checkpoint")
+    cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, batch_size=2, extra_args=tiny)
+    run_finetune(FinetuneConfig(**cfg, steps=2, save_every=1))  # the checkpoint-less run dir is replaced
+    assert not (dest / "run" / "stray.txt").exists()
+    assert sorted(p.name for p in (dest / "run" / "checkpoints").iterdir()) == ["000001", "000002", "last"]
+    # as if a 3-step run had been killed after its step-2 checkpoint: no final model, no record
+    shutil.rmtree(dest / "pretrained_model")
+    (dest / "training_record.json").unlink()
+    lines = []
+    model_dir = run_finetune(FinetuneConfig(**cfg, steps=3, save_every=1), log=lines.append)
+    assert "resuming the interrupted run at step 2" in lines[-1]
+    record = json.loads((dest / "training_record.json").read_text())
+    assert record["resumed_from_step"] == 2 and record["steps"] == 3
+    step = json.loads((dest / "run" / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
+    assert step["step"] == 3 and (dest / "run" / "checkpoints" / "000003").is_dir()
+    assert FrozenLeRobotPolicy(model_dir).hash == record["hash"]
+    # a checkpoint of another setting is refused, and kept
+    shutil.rmtree(model_dir)
+    with pytest.raises(FileExistsError, match="another setting.*batch_size"):
+        run_finetune(FinetuneConfig(**{**cfg, "batch_size": 4}, steps=4))
+    assert (dest / "run" / "checkpoints" / "000003").is_dir()
