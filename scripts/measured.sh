@@ -35,7 +35,7 @@ $dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$WORKERS" --root "$W/
 case "$VLA" in
   reactive|expert|random) ;;  # built-in bases: nothing to fine-tune
   *)
-    if [ ! -f "$W/checkpoints/$VLA/$CKPT/pretrained_model/config.json" ]; then
+    if [ ! -f "$W/checkpoints/$VLA/$CKPT/training_record.json" ]; then  # written last, after the model
       stage "finetune-base $VLA ($CKPT budget)"
       $dg finetune-base --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --out "$W/checkpoints" \
         --device "$DEVICE" --save-every "$FT_SAVE_EVERY"  # a killed fine-tune resumes from its last checkpoint
@@ -45,11 +45,15 @@ stage "cache-chunks $tag"
 $dg cache-chunks --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --checkpoints "$W/checkpoints" \
   --out "$W/caches"
 stage "train DynaWM (small, $STEPS steps x $BATCH) on $tag's chunks"
-resume=()
-if [ -f "$run/run.json" ] && [ -d "$run/checkpoints/last" ]; then resume=(--resume); else rm -rf "$run"; fi  # no checkpoint yet: start over
+resume=""
+if [ -f "$run/run.json" ] && [ -f "$run/checkpoints/last/training_state.pt" ]; then
+  resume=--resume
+elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
+  rm -rf "$run"  # a run killed before its first checkpoint: nothing in it to keep
+fi
 $dg train --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --cache "$W/caches/$tag.zarr" --size small \
   --steps "$STEPS" --batch-size "$BATCH" --val-every 200 --val-samples 128 --save-every 200 --num-workers 1 \
-  --out "$run" "${resume[@]}"
+  --out "$run" ${resume:+"$resume"}
 for K in $LATENCIES; do
   stage "eval $tag, both arms, $EPISODES episodes per task, latency $K"
   $dg eval --vla "$VLA" --ckpt "$CKPT" --checkpoints "$W/checkpoints" --dynawm "$run" --also-base --task "$TASKS" \

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -130,6 +131,8 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
 
     dest = checkpoint_dir(cfg.vla, cfg.ckpt, cfg.out)
     model_dir = dest / "pretrained_model"
+    if model_dir.exists() and not (dest / "training_record.json").is_file() and (dest / "run").is_dir():
+        shutil.rmtree(model_dir)  # a copy cut short before its record: made again from the run's checkpoint below
     if model_dir.exists() and not cfg.overwrite:
         raise FileExistsError(f"{model_dir} exists; pass --overwrite to replace it")
     if dest.exists() and cfg.overwrite:
@@ -156,57 +159,100 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     repo_id, ds_root = merged_dataset(cfg.root, tasks)
     run_dir = dest / "run"
     cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
-    resumed_from = _resume_point(run_dir, cmd)
-    if resumed_from is None:
+    setting = {"datasets": [r.to_json() for r in refs],  # what a resumed run must share (paths may move)
+               "command": [a for a in cmd[3:] if not a.startswith((*_RESUME_FLAGS, "--output_dir=", "--dataset.root="))]}
+    resume = _resume_checkpoint(run_dir, cmd, setting, steps)
+    if resume is None:
         if run_dir.exists():  # a run killed before its first checkpoint: nothing in it to keep
             shutil.rmtree(run_dir)
         run_cmd = cmd
     else:
-        # lerobot resumes from the checkpoint's own train config; only the step budget and intervals are passed again
-        keep = ("--steps=", "--save_freq=", "--log_freq=", "--policy.device=")
-        run_cmd = [*cmd[:3], f"--config_path={run_dir / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}",
-                   "--resume=true", *(a for a in cmd[3:] if a.startswith(keep))]
+        # lerobot resumes from the checkpoint's own train config; the step budget, intervals, device and paths
+        # are passed again (the paths so that a moved output tree resumes where it now is)
+        run_cmd = [*cmd[:3], f"--config_path={resume[1] / 'pretrained_model' / 'train_config.json'}", "--resume=true",
+                   *(a for a in cmd[3:] if a.startswith((*_RESUME_FLAGS, "--output_dir=", "--dataset.root=")))]
+    resumed_from = None if resume is None else resume[0]
     log(f"lerobot-train: {steps} steps x batch {cfg.batch_size} = {steps * cfg.batch_size / frames:.2f} epochs "
         f"of {frames} frames ({len(tasks)} tasks)"
         + (f"; resuming the interrupted run at step {resumed_from}" if resumed_from is not None else ""))
     log_path = dest / "train.log"
-    with log_path.open("a" if resumed_from is not None else "w") as fh:
-        proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env())
-    if proc.returncode != 0:
-        tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
-        raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
-    last = run_dir / "checkpoints" / "last" / "pretrained_model"
-    shutil.copytree(last.resolve(), model_dir)
+    if resumed_from != steps:  # a run killed after its last checkpoint only needs the copy below
+        with log_path.open("a" if resume is not None else "w") as fh:
+            proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env())
+        if proc.returncode != 0:
+            tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
+            raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
+        (run_dir / SETTING_FILE).write_text(json.dumps(setting, indent=2))
+    done = _last_checkpoint(run_dir)
+    if done is None or done[0] != steps:
+        raise RuntimeError(f"lerobot-train ended without a checkpoint at step {steps} in {run_dir / 'checkpoints'} "
+                           f"(last: {None if done is None else done[0]}); log {log_path}")
+    tmp = dest / ".pretrained_model.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(done[1] / "pretrained_model", tmp)
+    os.replace(tmp, model_dir)  # the model appears whole or not at all
     losses = re.findall(r"loss:([0-9.]+)", log_path.read_text())
     record = {
         "vla": cfg.vla, "ckpt": cfg.ckpt, "command": cmd, "steps": steps, "batch_size": cfg.batch_size,
         "epochs": steps * cfg.batch_size / frames, "budget_epochs": cfg.budget_epochs, "frames": frames,
         "datasets": [r.to_json() for r in refs], "train_dataset": str(ds_root), "device": cfg.device,
-        "wall_time_s": round(time.time() - t0, 1), "last_loss": float(losses[-1]) if losses else None,
+        "wall_time_s": round(time.time() - t0, 1),  # this invocation's; a resumed run's earlier time is not in it
+        "last_loss": float(losses[-1]) if losses else None,
         "hash": checkpoint_hash(model_dir), "action_key": ACTION, "resumed_from_step": resumed_from,
     }
     (dest / "training_record.json").write_text(json.dumps(record, indent=2))
     return model_dir
 
 
-def _resume_point(run_dir: Path, cmd: list[str]) -> int | None:
-    """The step of the last checkpoint of an interrupted ``lerobot-train`` run in ``run_dir`` that this fine-tune
-    can continue, None when there is none. A checkpoint of another fine-tune (other dataset, batch size or policy
-    type) is refused, never resumed into or deleted."""
-    last = run_dir / "checkpoints" / "last"
-    config = last / "pretrained_model" / "train_config.json"
-    if not config.is_file():
+#: lerobot-train flags a resumed run may change: the step budget (a longer run continues a shorter one), the
+#: checkpoint and log intervals, the device.
+_RESUME_FLAGS = ("--steps=", "--save_freq=", "--log_freq=", "--policy.device=")
+#: Written into the run directory: the datasets (with fingerprints) and flags a resumed run must share.
+SETTING_FILE = "dynagrasp_setting.json"
+
+
+def _last_checkpoint(run_dir: Path) -> tuple[int, Path] | None:
+    """(step, directory) of the newest complete ``lerobot-train`` checkpoint in ``run_dir``, None when there is
+    none. Complete: its train config and training step are written. ``checkpoints/last`` is not trusted alone
+    (lerobot re-points it by unlink + symlink, so a kill can leave it missing)."""
+    found = []
+    for d in (run_dir / "checkpoints").glob("[0-9]*"):
+        state = d / "training_state" / "training_step.json"
+        if d.is_dir() and state.is_file() and (d / "pretrained_model" / "train_config.json").is_file():
+            try:
+                found.append((int(json.loads(state.read_text())["step"]), d.resolve()))
+            except (ValueError, KeyError, json.JSONDecodeError):
+                continue
+    return max(found) if found else None
+
+
+def _resume_checkpoint(run_dir: Path, cmd: list[str], setting: dict, steps: int) -> tuple[int, Path] | None:
+    """(step, checkpoint directory) of an interrupted ``lerobot-train`` run in ``run_dir`` that this fine-tune
+    can continue, None when there is no checkpoint. A run of another setting (other datasets or their content,
+    batch size, policy, flags) or one already past ``steps`` is refused, never resumed into or deleted."""
+    last = _last_checkpoint(run_dir)
+    if last is None:
         return None
-    saved = json.loads(config.read_text())
-    wanted = dict(a[2:].split("=", 1) for a in cmd if a.startswith("--") and "=" in a)
-    have = {"dataset.repo_id": saved.get("dataset", {}).get("repo_id"), "batch_size": str(saved.get("batch_size")),
-            "policy.type": (saved.get("policy") or {}).get("type")}
-    differ = [k for k, v in have.items() if k in wanted and wanted[k] != v]
+    step, ckpt = last
+    saved_setting = run_dir / SETTING_FILE
+    if saved_setting.is_file():
+        theirs = json.loads(saved_setting.read_text())
+        differ = ["datasets"] if theirs.get("datasets") != setting["datasets"] else []
+        differ += sorted({a.split("=", 1)[0].lstrip("-") for a in set(theirs.get("command", [])) ^ set(setting["command"])})
+    else:  # written after the first invocation ends; before that, compare what lerobot saved
+        saved = json.loads((ckpt / "pretrained_model" / "train_config.json").read_text())
+        wanted = dict(a[2:].split("=", 1) for a in cmd if a.startswith("--") and "=" in a)
+        have = {"dataset.repo_id": saved.get("dataset", {}).get("repo_id"), "batch_size": str(saved.get("batch_size")),
+                "policy.type": (saved.get("policy") or {}).get("type")}
+        differ = [k for k, v in have.items() if k in wanted and wanted[k] != v]
     if differ:
         raise FileExistsError(f"{run_dir} holds an interrupted fine-tune of another setting ({', '.join(differ)}); "
                               "pass --overwrite to start over")
-    state = last / "training_state" / "training_step.json"
-    return int(json.loads(state.read_text())["step"]) if state.is_file() else int(last.resolve().name)
+    if step > steps:
+        raise FileExistsError(f"{run_dir} holds a fine-tune already at step {step}, past the {steps} asked for; "
+                              "pass --overwrite to start over, or ask for at least that many steps")
+    return step, ckpt
 
 
 def _offline_env() -> dict[str, str]:

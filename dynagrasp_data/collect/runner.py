@@ -589,6 +589,7 @@ def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, p
                 if plan is None:
                     break
                 pool.submit(plan.store.task, plan.take_seed())
+                progress.dispatched(plan)
             msg = pool.get(timeout=0.5)
             if msg is None:
                 continue
@@ -659,6 +660,7 @@ def _run_teleop(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, pro
 # ---------------------------------------------------------------------------------------------- progress
 class NullProgress:
     def start(self, plans) -> None: ...
+    def dispatched(self, plan) -> None: ...  # an attempt of ``plan``'s task was handed to a worker
     def steps(self, plan, n: int) -> None: ...
     def update(self, plan) -> None: ...
     def stop(self) -> None: ...
@@ -684,12 +686,11 @@ class RichProgress(NullProgress):
         self._ids: dict[str, Any] = {}
         self._t0 = time.monotonic()
         self._steps = 0
-        # A task's clock (its bar's elapsed time, ETA and steps/s) starts when its work starts, not when the run
-        # does: tasks run one after another, so timing them from the run's start made later tasks look ever slower.
-        # Its start is taken as the previous finished attempt of any task (when a worker became free for it).
+        # A task's clock (its bar's elapsed time, ETA and steps/s) starts when its first attempt is handed to a
+        # worker, not when the run does: tasks run one after another, so timing them from the run's start made
+        # later tasks look ever slower. Where no dispatch is reported (teleop), its first finished attempt starts it.
         self._task_t0: dict[str, float] = {}
         self._task_t1: dict[str, float] = {}  # when a task finished
-        self._last_event = self._t0
 
     def start(self, plans) -> None:
         self._t0 = time.monotonic()
@@ -703,17 +704,22 @@ class RichProgress(NullProgress):
         self._plans = plans
         self.progress.start()
 
+    def dispatched(self, plan) -> None:
+        self._start_clock(plan.store.task)
+
+    def _start_clock(self, task: str) -> None:
+        if task not in self._task_t0:
+            self._task_t0[task] = time.monotonic()
+            self.progress.start_task(self._ids[task])
+
     def steps(self, plan, n: int) -> None:
         self._steps += n
         self.update(plan)
-        self._last_event = time.monotonic()
 
     def update(self, plan) -> None:
         r = plan.result
         task = plan.store.task
-        if task not in self._task_t0:
-            self._task_t0[task] = self._last_event
-            self.progress.start_task(self._ids[task])
+        self._start_clock(task)
         self.progress.update(
             self._ids[task],
             completed=min(plan.target, len(plan.store.episodes)),

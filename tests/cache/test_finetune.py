@@ -5,7 +5,7 @@ import pytest
 
 from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
 from dynagrasp_data.cache.finetune import FinetuneConfig, lerobot_train_command, run_finetune
-from dynagrasp_data.cache.policies import resolve_policy_path
+from dynagrasp_data.cache.policies import checkpoint_hash, resolve_policy_path
 
 
 def test_epoch_budgets_follow_the_paper():
@@ -59,8 +59,15 @@ def test_interrupted_finetune_resumes_from_its_last_checkpoint(tiny_root, tmp_pa
     step = json.loads((dest / "run" / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
     assert step["step"] == 3 and (dest / "run" / "checkpoints" / "000003").is_dir()
     assert FrozenLeRobotPolicy(model_dir).hash == record["hash"]
+    # killed after the final copy, before the record: the model is made again from the step-3 checkpoint
+    (dest / "training_record.json").unlink()
+    run_finetune(FinetuneConfig(**cfg, steps=3, save_every=1), log=lines.append)
+    assert json.loads((dest / "training_record.json").read_text())["resumed_from_step"] == 3
+    assert checkpoint_hash(model_dir) == record["hash"]
     # a checkpoint of another setting is refused, and kept
     shutil.rmtree(model_dir)
     with pytest.raises(FileExistsError, match="another setting.*batch_size"):
         run_finetune(FinetuneConfig(**{**cfg, "batch_size": 4}, steps=4))
+    with pytest.raises(FileExistsError, match="already at step 3, past the 2"):
+        run_finetune(FinetuneConfig(**cfg, steps=2))
     assert (dest / "run" / "checkpoints" / "000003").is_dir()

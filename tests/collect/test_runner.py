@@ -369,12 +369,13 @@ def test_rich_progress_times_each_task_from_its_own_start(monkeypatch):
     try:
         assert prog.task_rate(b) == 0.0  # not started
         for p in (a, b):  # task a runs 100 -> 110 s, then task b 110 -> 115 s, 100 steps each
+            prog.dispatched(p)
             clock[0] += 5 if p is b else 10
             p.result.steps, p.result.attempts = 100, 1
             p.store.episodes.append(0)
             prog.steps(p, 100)
         assert prog.task_rate(a) == pytest.approx(100 / 15)  # a's clock still runs: 15 s since it began
-        assert prog.task_rate(b) == pytest.approx(100 / 5)  # b began when a's attempt ended, 5 s ago
+        assert prog.task_rate(b) == pytest.approx(100 / 5)  # b began when its first attempt was dispatched
         assert prog.progress.tasks[prog._ids["b"]].started
         b.store.episodes.append(1)
         prog.update(b)  # b finished at 115 s: its rate no longer decays
