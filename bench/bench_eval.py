@@ -1,10 +1,13 @@
 """Closed-loop evaluation speed: episodes/s of the reactive base alone and with DynaWM, and DynaWM's share of the loop.
 
-Three loops over the same episodes (tasks x seeds, the reactive ``coarse`` base, M = 5 actions per chunk), run
-interleaved episode by episode so that load from other jobs hits all three alike:
+Four loops over the same episodes (tasks x seeds, the reactive ``coarse`` base, M = 5 actions per chunk), run
+interleaved episode by episode so that load from other jobs hits all four alike:
 
   base          the base policy alone; nothing reads pixels, so the env does not render (the eval job's fast path)
-  base+render   the same, rendering the three views every step (what a lerobot base policy or DynaWM needs)
+  base+views    the same, rendering the three views only for the observations a chunk is planned from (what the
+                base arm of a lerobot base policy costs in ``dynagrasp eval``)
+  base+frames   rendering the three views every step (what DynaWM's 5-frame history or a rollout video needs;
+                the base arm of a lerobot base cost this before the loop rendered only where it plans)
   base+dynawm   with a DynaWM of ``--size`` (random weights, fitted normalisers: the cost, not the skill), which
                 reads the last 5 frames of the three views at every replanning point
 
@@ -60,7 +63,8 @@ def main() -> None:
     tasks = args.tasks.split(",")
     envs = {t: make_env(t, render_images=False, max_steps=args.max_steps or None) for t in tasks}
     base = ReactiveBase(0.01)
-    arms = {"base": (False, None), "base+render": (True, None), "base+dynawm": (True, regen)}
+    arms = {"base": (False, None, None), "base+views": (True, None, None),
+            "base+frames": (True, None, lambda obs, info: None), "base+dynawm": (True, regen, None)}
     eps: dict[str, list] = {a: [] for a in arms}  # per episode: (wall s, steps, chunks, base s, DynaWM s, success)
     for t in tasks:  # warm-up: renderer contexts, torch kernels
         envs[t].render_images = True
@@ -69,10 +73,10 @@ def main() -> None:
     for t in tasks:
         for i in range(args.episodes):
             seed = EVAL_SEEDS.start + 1 + i
-            for arm, (render, rg) in arms.items():
+            for arm, (render, rg, on_frame) in arms.items():
                 envs[t].render_images = render
                 t0 = time.perf_counter()
-                r = run_episode(envs[t], base, seed, loop, rg)
+                r = run_episode(envs[t], base, seed, loop, rg, on_frame=on_frame)
                 eps[arm].append((time.perf_counter() - t0, r.steps, r.chunks, r.base_ms * r.chunks / 1e3,
                                  (r.dynawm_ms or 0.0) * r.chunks / 1e3, r.success))
     total = time.perf_counter() - t_all
@@ -101,8 +105,10 @@ def main() -> None:
         return med([x / y for x, y in zip(per_step[a], per_step[b], strict=True)])
 
     print(f"per step (median over paired episodes): base+dynawm / base = {ratio('base+dynawm', 'base'):.1f}x, "
-          f"base+dynawm / base+render = {ratio('base+dynawm', 'base+render'):.2f}x, "
-          f"rendering: base+render / base = {ratio('base+render', 'base'):.1f}x")
+          f"base+dynawm / base+frames = {ratio('base+dynawm', 'base+frames'):.2f}x, "
+          f"rendering every step: base+frames / base = {ratio('base+frames', 'base'):.1f}x, "
+          f"only where it plans: base+views / base = {ratio('base+views', 'base'):.1f}x "
+          f"(base+frames / base+views = {ratio('base+frames', 'base+views'):.2f}x)")
     chunk_ms = med([1e3 * r[4] / r[2] for r in eps["base+dynawm"]])
     budget = args.n_action_steps * 1000 / FPS
     print(f"DynaWM {chunk_ms:.0f} ms per chunk against the {budget:.0f} ms its {args.n_action_steps} executed actions "

@@ -33,6 +33,7 @@ def finetune_base(
     policy_path: str = typer.Option(None, "--policy-path", help="register this checkpoint (dir or hub id) instead"),
     imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
     save_every: int = typer.Option(None, "--save-every", help="checkpoint every N steps; a killed run resumes from the last"),
+    num_workers: int = typer.Option(0, "--num-workers", help="lerobot-train data-loading workers (raise on a GPU machine)"),
     overwrite: bool = typer.Option(False, "--overwrite"),
 ) -> None:
     """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
@@ -41,7 +42,8 @@ def finetune_base(
     try:
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
-                             imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every)
+                             imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
+                             num_workers=num_workers)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None

@@ -74,6 +74,8 @@ class FinetuneConfig:
             raise ValueError(f"epochs must be positive, got {self.epochs}")
         if self.save_every is not None and self.save_every <= 0:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         self.root, self.out = Path(self.root), Path(self.out)
 
     @property
@@ -159,9 +161,12 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     repo_id, ds_root = merged_dataset(cfg.root, tasks)
     run_dir = dest / "run"
     cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
-    setting = {"datasets": [r.to_json() for r in refs],  # what a resumed run must share (paths may move)
+    setting = {"datasets": [{k: v for k, v in r.to_json().items() if k != "root"} for r in refs],  # (trees may move)
                "command": [a for a in cmd[3:] if not a.startswith((*_RESUME_FLAGS, "--output_dir=", "--dataset.root="))]}
-    resume = _resume_checkpoint(run_dir, cmd, setting, steps)
+    setting_file = dest / SETTING_FILE
+    resume = _resume_checkpoint(run_dir, setting_file, cmd, setting, steps)
+    # written before lerobot-train starts, so that a run killed at any point is checked against it when resumed
+    setting_file.write_text(json.dumps(setting, indent=2))
     if resume is None:
         if run_dir.exists():  # a run killed before its first checkpoint: nothing in it to keep
             shutil.rmtree(run_dir)
@@ -182,7 +187,6 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         if proc.returncode != 0:
             tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
             raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
-        (run_dir / SETTING_FILE).write_text(json.dumps(setting, indent=2))
     done = _last_checkpoint(run_dir)
     if done is None or done[0] != steps:
         raise RuntimeError(f"lerobot-train ended without a checkpoint at step {steps} in {run_dir / 'checkpoints'} "
@@ -206,10 +210,11 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
 
 
 #: lerobot-train flags a resumed run may change: the step budget (a longer run continues a shorter one), the
-#: checkpoint and log intervals, the device.
-_RESUME_FLAGS = ("--steps=", "--save_freq=", "--log_freq=", "--policy.device=")
-#: Written into the run directory: the datasets (with fingerprints) and flags a resumed run must share.
-SETTING_FILE = "dynagrasp_setting.json"
+#: checkpoint and log intervals, the device, the data-loading workers.
+_RESUME_FLAGS = ("--steps=", "--save_freq=", "--log_freq=", "--policy.device=", "--num_workers=")
+#: Written beside the run directory before lerobot-train starts: the datasets (with fingerprints) and the flags a
+#: resumed run must share.
+SETTING_FILE = "run_setting.json"
 
 
 def _last_checkpoint(run_dir: Path) -> tuple[int, Path] | None:
@@ -227,7 +232,8 @@ def _last_checkpoint(run_dir: Path) -> tuple[int, Path] | None:
     return max(found) if found else None
 
 
-def _resume_checkpoint(run_dir: Path, cmd: list[str], setting: dict, steps: int) -> tuple[int, Path] | None:
+def _resume_checkpoint(run_dir: Path, setting_file: Path, cmd: list[str], setting: dict,
+                       steps: int) -> tuple[int, Path] | None:
     """(step, checkpoint directory) of an interrupted ``lerobot-train`` run in ``run_dir`` that this fine-tune
     can continue, None when there is no checkpoint. A run of another setting (other datasets or their content,
     batch size, policy, flags) or one already past ``steps`` is refused, never resumed into or deleted."""
@@ -235,12 +241,12 @@ def _resume_checkpoint(run_dir: Path, cmd: list[str], setting: dict, steps: int)
     if last is None:
         return None
     step, ckpt = last
-    saved_setting = run_dir / SETTING_FILE
-    if saved_setting.is_file():
-        theirs = json.loads(saved_setting.read_text())
+    if setting_file.is_file():
+        theirs = json.loads(setting_file.read_text())
         differ = ["datasets"] if theirs.get("datasets") != setting["datasets"] else []
-        differ += sorted({a.split("=", 1)[0].lstrip("-") for a in set(theirs.get("command", [])) ^ set(setting["command"])})
-    else:  # written after the first invocation ends; before that, compare what lerobot saved
+        their_cmd = {a for a in theirs.get("command", []) if not a.startswith(_RESUME_FLAGS)}
+        differ += sorted({a.split("=", 1)[0].lstrip("-") for a in their_cmd ^ set(setting["command"])})
+    else:  # a run started before the setting was recorded: compare what lerobot saved
         saved = json.loads((ckpt / "pretrained_model" / "train_config.json").read_text())
         wanted = dict(a[2:].split("=", 1) for a in cmd if a.startswith("--") and "=" in a)
         have = {"dataset.repo_id": saved.get("dataset", {}).get("repo_id"), "batch_size": str(saved.get("batch_size")),

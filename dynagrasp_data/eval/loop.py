@@ -236,6 +236,10 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
     base_s, dynawm_s = [], []
     gripper = 0.0
     done = False
+    # when only the base reads pixels (no DynaWM history, no video), the three views are rendered only for the
+    # observations a chunk is planned from: rendering (~10 ms a step on CPU) does not touch the physics, so the
+    # episode is the same step for step
+    sparse = env.render_images and history is None and on_frame is None
     while not done:
         t0 = time.perf_counter()
         chunk = base.chunk(env, obs, info)  # (1, H, 7)
@@ -249,6 +253,8 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
         n_chunk = 0
         for k, a in enumerate(plan):
             a = np.asarray(a, np.float32)
+            if sparse:
+                env.render_images = k == len(plan) - 1  # the next chunk is planned from this step's observation
             obs, _, terminated, truncated, info = env.step(a)
             executed.append(a)
             gripper = float(np.clip(a[6], 0.0, 1.0))
@@ -261,6 +267,8 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
                 done = True
                 break
         base.advance(n_chunk)
+    if sparse:
+        env.render_images = True
     return EpisodeResult(
         task=env.spec_task.name,
         family=env.spec_task.family,

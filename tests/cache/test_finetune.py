@@ -1,5 +1,6 @@
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -71,3 +72,58 @@ def test_interrupted_finetune_resumes_from_its_last_checkpoint(tiny_root, tmp_pa
     with pytest.raises(FileExistsError, match="already at step 3, past the 2"):
         run_finetune(FinetuneConfig(**cfg, steps=2))
     assert (dest / "run" / "checkpoints" / "000003").is_dir()
+
+
+class _FakeLerobotTrain:
+    """Stands in for the lerobot-train subprocess: writes the checkpoint of step ``step`` and exits ``rc``
+    (-9: killed by SIGKILL, as when a session or an OOM killer stops a multi-hour fine-tune)."""
+
+    def __init__(self, step: int, rc: int):
+        self.step, self.rc, self.commands = step, rc, []
+
+    def __call__(self, cmd, stdout, stderr, env):
+        import subprocess
+
+        self.commands.append(cmd)
+        run_dir = next(a.split("=", 1)[1] for a in cmd if a.startswith("--output_dir="))
+        ckpt = Path(run_dir) / "checkpoints" / f"{self.step:06d}"
+        (ckpt / "training_state").mkdir(parents=True)
+        (ckpt / "training_state" / "training_step.json").write_text(json.dumps({"step": self.step}))
+        (ckpt / "pretrained_model").mkdir()
+        (ckpt / "pretrained_model" / "train_config.json").write_text(json.dumps({"batch_size": 2}))
+        (ckpt / "pretrained_model" / "model.safetensors").write_bytes(bytes([self.step]) * 16)
+        stdout.write(f"step:{self.step} loss:0.5\n")
+        return subprocess.CompletedProcess(cmd, self.rc)
+
+
+def test_a_killed_finetune_is_checked_against_its_setting_and_resumed(tiny_root, tmp_path, monkeypatch):
+    import dynagrasp_data.cache.finetune as ft
+
+    cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, batch_size=2, steps=2,
+               save_every=1)
+    killed = _FakeLerobotTrain(step=1, rc=-9)
+    monkeypatch.setattr(ft.subprocess, "run", killed)
+    with pytest.raises(RuntimeError, match="exit -9"):
+        run_finetune(FinetuneConfig(**cfg))
+    dest = tmp_path / "act" / "coarse"
+    assert not (dest / "pretrained_model").exists() and not (dest / "training_record.json").exists()
+    setting = json.loads((dest / ft.SETTING_FILE).read_text())  # recorded before the run started
+    assert "--batch_size=2" in setting["command"] and setting["datasets"][0]["name"] == "base-2"
+    # another batch size is refused, and the killed run is kept
+    with pytest.raises(FileExistsError, match="another setting.*batch_size"):
+        run_finetune(FinetuneConfig(**{**cfg, "batch_size": 4}))
+    assert (dest / "run" / "checkpoints" / "000001").is_dir()
+    # the same setting with more data-loading workers resumes from step 1 through lerobot's own --resume
+    finish = _FakeLerobotTrain(step=2, rc=0)
+    monkeypatch.setattr(ft.subprocess, "run", finish)
+    lines = []
+    model_dir = run_finetune(FinetuneConfig(**cfg, num_workers=2), log=lines.append)
+    (cmd,) = finish.commands
+    assert "--resume=true" in cmd and "--num_workers=2" in cmd
+    assert any(a.startswith("--config_path=") and "000001" in a for a in cmd)
+    assert "resuming the interrupted run at step 1" in lines[0]
+    record = json.loads((dest / "training_record.json").read_text())
+    assert record["resumed_from_step"] == 1 and record["last_loss"] == 0.5
+    assert (model_dir / "model.safetensors").read_bytes() == bytes([2]) * 16  # the step-2 model, not step 1's
+    with pytest.raises(ValueError, match="num_workers"):
+        FinetuneConfig(vla="act", ckpt="coarse", num_workers=-1)

@@ -131,6 +131,48 @@ def test_lerobot_base_executes_the_policy_chunk_of_the_current_observation(env_c
     np.testing.assert_array_equal(run_episode(env, base, SEED, LoopConfig(n_action_steps=5)).actions, r.actions)
 
 
+class _Seeing:
+    """Wraps a base and keeps the pixels of every observation it plans from."""
+
+    def __init__(self, base):
+        self.base, self.needs_images, self.seen = base, base.needs_images, []
+
+    def reset(self, env, seed):
+        self.seen = []
+        self.base.reset(env, seed)
+
+    def chunk(self, env, obs, info):
+        self.seen.append({c: v.copy() for c, v in obs["pixels"].items()})
+        return self.base.chunk(env, obs, info)
+
+    def advance(self, n):
+        self.base.advance(n)
+
+
+@pytest.mark.parametrize("latency", [0, 2])
+def test_base_arm_renders_only_where_it_plans_and_runs_the_same_episode(env_cache, tmp_path, latency, monkeypatch):
+    from dynagrasp_data.eval.bases import resolve_base
+
+    base = _Seeing(resolve_base("act", "coarse", policy_path=save_tiny_act(tmp_path / "act")).build())
+    env = env_cache("speed-2", render_images=True, max_steps=23)
+    cfg = LoopConfig(n_action_steps=4, latency_steps=latency)
+    dense = run_episode(env, base, SEED, cfg, on_frame=lambda obs, info: None)  # a video reads every frame
+    dense_seen = base.seen
+    renders = []
+    render_camera = type(env).render_camera
+    monkeypatch.setattr(type(env), "render_camera", lambda self, cam: renders.append(cam) or render_camera(self, cam))
+    sparse = run_episode(env, base, SEED, cfg)
+    np.testing.assert_array_equal(sparse.actions, dense.actions)
+    assert (sparse.steps, sparse.success, sparse.chunks) == (dense.steps, dense.success, dense.chunks)
+    assert len(base.seen) == len(dense_seen) == sparse.chunks
+    for mine, theirs in zip(base.seen, dense_seen, strict=True):  # the base saw real, identical views
+        for c in mine:
+            assert mine[c].any()
+            np.testing.assert_array_equal(mine[c], theirs[c])
+    assert len(renders) == 3 * sparse.chunks  # the reset's observation, then one per replanning point
+    assert env.render_images
+
+
 def test_lerobot_batch_layout():
     obs = {"pixels": {c: np.full((256, 256, 3), 255, np.uint8) for c in ("front", "side", "wrist")},
            "agent_pos": np.arange(9, dtype=np.float32)}
