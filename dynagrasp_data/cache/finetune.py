@@ -86,6 +86,11 @@ class FinetuneConfig:
         return spec.coarse_epochs if self.ckpt == "coarse" else spec.fine_epochs
 
 
+def _content(ref) -> dict:
+    """A dataset reference without where it lies."""
+    return {k: v for k, v in ref.to_json().items() if k != "root"}
+
+
 def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
     """(repo_id, root) of one dataset holding ``tasks``: the task's own for one, an aggregate for several."""
     if len(tasks) == 1:
@@ -93,7 +98,9 @@ def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
     from lerobot.datasets.aggregate import aggregate_datasets
 
     refs = dataset_refs(root, tasks)
-    key = hashlib.sha256(json.dumps([r.to_json() for r in refs], sort_keys=True).encode()).hexdigest()[:16]
+    # named by the sources' content, not their paths: a moved tree keeps its merged dataset's repo id (and so a
+    # killed fine-tune on it can resume)
+    key = hashlib.sha256(json.dumps([_content(r) for r in refs], sort_keys=True).encode()).hexdigest()[:16]
     target = root / "_merged" / key
     if not (target / "meta" / "info.json").is_file():
         if target.exists():
@@ -161,7 +168,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     repo_id, ds_root = merged_dataset(cfg.root, tasks)
     run_dir = dest / "run"
     cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
-    setting = {"datasets": [{k: v for k, v in r.to_json().items() if k != "root"} for r in refs],  # (trees may move)
+    setting = {"datasets": [_content(r) for r in refs],  # what a resumed run must share (trees may move)
                "command": [a for a in cmd[3:] if not a.startswith((*_RESUME_FLAGS, "--output_dir=", "--dataset.root="))]}
     setting_file = dest / SETTING_FILE
     resume = _resume_checkpoint(run_dir, setting_file, cmd, setting, steps)

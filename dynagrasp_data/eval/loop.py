@@ -240,35 +240,37 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
     # observations a chunk is planned from: rendering (~10 ms a step on CPU) does not touch the physics, so the
     # episode is the same step for step
     sparse = env.render_images and history is None and on_frame is None
-    while not done:
-        t0 = time.perf_counter()
-        chunk = base.chunk(env, obs, info)  # (1, H, 7)
-        base_s.append(time.perf_counter() - t0)
-        if regenerator is not None:
+    try:
+        while not done:
             t0 = time.perf_counter()
-            video = history.video() if history is not None else None
-            chunk = regenerator.regenerate(chunk, video, obs["agent_pos"])  # (1, H, 7)
-            dynawm_s.append(time.perf_counter() - t0)
-        plan = [hold(gripper)] * cfg.latency_steps + list(chunk[0, : cfg.n_action_steps])
-        n_chunk = 0
-        for k, a in enumerate(plan):
-            a = np.asarray(a, np.float32)
-            if sparse:
-                env.render_images = k == len(plan) - 1  # the next chunk is planned from this step's observation
-            obs, _, terminated, truncated, info = env.step(a)
-            executed.append(a)
-            gripper = float(np.clip(a[6], 0.0, 1.0))
-            n_chunk += k >= cfg.latency_steps
-            if history is not None:
-                history.push(obs)
-            if on_frame is not None:
-                on_frame(obs, info)
-            if terminated or truncated:
-                done = True
-                break
-        base.advance(n_chunk)
-    if sparse:
-        env.render_images = True
+            chunk = base.chunk(env, obs, info)  # (1, H, 7)
+            base_s.append(time.perf_counter() - t0)
+            if regenerator is not None:
+                t0 = time.perf_counter()
+                video = history.video() if history is not None else None
+                chunk = regenerator.regenerate(chunk, video, obs["agent_pos"])  # (1, H, 7)
+                dynawm_s.append(time.perf_counter() - t0)
+            plan = [hold(gripper)] * cfg.latency_steps + list(chunk[0, : cfg.n_action_steps])
+            n_chunk = 0
+            for k, a in enumerate(plan):
+                a = np.asarray(a, np.float32)
+                if sparse:
+                    env.render_images = k == len(plan) - 1  # the next chunk is planned from this step's observation
+                obs, _, terminated, truncated, info = env.step(a)
+                executed.append(a)
+                gripper = float(np.clip(a[6], 0.0, 1.0))
+                n_chunk += k >= cfg.latency_steps
+                if history is not None:
+                    history.push(obs)
+                if on_frame is not None:
+                    on_frame(obs, info)
+                if terminated or truncated:
+                    done = True
+                    break
+            base.advance(n_chunk)
+    finally:
+        if sparse:
+            env.render_images = True
     return EpisodeResult(
         task=env.spec_task.name,
         family=env.spec_task.family,

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
-from dynagrasp_data.cache.finetune import FinetuneConfig, lerobot_train_command, run_finetune
+from dynagrasp_data.cache.finetune import FinetuneConfig, lerobot_train_command, merged_dataset, run_finetune
 from dynagrasp_data.cache.policies import checkpoint_hash, resolve_policy_path
 
 
@@ -31,6 +31,11 @@ def test_finetune_act_two_steps_through_lerobot_train(tiny_root, tmp_path):
     record = json.loads((tmp_path / "act" / "coarse" / "training_record.json").read_text())
     assert record["steps"] == 2 and record["frames"] > 100 and len(record["datasets"]) == 2
     assert (tiny_root / "_merged").is_dir()  # two tasks were merged for lerobot-train
+    moved = tmp_path / "moved"  # the same datasets elsewhere merge under the same repo id (a killed run resumes)
+    for t in ("base-2", "speed-1"):
+        shutil.copytree(tiny_root / t, moved / t)
+    repo_id, merged_root = merged_dataset(moved, ["base-2", "speed-1"])
+    assert f"--dataset.repo_id={repo_id}" in record["command"] and merged_root.parent == moved / "_merged"
     assert resolve_policy_path("act", "coarse", root=tmp_path) == model_dir
     policy = FrozenLeRobotPolicy(model_dir)
     assert policy.hash == record["hash"]

@@ -172,6 +172,16 @@ def test_base_arm_renders_only_where_it_plans_and_runs_the_same_episode(env_cach
     assert len(renders) == 3 * sparse.chunks  # the reset's observation, then one per replanning point
     assert env.render_images
 
+    def fail_on_the_second_chunk(env, obs, info):
+        if base.seen:
+            raise FloatingPointError("a base policy that fails mid-episode")
+        return type(base).chunk(base, env, obs, info)
+
+    base.chunk = fail_on_the_second_chunk
+    with pytest.raises(FloatingPointError):
+        run_episode(env, base, SEED, cfg)
+    assert env.render_images  # left as it was found
+
 
 def test_lerobot_batch_layout():
     obs = {"pixels": {c: np.full((256, 256, 3), 255, np.uint8) for c in ("front", "side", "wrist")},
