@@ -4,7 +4,7 @@
 #   every latency -> report.
 # Every stage resumes: run the script again after an interruption (or on a bigger machine with the same W) and it
 # continues where it stopped; a finished stage costs a few seconds. Nothing here is smoke scale: on the 2-core CPU
-# machine the reactive base takes ~2.5 h at the defaults, ACT ~8 h (measured: its ResNet-18 costs 0.24 s per chunk
+# machine the reactive base takes ~2.5 h at the defaults, ACT ~7 h (measured: its ResNet-18 costs 0.24 s per chunk
 # on one core, a fine-tune step of 8 samples 3 s); on one GPU both take well under an hour. Settings (environment variables):
 #   VLA=reactive|act|smolvla|...  CKPT=coarse|fine  TASKS=base,speed  DEMOS=20 (per task)  EPISODES=50 (per task)
 #   LATENCIES="0 3"  STEPS=600 (DynaWM optimiser steps)  BATCH=8  WORKERS=$(nproc)  DEVICE=cpu|cuda  W=outputs/measured
