@@ -98,3 +98,34 @@ def cache_chunks(
     else:
         console.print(f"{result.store}: {result.status}, {result.rows_written} of {result.rows} chunks "
                       f"in {result.seconds:.1f} s ({result.frames_per_s:.1f} frames/s)")
+
+
+def cache_frames(
+    size: int = typer.Option(..., "--size", help="side of the stored frames in px: the DynaWM size's video crop_size"),
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root"),
+    task: str = typer.Option("all", "--task"),
+    out: Path = typer.Option(Path("caches"), "--out", help="folder (store named frames-<S>px.zarr) or a .zarr path"),
+    workers: int = typer.Option(1, "--workers", help="processes, each decoding whole datasets"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="rebuild a store made from something else"),
+) -> None:
+    """Decode every frame's three views once, resized to the model's input size, into a Zarr frame cache."""
+    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
+    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+
+    try:
+        cfg = FramesConfig(size=size, root=root, tasks=_tasks(task), out=out, workers=workers, overwrite=overwrite)
+    except (UnknownNameError, ValueError) as e:
+        raise bad_input(str(e)) from None
+    columns = (TextColumn("[bold]frames {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=False) as bar:
+        job = bar.add_task(f"{size}px", total=None)
+        try:
+            result = run_cache_frames(cfg, progress=lambda done, total: bar.update(job, completed=done, total=total))
+        except (StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError, ValueError) as e:
+            raise bad_input(str(e)) from None
+    if result.status == "up-to-date":
+        console.print(f"{result.store} is up to date ({result.frames} frames); nothing to do")
+    else:
+        console.print(f"{result.store}: {result.status}, {result.frames_written} of {result.frames} frames in "
+                      f"{result.seconds:.1f} s ({result.frames_written / max(result.seconds, 1e-9):.0f} frames/s), "
+                      f"{result.bytes / 1e6:.1f} MB on disk")

@@ -101,8 +101,14 @@ def eval_cmd(
     n_action_steps: int = typer.Option(5, "--n-action-steps", help="M: chunk actions executed before replanning (1-10)"),
     videos: int = typer.Option(0, "--videos", help="write rollout videos of the first N episodes of every task"),
     out: Path = typer.Option(None, "--out", "-o", help="results directory (default results/<vla>-<ckpt>-<arm>)"),
-    seed_start: int = typer.Option(1_000_000, "--seed-start", help="first evaluation seed (range 1,000,000..1,999,999)"),
+    split: str = typer.Option("eval", "--split", help="eval (seeds 1,000,000..: report these) or val (900,000..: "
+                                                     "choose checkpoints and settings on these)"),
+    seed_start: int = typer.Option(None, "--seed-start", help="first seed (default: the split's first)"),
     flow_steps: int = typer.Option(None, "--flow-steps", help="DynaWM Euler steps (default: the checkpoint's)"),
+    sampling: str = typer.Option("episode", "--sampling", help="DynaWM noise-start variants: episode (one noise per "
+                                                              "episode), fresh (per replan) or zero"),
+    gripper: str = typer.Option("hysteresis", "--gripper", help="DynaWM's gripper: hysteresis (a decision, "
+                                                                "close >= 0.6, open <= 0.4) or raw"),
     max_steps: int = typer.Option(None, "--max-steps", help="override every task's step limit"),
     torch_threads: int = typer.Option(1, "--torch-threads", help="torch threads per process"),
     device: str = typer.Option("cpu", "--device", help="torch device of the base policy and DynaWM"),
@@ -119,7 +125,8 @@ def eval_cmd(
         cfg = EvalConfig(vla=vla, ckpt=ckpt, tasks=select_tasks(task), episodes=episodes, policy_path=policy_path,
                          checkpoint_root=checkpoints, dynawm=dynawm, also_base=also_base, latency_steps=latency_steps,
                          n_action_steps=n_action_steps, workers=workers, videos=videos, out=out, seed_start=seed_start,
-                         flow_steps=flow_steps, max_steps=max_steps, torch_threads=torch_threads, overwrite=overwrite,
+                         split=split, sampling=sampling, gripper=gripper, flow_steps=flow_steps,
+                         max_steps=max_steps, torch_threads=torch_threads, overwrite=overwrite,
                          allow_base_mismatch=allow_base_mismatch, device=device)
         plan = prepare_eval(cfg)
     except (UnknownNameError, MissingCheckpointError, FileNotFoundError, ValueError) as e:

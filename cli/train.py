@@ -20,8 +20,14 @@ def train(
     root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root (one dataset per task)"),
     task: str = typer.Option("all", "--task", help="all (every dataset under --root), a family, a task, or a list"),
     cache: Path = typer.Option(None, "--cache", help="chunk store (default caches/<vla>-<ckpt>.zarr)"),
-    size: str = typer.Option("small", "--size", help="DynaWM size: paper, small, debug"),
-    variant: str = typer.Option("full", "--variant", help="full, no-vision, direct-start, no-base-chunk"),
+    size: str = typer.Option("small", "--size", help="DynaWM size: paper, small, cpu (fast CPU recipe), debug"),
+    variant: str = typer.Option("residual", "--variant",
+                                help="residual (default: flow from the base chunk), full (the paper's noise start), "
+                                     "no-vision, direct-start, no-base-chunk"),
+    frame_stride: int = typer.Option(None, "--frame-stride",
+                                     help="control steps between history frames (default: the size's, 1 = the paper)"),
+    frames: Path = typer.Option(None, "--frames", help="frame cache (default frames-<S>px.zarr beside --cache, if "
+                                                       "there; else frames are decoded from the videos)"),
     steps: int = typer.Option(30_000, "--steps", help="optimizer steps (the LR schedule spans them)"),
     batch_size: int = typer.Option(32, "--batch-size", help="samples per step and process"),
     lr: float = typer.Option(1e-4, "--lr", help="peak learning rate (AdamW)"),
@@ -35,10 +41,17 @@ def train(
     val_every: int = typer.Option(1000, "--val-every", help="steps between validations"),
     val_samples: int = typer.Option(256, "--val-samples", help="validation samples (fixed, evenly spaced)"),
     save_every: int = typer.Option(1000, "--save-every", help="steps between checkpoints"),
+    keep_checkpoints: int = typer.Option(2, "--keep-checkpoints", help="checkpoints kept (the newest); more let a "
+                                                                     "closed-loop validation choose among them"),
     log_every: int = typer.Option(10, "--log-every", help="steps between metrics records"),
     num_workers: int = typer.Option(2, "--num-workers", help="DataLoader processes decoding video (0: in-process)"),
     norm_eps: float = typer.Option(1e-3, "--norm-eps", help="floor of the normalisers' std (action and state units)"),
     stop_after: int = typer.Option(None, "--stop-after", help="end this invocation after this step (resume later)"),
+    closed_loop_every: int = typer.Option(0, "--closed-loop-every", help="steps between closed-loop validations on "
+                                          "the validation seeds (0: none); checkpoints/best is the best of them"),
+    closed_loop_episodes: int = typer.Option(2, "--closed-loop-episodes", help="closed-loop validation episodes per task"),
+    closed_loop_latency: int = typer.Option(0, "--closed-loop-latency", help="K of the closed-loop validation"),
+    closed_loop_workers: int = typer.Option(2, "--closed-loop-workers", help="episode processes of the validation"),
 ) -> None:
     """Train DynaWM on one base policy's cached chunks and the demonstrations (resumable; multi-process with
     `torchrun --nproc-per-node N -m cli.main train ...`)."""
@@ -47,16 +60,22 @@ def train(
 
     try:
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
-                          variant=variant, steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+                          variant=variant, frame_stride=frame_stride, frames=frames, steps=steps, batch_size=batch_size,
+                          lr=lr, weight_decay=weight_decay,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
-                          log_every=log_every, num_workers=num_workers, norm_eps=norm_eps, stop_after=stop_after)
+                          keep_checkpoints=keep_checkpoints,
+                          log_every=log_every, num_workers=num_workers, norm_eps=norm_eps, stop_after=stop_after,
+                          closed_loop_every=closed_loop_every, closed_loop_episodes=closed_loop_episodes,
+                          closed_loop_latency=closed_loop_latency, closed_loop_workers=closed_loop_workers)
         job = TrainJob(cfg)
     except (UnknownNameError, StoreMismatchError, StoreSchemaError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None
     if not job.is_main:
         job.run()
         return
+    console.print(f"video: {'frame cache ' + str(job.frames) if job.frames else 'decoded from the videos'}"
+                  if job.vision else "video: none (variant without vision)")
     columns = (TextColumn("[bold]train {task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("loss {task.fields[loss]}  lr {task.fields[lr]}  {task.fields[val]}"),
                TimeElapsedColumn(), TimeRemainingColumn())
@@ -72,12 +91,20 @@ def train(
                 bar.update(bar_id, completed=rec["step"])
             elif kind == "train":
                 bar.update(bar_id, loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
+            elif kind == "closed_loop":
+                bar.console.print(f"step {rec['step']}: closed loop on the validation seeds (K = {rec['latency_steps']}, "
+                                  f"{rec['episodes']} episodes): base + DynaWM {100 * rec['success_dynawm']:.1f} % vs "
+                                  f"base {100 * rec['success_base']:.1f} % ({rec['seconds']:.0f} s)")
             elif kind == "val":
                 bar.update(bar_id, val=f"val {rec['val_loss']:.4f}  err {rec['err_dynawm']:.4f} (base {rec['err_base']:.4f})")
+                sw = rec["grip_switch_acc_dynawm"]
                 bar.console.print(f"step {rec['step']}: validation ({rec['on']} episodes, {rec['samples']} samples) "
-                                  f"loss {rec['val_loss']:.4f}, action error DynaWM {rec['err_dynawm']:.4f} vs base "
-                                  f"chunk {rec['err_base']:.4f} (position {rec['pos_err_dynawm'] * 1e3:.2f} vs "
-                                  f"{rec['pos_err_base'] * 1e3:.2f} mm)")
+                                  f"loss {rec['val_loss']:.4f}; DynaWM vs base chunk: position "
+                                  f"{rec['pos_mm_dynawm']:.2f} vs {rec['pos_mm_base']:.2f} mm, rotation "
+                                  f"{rec['rot_mrad_dynawm']:.2f} vs {rec['rot_mrad_base']:.2f} mrad, gripper decision "
+                                  f"{100 * rec['grip_acc_dynawm']:.1f} vs {100 * rec['grip_acc_base']:.1f} %"
+                                  + (f" ({100 * sw:.1f} vs {100 * rec['grip_switch_acc_base']:.1f} % where it "
+                                     "switches)" if sw is not None else ""))
 
         result = job.run(on_event)
     if result.status == "up-to-date":

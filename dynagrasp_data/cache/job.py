@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,6 +160,11 @@ def _lerobot_shards(policy, refs, store: ChunkStore, shards: list[int], batch_si
             pending, have, k = [done[n:]], have - n, k + 1
 
 
+def row_rng(dataset: str, episode: int, frame: int) -> np.random.Generator:
+    """The generator of one cached row's randomness, seeded by the row's identity (dataset name, episode, frame)."""
+    return np.random.default_rng([zlib.crc32(dataset.encode()), int(episode), int(frame)])
+
+
 def _reactive_chunks(policy, refs, index: np.ndarray, on_batch: Callable[[int], None]) -> np.ndarray:
     """Replay each episode in ``index`` from its seed and plan at every frame from the simulator state."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -179,6 +185,9 @@ def _reactive_chunks(policy, refs, index: np.ndarray, on_batch: Callable[[int], 
         want = {int(index[r, 2]): r for r in seg}
         for t in range(max(want) + 1):
             if t in want:
+                # the observation noise of a row is a function of (dataset, episode, frame) alone, never of the
+                # process or of where a resumed run started
+                policy.rng = row_rng(ref.name, ep, t)
                 out[want[t]] = policy.chunk_from_env(env, info)[0]
             _, _, _, _, info = env.step(actions[t])
         env.close()

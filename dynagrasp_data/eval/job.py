@@ -48,11 +48,13 @@ import numpy as np
 
 from dynagrasp_data import __version__
 from dynagrasp_data.cache.policies import check_ckpt_kind
-from dynagrasp_data.collect.runner import EVAL_SEEDS, SEED_RANGES
+from dynagrasp_data.collect.runner import EVAL_SEEDS, SEED_RANGES, VALIDATION_SEEDS
 from dynagrasp_data.eval.bases import EVAL_BASES, BaseRef, resolve_base
 from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConfig, Regenerator, run_episode
 from dynagrasp_data.features import CAMERAS, FPS
 
+SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
+SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
 RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
                  "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
                  "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
@@ -80,8 +82,13 @@ class EvalConfig:
     workers: int = 1
     videos: int = 0  # per task and arm, the first episodes
     out: Path | None = None  # default results/<vla>-<ckpt>-<base|dynawm-<run name>>[-k<K>][-m<M>]
-    seed_start: int = EVAL_SEEDS.start
+    seed_start: int | None = None  # None: the first seed of ``split``
+    #: "eval": the evaluation seeds (1,000,000..), the only ones results are reported on; "val": the validation
+    #: seeds (900,000..), on which checkpoints, thresholds and variants are chosen
+    split: str = "eval"
     flow_steps: int | None = None  # DynaWM Euler steps (None: the checkpoint's)
+    sampling: str = "episode"  # DynaWM noise-start variants: "episode" | "fresh" | "zero"
+    gripper: str = "hysteresis"  # DynaWM's gripper at execution: "hysteresis" (a decision) | "raw"
     max_steps: int | None = None  # step limit override (None: each task's own)
     torch_threads: int = 1
     device: str = "cpu"  # torch device of the base policy and DynaWM (bit-exact repeatability is a CPU property)
@@ -105,9 +112,14 @@ class EvalConfig:
             raise ValueError(f"videos must be >= 0, got {self.videos}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.seed_start not in EVAL_SEEDS or self.seed_start + self.episodes > EVAL_SEEDS.stop:
-            raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the evaluation "
-                             f"range [{EVAL_SEEDS.start}, {EVAL_SEEDS.stop}) (collection and validation seeds are reserved)")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {tuple(SPLITS)}, got {self.split!r}")
+        seeds = SPLITS[self.split]
+        if self.seed_start is None:
+            self.seed_start = seeds.start
+        if self.seed_start not in seeds or self.seed_start + self.episodes > seeds.stop:
+            raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the {SPLIT_NAMES[self.split]} "
+                             f"range [{seeds.start}, {seeds.stop}) (--split eval | val; collection seeds are reserved)")
         if self.also_base and self.dynawm is None:
             raise ValueError("also_base needs a DynaWM checkpoint (--dynawm): without one only the base arm runs")
         self.checkpoint_root = Path(self.checkpoint_root)
@@ -119,6 +131,7 @@ class EvalConfig:
                 tag = "dynawm-" + Path(self.dynawm).resolve().name.removeprefix(f"{self.vla}-{self.ckpt}-")
             tag += f"-k{self.latency_steps}" if self.latency_steps else ""
             tag += f"-m{self.n_action_steps}" if self.n_action_steps != DEFAULT_N_ACTION_STEPS else ""
+            tag += "-val" if self.split == "val" else ""
             self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"
         self.out = Path(self.out)
 
@@ -148,7 +161,9 @@ class EvalPlan:
         return {
             "vla": self.base.vla, "ckpt": self.base.ckpt, "policy_path": self.base.path, "policy_hash": self.base.hash,
             "dynawm": None if d is None else {"path": d.path, "hash": d.hash, "variant": d.variant, "size": d.size,
-                                               "name": d.name, "trained_on": d.trained_on, "flow_steps": d.flow_steps},
+                                               "name": d.name, "trained_on": d.trained_on, "flow_steps": d.flow_steps,
+                                               "frame_stride": d.frame_stride, "sampling": d.sampling,
+                                               "gripper": d.gripper},
             "arms": list(self.arms), "latency_steps": self.loop.latency_steps, "n_action_steps": self.loop.n_action_steps,
             "horizon": self.loop.horizon, "history": self.loop.history, "max_steps": self.max_steps,
             "torch_threads": self.torch_threads, "device": self.device,
@@ -159,7 +174,7 @@ def prepare_eval(cfg: EvalConfig) -> EvalPlan:
     """Resolve the base checkpoint and DynaWM (``MissingCheckpointError`` / ``MissingDynaWMError`` / ``ValueError``
     saying what is wrong) without loading weights."""
     base = resolve_base(cfg.vla, cfg.ckpt, cfg.policy_path, cfg.checkpoint_root)
-    dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps) if cfg.dynawm is not None else None
+    dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps, cfg.sampling, cfg.gripper) if cfg.dynawm is not None else None
     if dynawm is None and cfg.flow_steps is not None:
         raise ValueError("flow_steps is a DynaWM setting; pass --dynawm too")
     if dynawm is not None and dynawm.trained_on is not None and not cfg.allow_base_mismatch:

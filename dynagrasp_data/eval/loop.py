@@ -7,9 +7,17 @@ Timeline, with latency ``K`` and ``M`` executed actions per chunk (H = 10 action
     action:  hold       hold ...  hold    A[0]           ...  A[M-1]    | replan from o_{t+K+M}
 
 * The base policy sees only the current observation o_t (three 256 x 256 views, the 9-D state, the instruction).
-* DynaWM sees the base chunk, V_t = the last L = 5 frames of the three views ending at o_t (at the start of an
-  episode, missing frames repeat the first one, as lerobot pads a history window at an episode's start) and the
-  state s_t. Without DynaWM the base chunk is executed.
+* DynaWM sees the base chunk, V_t = L = 5 frames of the three views ending at o_t, ``frame_stride`` control steps
+  apart (1, the last five, unless the checkpoint says otherwise; at the start of an episode, missing frames repeat
+  the first one, as lerobot pads a history window at an episode's start) and the state s_t. Without DynaWM the base
+  chunk is executed.
+* DynaWM's gripper is executed as a decision (``gripper="hysteresis"``, the default): closed once the regenerated
+  command reaches 0.6, open again once it falls to 0.4, otherwise the previous decision; the fingers never
+  receive a half-closed command (``(1 - g) * 0.04`` m each would half-close them, which the base may read as a grasp).
+  ``"raw"`` executes the regenerated value as it is. The base arm executes its policy's commands unchanged.
+* Noise-start variants draw the flow's starting noise per ``sampling``: ``"episode"`` (default) one draw per episode
+  reused at every replan, so consecutive chunks are consistent; ``"fresh"`` a new draw at every replan; ``"zero"``
+  x0 = 0. Base-start variants (``residual``, ``direct-start``) draw nothing.
 * ``K`` (``latency_steps``, default 0) models inference that takes K control steps: the arm *holds* meanwhile (zero
   deltas, so the controller keeps its target pose, and the last gripper command), then the chunk computed from
   o_t starts. The chunk is not shifted: its first action is executed first, K steps late.
@@ -56,16 +64,18 @@ class LoopConfig:
 
 # ---------------------------------------------------------------------------------------------- frame history
 class FrameHistory:
-    """The last ``length`` frames of every view; before ``length`` frames exist, the first one is repeated."""
+    """``length`` frames of every view, ``stride`` observations apart, the newest last; before the episode has
+    produced them, the first frame is repeated."""
 
-    def __init__(self, length: int = HISTORY):
-        self.length = length
-        self.frames: dict[str, deque] = {c: deque(maxlen=length) for c in CAMERAS}
+    def __init__(self, length: int = HISTORY, stride: int = 1):
+        self.length, self.stride = length, stride
+        self.window = (length - 1) * stride + 1
+        self.frames: dict[str, deque] = {c: deque(maxlen=self.window) for c in CAMERAS}
 
     def reset(self, obs: dict) -> None:
         for c in CAMERAS:
             self.frames[c].clear()
-            self.frames[c].extend([obs["pixels"][c]] * self.length)
+            self.frames[c].extend([obs["pixels"][c]] * self.window)
 
     def push(self, obs: dict) -> None:
         for c in CAMERAS:
@@ -73,7 +83,7 @@ class FrameHistory:
 
     def video(self) -> np.ndarray:
         """(1, K, L, 3, H, W) uint8, views in ``CAMERAS`` order, frames oldest to newest (the newest is o_t)."""
-        clip = np.stack([np.stack(self.frames[c]) for c in CAMERAS])  # (K, L, H, W, 3)
+        clip = np.stack([np.stack(list(self.frames[c])[::self.stride]) for c in CAMERAS])  # (K, L, H, W, 3)
         return np.ascontiguousarray(clip.transpose(0, 1, 4, 2, 3))[None]  # (1, K, L, 3, H, W)
 
 
@@ -82,8 +92,9 @@ class MissingDynaWMError(FileNotFoundError):
     """No DynaWM checkpoint where ``--dynawm`` points; the message says what was looked for."""
 
 
-#: Where a checkpoint may sit inside a ``dynagrasp train`` run directory, in order of preference.
-RUN_SUBDIRS = ("model", "checkpoint", "final", "last", "best", "checkpoints/last")
+#: Where a checkpoint may sit inside a ``dynagrasp train`` run directory, in order of preference: a run's
+#: ``checkpoints/best`` (chosen by closed-loop validation on the validation seeds) before its ``checkpoints/last``.
+RUN_SUBDIRS = ("model", "checkpoint", "final", "best", "last", "checkpoints/best", "checkpoints/last")
 
 
 def _is_dynawm_dir(d: Path) -> bool:
@@ -131,9 +142,13 @@ class DynaWMRef:
     name: str  # the run's name for a `dynagrasp train` checkpoint (<run>@<step>), else the directory's
     trained_on: dict | None = None  # the base policy of the chunk store it was trained on (name, ckpt, hash), if recorded
     flow_steps: int | None = None  # None: the checkpoint's own
+    frame_stride: int = 1  # control steps between the history's frames (the checkpoint's)
+    sampling: str = "episode"  # noise-start variants: "episode" | "fresh" | "zero" (see the module docstring)
+    gripper: str = "hysteresis"  # "hysteresis" | "raw"
 
     @classmethod
-    def resolve(cls, path: str | Path, flow_steps: int | None = None) -> DynaWMRef:
+    def resolve(cls, path: str | Path, flow_steps: int | None = None, sampling: str = "episode",
+                gripper: str = "hysteresis") -> DynaWMRef:
         from dynagrasp_data.model.config import DynaWMConfig
         from dynagrasp_data.model.dynawm import CONFIG_FILE
 
@@ -147,6 +162,10 @@ class DynaWMRef:
                              f"the loop gives {len(CAMERAS)} x {HISTORY}")
         if flow_steps is not None and flow_steps < 1:
             raise ValueError(f"flow_steps must be >= 1, got {flow_steps}")
+        if sampling not in SAMPLING:
+            raise ValueError(f"sampling must be one of {SAMPLING}, got {sampling!r}")
+        if gripper not in GRIPPER_MODES:
+            raise ValueError(f"gripper must be one of {GRIPPER_MODES}, got {gripper!r}")
         real = d.resolve()
         name = f"{real.parent.parent.name}@{real.name}" if real.parent.name == "checkpoints" else real.name
         trained_on = None
@@ -156,7 +175,22 @@ class DynaWMRef:
             if policy:
                 trained_on = {k: policy.get(k) for k in ("name", "ckpt", "hash")}
         return cls(str(d), checkpoint_hash(d), cfg.variant, cfg.size, cfg.variant_spec.vision, name, trained_on,
-                   flow_steps)
+                   flow_steps, cfg.video.frame_stride, sampling, gripper)
+
+
+SAMPLING = ("episode", "fresh", "zero")
+GRIPPER_MODES = ("hysteresis", "raw")
+GRIP_CLOSE, GRIP_OPEN = 0.6, 0.4  # hysteresis thresholds of the gripper decision
+
+
+def decide_gripper(commands: np.ndarray, closed: bool) -> np.ndarray:
+    """Gripper commands (n,) -> decisions (n,) in {0, 1}: close at >= GRIP_CLOSE, open at <= GRIP_OPEN, else keep
+    the previous decision (``closed`` before the first)."""
+    out = np.empty(len(commands), np.float32)
+    for k, g in enumerate(commands):
+        closed = True if g >= GRIP_CLOSE else False if g <= GRIP_OPEN else closed
+        out[k] = float(closed)
+    return out
 
 
 class Regenerator:
@@ -176,6 +210,13 @@ class Regenerator:
 
     def reset(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
+        cfg = self.model.config
+        shape = (1, cfg.horizon, cfg.action_dim)
+        self.noise = None  # "fresh": drawn by generate at every replan
+        if self.ref.sampling == "episode":
+            self.noise = self._torch.randn(shape, generator=self.generator, device=self.device)
+        elif self.ref.sampling == "zero":
+            self.noise = self._torch.zeros(shape, device=self.device)
 
     def regenerate(self, base_chunk: np.ndarray, video: np.ndarray | None, state: np.ndarray) -> np.ndarray:
         """(1, H, 7) base chunk, (1, K, L, 3, H, W) uint8 video (None without vision), (9,) state -> (1, H, 7)."""
@@ -187,6 +228,7 @@ class Regenerator:
                 torch.from_numpy(np.asarray(state, np.float32))[None].to(self.device),
                 steps=self.ref.flow_steps,
                 generator=self.generator,
+                noise=self.noise,
             )
         return out.cpu().numpy().astype(np.float32)
 
@@ -226,7 +268,7 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
     if regenerator is not None:
         regenerator.reset(seed)
         if regenerator.needs_images:
-            history = FrameHistory(cfg.history)
+            history = FrameHistory(cfg.history, regenerator.ref.frame_stride)
             history.reset(obs)
     if on_frame is not None:
         on_frame(obs, info)
@@ -249,6 +291,8 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
                 t0 = time.perf_counter()
                 video = history.video() if history is not None else None
                 chunk = regenerator.regenerate(chunk, video, obs["agent_pos"])  # (1, H, 7)
+                if regenerator.ref.gripper == "hysteresis":
+                    chunk[0, :, 6] = decide_gripper(chunk[0, :, 6], closed=gripper >= 0.5)
                 dynawm_s.append(time.perf_counter() - t0)
             plan = [hold(gripper)] * cfg.latency_steps + list(chunk[0, : cfg.n_action_steps])
             n_chunk = 0

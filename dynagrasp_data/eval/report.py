@@ -201,8 +201,12 @@ def group_systems(records: list[dict]) -> list[System]:
     order = {n: i for i, n in enumerate(_vla_order())}
     return sorted(systems.values(), key=lambda s: (
         list(CKPT_LABEL).index(s.setting.ckpt) if s.setting.ckpt in CKPT_LABEL else 9, order.get(s.setting.vla, 99),
-        s.setting.vla, s.setting.latency_steps, s.setting.n_action_steps, s.arm != "base", s.variant != "full",
+        s.setting.vla, s.setting.latency_steps, s.setting.n_action_steps, s.arm != "base", s.variant not in MAIN_VARIANTS,
         s.variant or "", s.dynawm_hash or ""))
+
+
+#: Variants reported as "the" DynaWM of a setting (the rest are ablations): the default and the paper's.
+MAIN_VARIANTS = ("residual", "full")
 
 
 def _vla_order() -> list[str]:
@@ -233,7 +237,7 @@ class Pair:
 def make_pairs(systems: list[System]) -> list[Pair]:
     bases = {s.setting: s for s in systems if s.arm == "base"}
     new = [s for s in systems if s.arm == "dynawm" and s.setting in bases]
-    main = [s for s in new if s.variant == "full"] or new
+    main = [s for s in new if s.variant in MAIN_VARIANTS] or new
     return [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
 
 
@@ -257,7 +261,7 @@ def _show_km(systems: list[System]) -> bool:
 
 
 def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
-    show_variant = len({p.new.variant for p in pairs}) > 1 or any(p.new.variant != "full" for p in pairs)
+    show_variant = len({p.new.variant for p in pairs}) > 1 or any(p.new.variant not in MAIN_VARIANTS for p in pairs)
     header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Base SR (%)", "+ DynaWM (%)",
               "Gain (%)", "Up/Tie/Down", "Tasks", "Episodes/task"]
     rows, data = [], []

@@ -7,6 +7,7 @@ error. ``make_config("small", "no-vision")`` gives a validated :class:`DynaWMCon
 | ----- | -------------------------------- | ------------------------------------------------ | ---------------------------- |
 | paper | 2 layers, d_model 256, state 128 | pretrained ViT-L facebook/vjepa2-vitl-fpc64-256  | 8 x 512 x 8                  |
 | small | 2 layers, d_model 128, state 128 | from scratch, 4 layers x 192, 128 px, tubelet 1  | 4 x 256 x 4                  |
+| cpu   | 1 layer, d_model 64, state 64    | from scratch, 2 layers x 64, 128 px, tubelet 2   | 2 x 128 x 4                  |
 | debug | 1 layer, d_model 16, state 16    | from scratch, 1 layer x 32, 16 px, tubelet 2     | 2 x 32 x 2                   |
 
 Parameters (``size_parameter_counts``, variant ``full``): paper 359.6 M (ViT-L 303.9 M, DiT 53.7 M, Mamba-3 1.02 M,
@@ -18,6 +19,10 @@ encoder's depth and width, z_s and the state-MLP width are our choices (the pape
 frame, 960 visual tokens over 3 views x 5 frames), tubelet 1 keeps all five frames as separate token slices, and one
 chunk (vision + 10 Euler steps, batch 1) takes about 0.4 of the chunk's own 333 ms on one CPU core
 (``bench/bench_model.py``); 64 px would leave a 4 x 4 grid, too coarse to localise a small moving object.
+``cpu`` is the recipe that trains for many epochs on two cores (issue 14): the same structure (Mamba-3, V-JEPA 2,
+state MLP, adaLN + cross-attention DiT) at the same 128 px input as ``small``, with tubelet 2 (each token's patch
+embedding sees two consecutive frames, so a frame-to-frame change is one convolution away; 192 tokens per view),
+narrow layers and a 2-block DiT; ``bench/bench_train.py`` measures its speed against ``small`` side by side.
 ``debug`` uses tubelet 2 on purpose, so the tests exercise the 5 -> 6 frame padding.
 """
 
@@ -104,12 +109,17 @@ class VideoEncoderConfig:
     tubelet_size: int = 2
     num_views: int = len(CAMERAS)  # K
     num_frames: int = HISTORY  # L
+    #: control steps between consecutive history frames: frames t - (L-1) * stride, ..., t - stride, t. The paper's
+    #: history is the last L frames (stride 1, 133 ms); over that window a 0.06-0.11 m/s ball moves 0.8-1.5 px at
+    #: 128 px, so a larger stride (a deviation from the paper) widens the motion the encoder can see.
+    frame_stride: int = 1
     frozen: bool = False  # True: no gradients into the V-JEPA backbone, kept in eval mode
 
     def __post_init__(self) -> None:
         _positive("video", hidden_size=self.hidden_size, num_layers=self.num_layers, num_heads=self.num_heads,
                   mlp_ratio=self.mlp_ratio, patch_size=self.patch_size, crop_size=self.crop_size,
-                  tubelet_size=self.tubelet_size, num_views=self.num_views, num_frames=self.num_frames)
+                  tubelet_size=self.tubelet_size, num_views=self.num_views, num_frames=self.num_frames,
+                  frame_stride=self.frame_stride)
         if self.crop_size % self.patch_size:
             raise ValueError(f"video.crop_size {self.crop_size} is not a multiple of patch_size {self.patch_size}")
         if self.hidden_size % self.num_heads or self.hidden_size // self.num_heads < 6:
@@ -120,6 +130,11 @@ class VideoEncoderConfig:
     def padded_frames(self) -> int:
         """Frames after padding the clip to a multiple of the tubelet by repeating its last frame."""
         return -(-self.num_frames // self.tubelet_size) * self.tubelet_size
+
+    @property
+    def window(self) -> int:
+        """Control steps the history spans, newest frame included: (L - 1) * stride + 1."""
+        return (self.num_frames - 1) * self.frame_stride + 1
 
     @property
     def tokens_per_view(self) -> int:
@@ -146,7 +161,11 @@ class DiTConfig:
 
 @dataclass(frozen=True)
 class Variant:
-    """An ablation of DynaWM. ``start``: where the flow starts, Gaussian noise or the normalised base chunk."""
+    """An ablation of DynaWM. ``start``: where the flow starts, Gaussian noise or the normalised base chunk.
+
+    With ``start="base"`` and the DiT's zero-initialised output layer, the velocity at step 0 of training is exactly
+    zero, so an untrained model returns the base chunk unchanged (do-no-harm by construction), and sampling is
+    deterministic (no noise is drawn)."""
 
     name: str
     description: str
@@ -157,7 +176,9 @@ class Variant:
 
 VARIANTS: Registry[Variant] = Registry("DynaWM variant")
 for _v in (
-    Variant("full", "base chunk (Mamba-3) + video (V-JEPA 2) + state; flow from noise"),
+    Variant("residual", "base chunk (Mamba-3) + video (V-JEPA 2) + state; the flow starts at the base chunk, so step 0 "
+            "of training returns the base (do-no-harm); the default", start="base"),
+    Variant("full", "base chunk (Mamba-3) + video (V-JEPA 2) + state; flow from noise (the paper's regeneration)"),
     Variant("no-vision", "no video: cross-attention to one learned null token", vision=False),
     Variant("direct-start", "no action encoder; the flow starts from the normalised base chunk (paper Table 4b)",
             action_encoder=False, start="base"),
@@ -169,7 +190,7 @@ for _v in (
 @dataclass(frozen=True)
 class DynaWMConfig:
     size: str = "custom"  # the SIZES name it came from (provenance only)
-    variant: str = "full"
+    variant: str = "residual"
     horizon: int = HORIZON
     action_dim: int = ACTION_DIM
     state_dim: int = STATE_DIM
@@ -226,6 +247,14 @@ SIZES.add("small", DynaWMConfig(
                              tubelet_size=1),
     dit=DiTConfig(depth=4, width=256, heads=4),
 ))
+SIZES.add("cpu", DynaWMConfig(
+    size="cpu",
+    action=ActionEncoderConfig(d_model=64, d_state=64, headdim=32, n_layers=1, out_dim=128),
+    state=StateEncoderConfig(hidden=64, out_dim=64),
+    video=VideoEncoderConfig(pretrained=None, hidden_size=64, num_layers=2, num_heads=2, mlp_ratio=2.0, patch_size=16,
+                             crop_size=128, tubelet_size=2),
+    dit=DiTConfig(depth=2, width=128, heads=4),
+))
 SIZES.add("debug", DynaWMConfig(
     size="debug",
     action=ActionEncoderConfig(d_model=16, d_state=16, headdim=8, n_layers=1, out_dim=16),
@@ -236,6 +265,11 @@ SIZES.add("debug", DynaWMConfig(
 ))
 
 
-def make_config(size: str = "small", variant: str = "full", **overrides: Any) -> DynaWMConfig:
-    """The ``size`` config with ``variant`` and any top-level field overrides (validated)."""
-    return dataclasses.replace(SIZES.get(size), variant=VARIANTS.get(variant).name, **overrides)
+def make_config(size: str = "small", variant: str = "residual", frame_stride: int | None = None,
+                **overrides: Any) -> DynaWMConfig:
+    """The ``size`` config with ``variant``, the video history's ``frame_stride`` (None: the size's) and any
+    top-level field overrides (validated)."""
+    cfg = SIZES.get(size)
+    if frame_stride is not None:
+        overrides["video"] = dataclasses.replace(cfg.video, frame_stride=frame_stride)
+    return dataclasses.replace(cfg, variant=VARIANTS.get(variant).name, **overrides)

@@ -8,16 +8,19 @@ A sample is one row ``r`` of the chunk store, i.e. one frame ``t`` of episode ``
     action_is_pad      (H,)    bool     True where t + k >= episode length (those steps carry no loss)
     base_chunk         (H, 7)  float32  the frozen base policy's chunk predicted at t (store row r), action units
     observation.state  (9,)    float32  the state at t
-    video              (K, L, 3, 256, 256) uint8   views front, side, wrist; frames t-L+1 .. t (only for variants
-                                        with vision); before the episode's start the first frame is repeated
+    video              (K, L, 3, S, S) uint8   views front, side, wrist; frames t-(L-1)s, ..., t-s, t (stride s,
+                                        the model's ``frame_stride``; only for variants with vision); before the
+                                        episode's start the first frame is repeated. S = 256 from the videos, or the
+                                        frame cache's size (``dynagrasp cache-frames``, no decoding at all)
     video_is_pad       (L,)    bool     True for those repeated frames
     row, dataset_index, episode_index, frame_index   int64  where the sample comes from
 
 Padding follows lerobot's ``delta_timestamps`` (indices clamped to the episode, ``*_is_pad`` masks): the video comes
-from ``LeRobotDataset(delta_timestamps={camera: [-4/fps, ..., 0]})``; the actions and the state are sliced from the
-same dataset's parquet table (``hf_dataset``), because a ``LeRobotDataset`` item always decodes every camera and the
-``no-vision`` variant must not pay for that (``tests/model/test_data.py`` checks the slice against lerobot's own
-``delta_timestamps`` action window). Every read checks that the frame found is the one the store row names.
+from the frame cache when one is given, else from ``LeRobotDataset(delta_timestamps={camera: [-4s/fps, ..., 0]})``;
+the actions and the state are sliced from the same dataset's parquet table (``hf_dataset``), because a
+``LeRobotDataset`` item always decodes every camera and the ``no-vision`` variant must not pay for that
+(``tests/model/test_data.py`` checks the slice against lerobot's own ``delta_timestamps`` action window).
+Every read checks that the frame found is the one the store row names.
 
 Nothing is loaded into memory up front: items are decoded on demand, the chunk store is read per batch
 (``__getitems__``: one Zarr selection for all rows of a batch), and only the (rows, 4) sample table travels to the
@@ -51,9 +54,14 @@ VIDEO_IS_PAD = f"{VIDEO}_is_pad"
 SOURCE_KEYS = ("row", "dataset_index", "episode_index", "frame_index")
 
 
-def image_delta_timestamps(history: int = HISTORY, fps: int = FPS) -> dict[str, list[float]]:
-    """lerobot ``delta_timestamps`` of the L-frame history ending at t, for every camera."""
-    return {OBS_IMAGES[c]: [k / fps for k in range(-history + 1, 1)] for c in CAMERAS}
+def image_delta_timestamps(history: int = HISTORY, fps: int = FPS, stride: int = 1) -> dict[str, list[float]]:
+    """lerobot ``delta_timestamps`` of the L-frame history ending at t (frames ``stride`` steps apart), every camera."""
+    return {OBS_IMAGES[c]: [k * stride / fps for k in range(-history + 1, 1)] for c in CAMERAS}
+
+
+def history_offsets(history: int = HISTORY, stride: int = 1) -> np.ndarray:
+    """Frame offsets of the video history relative to t, oldest first: ``-(L-1)s, ..., -s, 0``."""
+    return np.arange(-history + 1, 1, dtype=np.int64) * stride
 
 
 # ---------------------------------------------------------------------------------------------- split
@@ -149,11 +157,13 @@ def open_sources(refs: list[DatasetRef], store_path: str | Path, vla: str, ckpt:
 class _DatasetHandle:
     """One task dataset opened in this process: its LeRobotDataset (for video) and a numpy view of its table."""
 
-    def __init__(self, ref: DatasetRef, vision: bool):
+    def __init__(self, ref: DatasetRef, vision: bool, stride: int = 1):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        self.name = ref.name
         self.ds = LeRobotDataset(f"dynagrasp/{ref.name}", root=ref.root,
-                                 delta_timestamps=image_delta_timestamps() if vision else None, return_uint8=True)
+                                 delta_timestamps=image_delta_timestamps(stride=stride) if vision else None,
+                                 return_uint8=True)
         self.low = self.ds.hf_dataset.with_format("numpy", columns=[ACTION, OBS_STATE, "episode_index", "frame_index"])
         self.start = np.asarray(self.ds.meta.episodes["dataset_from_index"], np.int64)
         self.length = np.asarray(self.ds.meta.episodes["length"], np.int64)
@@ -166,8 +176,10 @@ class WindowDataset(torch.utils.data.Dataset):
     ``(row, store dataset id, episode, frame)``, ``refs`` maps a store dataset id to its :class:`DatasetRef`."""
 
     def __init__(self, store_path: str | Path, refs: dict[int, DatasetRef], samples: np.ndarray, vision: bool = True,
-                 horizon: int = HORIZON):
+                 horizon: int = HORIZON, frames: str | Path | None = None, history: int = HISTORY, stride: int = 1):
         self.store_path, self.refs, self.vision, self.horizon = Path(store_path), dict(refs), vision, horizon
+        self.frames = Path(frames) if frames is not None and vision else None  # the frame cache, or None: videos
+        self.offsets = history_offsets(history, stride)
         self.samples = np.ascontiguousarray(samples, dtype=np.int64)
         if self.samples.ndim != 2 or self.samples.shape[1] != 4:
             raise ValueError(f"samples must be an (n, 4) table, got shape {self.samples.shape}")
@@ -177,17 +189,23 @@ class WindowDataset(torch.utils.data.Dataset):
         self._opened: tuple[int, ChunkStore, dict[int, _DatasetHandle]] | None = None
 
     @classmethod
-    def from_sources(cls, sources: TrainingSources, part: str, vision: bool = True) -> WindowDataset:
+    def from_sources(cls, sources: TrainingSources, part: str, vision: bool = True, frames: str | Path | None = None,
+                     stride: int = 1) -> WindowDataset:
         return cls(sources.store_path, dict(zip(sources.store_ids, sources.refs, strict=True)),
-                   getattr(sources, part), vision)
+                   getattr(sources, part), vision, frames=frames, stride=stride)
 
     def __getstate__(self) -> dict[str, Any]:  # what goes to a worker: paths and the sample table, no handles
-        return {**self.__dict__, "_opened": None}
+        return {**self.__dict__, "_opened": None, "_frames": None}
 
     def _open(self) -> tuple[ChunkStore, dict[int, _DatasetHandle]]:
         if self._opened is None or self._opened[0] != os.getpid():
+            from dynagrasp_data.cache.frames import FrameStore
+
             store = ChunkStore.open(self.store_path)
-            handles = {d: _DatasetHandle(ref, self.vision) for d, ref in self.refs.items()}
+            decode = self.vision and self.frames is None
+            stride = int(self.offsets[-1] - self.offsets[-2]) if len(self.offsets) > 1 else 1
+            handles = {d: _DatasetHandle(ref, decode, stride) for d, ref in self.refs.items()}
+            self._frames = FrameStore.open(self.frames) if self.frames is not None else None
             self._opened = (os.getpid(), store, handles)
         return self._opened[1], self._opened[2]
 
@@ -225,7 +243,14 @@ class WindowDataset(torch.utils.data.Dataset):
             "row": torch.tensor(row), "dataset_index": torch.tensor(d),
             "episode_index": torch.tensor(ep), "frame_index": torch.tensor(t),
         }
-        if self.vision:
+        if self._frames is not None:
+            first = int(h.start[ep])
+            want = i + self.offsets  # (L,) global frame indices, oldest first
+            clip = self._frames.read(h.name, slice(max(int(want[0]), first), i + 1))  # (n, K, 3, S, S)
+            pick = np.maximum(want, first) - max(int(want[0]), first)  # clamped to the episode's first frame
+            out[VIDEO] = torch.from_numpy(np.ascontiguousarray(clip[pick].swapaxes(0, 1)))  # (K, L, 3, S, S) uint8
+            out[VIDEO_IS_PAD] = torch.from_numpy(want < first)  # (L,)
+        elif self.vision:
             item = h.ds[i]
             if int(item["episode_index"]) != ep or int(item["frame_index"]) != t:
                 raise StoreMismatchError(f"store row {row}: LeRobotDataset item {i} is not episode {ep} frame {t}")

@@ -176,21 +176,30 @@ class DynaWM(nn.Module):
         steps: int | None = None,
         generator: torch.Generator | None = None,
         base_is_pad: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The regenerated chunk (b, H, A) in action units: ``steps`` (default 10) Euler steps from tau = 0 to 1."""
+        """The regenerated chunk (b, H, A) in action units: ``steps`` (default 10) Euler steps from tau = 0 to 1.
+
+        Noise-start variants start from ``noise`` (broadcast to (b, H, A)) when given, else from a draw of
+        ``generator``; base-start variants start from the normalised base chunk and ignore both."""
         steps = self.config.flow_steps if steps is None else steps
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps!r}")
         c0, context, base = self.condition(base_chunk, video, state, base_is_pad)  # (b, C), ctx, (b, H, A)
         if self.variant.start == "base":
             x = base  # (b, H, A)
+        elif noise is not None:
+            x = noise.to(base.dtype).expand_as(base)  # (b, H, A)
         else:
             x = torch.randn(base.shape, generator=generator, dtype=base.dtype, device=base.device)  # (b, H, A)
         dt = 1.0 / steps
         for i in range(steps):
             tau = torch.full((x.shape[0],), i * dt, dtype=x.dtype, device=x.device)  # (b,)
             x = x + dt * self.dit(x, tau, c0, context)  # (b, H, A)
-        out = self.action_norm.unnormalize(x)  # (b, H, A)
+        if self.variant.start == "base":  # the base chunk plus the de-normalised displacement: exactly the base
+            out = base_chunk.to(x.dtype) + (x - base) * self.action_norm.std.to(x.dtype)  # (b, H, A)  when the flow is 0
+        else:
+            out = self.action_norm.unnormalize(x)  # (b, H, A)
         if not torch.isfinite(out).all():
             raise FloatingPointError("DynaWM generated NaN or inf actions")
         return out

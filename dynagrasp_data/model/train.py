@@ -34,7 +34,8 @@ Run directory (``runs/<vla>-<ckpt>-<variant>``)::
 
     run.json           recipe, world size, precision, model config, data (store provenance, datasets, split)
     metrics.jsonl      one JSON object per line: {"event": "train", step, loss, lr, grad_norm, samples_per_s, ...}
-                       and {"event": "val", step, on, val_loss, err_dynawm, err_base, pos_err_dynawm, pos_err_base}
+                       and {"event": "val", step, on, val_loss, err_*, pos_mm_*, rot_mrad_*, grip_acc_*, grip_switch_acc_*}
+                       (* = dynawm | base; see TrainJob.validate)
     checkpoints/step-NNNNNNN/
         config.json, model.safetensors    DynaWM.save_pretrained (weights + normaliser buffers)
         normalization.json                the normaliser statistics and the convention
@@ -87,7 +88,7 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields a resumed run must share with the run it continues.
-RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "steps", "batch_size", "lr", "weight_decay", "warmup_steps",
+RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "steps", "batch_size", "lr", "weight_decay", "warmup_steps",
           "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows", "norm_eps")
 
 
@@ -101,7 +102,12 @@ class TrainConfig:
     tasks: list[str] = field(default_factory=list)  # task names; empty: every dataset under root
     cache: Path | None = None  # the chunk store; None: caches/<vla>-<ckpt>.zarr
     size: str = "small"
-    variant: str = "full"
+    variant: str = "residual"
+    #: control steps between the video history's frames (None: the size's, 1 for every size = the paper's)
+    frame_stride: int | None = None
+    #: the frame cache (``dynagrasp cache-frames``); None: ``frames-<crop>px.zarr`` beside the chunk store when it
+    #: exists, else frames are decoded from the videos
+    frames: Path | None = None
     steps: int = 30_000
     batch_size: int = 32  # per process
     lr: float = 1e-4
@@ -129,6 +135,13 @@ class TrainConfig:
     out: Path | None = None  # None: runs/<vla>-<ckpt>-<variant>
     resume: bool = False
     stop_after: int | None = None  # end this invocation (with a checkpoint) after this step; resume later
+    #: closed-loop validation every N steps (at a checkpoint, and at the end): both arms on the validation seeds
+    #: (900,000..), never the evaluation seeds; ``checkpoints/best`` points at the checkpoint whose DynaWM arm
+    #: succeeded most (the earliest on ties). 0: none.
+    closed_loop_every: int = 0
+    closed_loop_episodes: int = 2  # per task
+    closed_loop_latency: int = 0  # K of the closed-loop validation
+    closed_loop_workers: int = 2  # episode processes (training waits meanwhile)
 
     def __post_init__(self) -> None:
         BASE_POLICIES.get(self.vla)
@@ -139,6 +152,10 @@ class TrainConfig:
         self.tasks = list(self.tasks)
         self.cache = Path(self.cache) if self.cache is not None else Path("caches") / f"{self.vla}-{self.ckpt}.zarr"
         self.out = Path(self.out) if self.out is not None else Path("runs") / f"{self.vla}-{self.ckpt}-{self.variant}"
+        if self.frame_stride is not None and self.frame_stride < 1:
+            raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride!r}")
+        if self.frame_stride is None:
+            self.frame_stride = SIZES.get(self.size).video.frame_stride
         if self.warmup_steps is None:
             self.warmup_steps = min(1000, self.steps // 20)
         for name in ("steps", "batch_size", "val_every", "val_samples", "save_every", "keep_checkpoints", "log_every",
@@ -158,6 +175,10 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers!r}")
+        if self.closed_loop_every < 0 or self.closed_loop_episodes < 1 or self.closed_loop_latency < 0 \
+                or self.closed_loop_workers < 1:
+            raise ValueError("closed_loop_every must be >= 0, closed_loop_episodes and closed_loop_workers >= 1, "
+                             "closed_loop_latency >= 0")
         if self.stop_after is not None and not 1 <= self.stop_after <= self.steps:
             raise ValueError(f"stop_after must be in [1, steps={self.steps}], got {self.stop_after!r}")
 
@@ -165,7 +186,16 @@ class TrainConfig:
         return {k: getattr(self, k) for k in RECIPE}
 
     def model_config(self) -> DynaWMConfig:
-        return make_config(self.size, self.variant, norm_eps=self.norm_eps)
+        return make_config(self.size, self.variant, frame_stride=self.frame_stride, norm_eps=self.norm_eps)
+
+    def frames_path(self) -> Path | None:
+        """The frame cache to read (see ``frames``), or None to decode the videos."""
+        from dynagrasp_data.cache.frames import default_frames_path
+
+        if self.frames is not None:
+            return Path(self.frames)
+        auto = default_frames_path(Path(self.cache).parent, self.model_config().video.crop_size)
+        return auto if auto.exists() else None
 
 
 def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
@@ -258,6 +288,11 @@ class TrainJob:
                                                      cfg.val_fraction, cfg.split_seed)
         self.recipe = {**cfg.recipe(), "tasks": tasks}
         self.data_record = self.sources.describe()
+        self.frames = cfg.frames_path() if VARIANTS.get(cfg.variant).vision else None
+        if self.frames is not None:
+            from dynagrasp_data.cache.frames import FrameStore
+
+            FrameStore.open(self.frames).check(self.sources.refs, size=cfg.model_config().video.crop_size)
         self.step = 0
         resume_from = self._check_run_dir()
         self.acc.wait_for_everyone()  # every rank has checked the run directory before the main one writes to it
@@ -344,6 +379,7 @@ class TrainJob:
             "model": self.model.config.to_dict(),
             "normalization": NORMALIZATION,
             "data": self.data_record,
+            "frames": str(self.frames) if self.frames is not None else "decoded from the videos",
         }
         _write_json(self.run_dir / RUN_FILE, record)
         metrics.write_text("")
@@ -373,14 +409,46 @@ class TrainJob:
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
-        link = ckpts / ".last.tmp"
+        self._point("last", final)
+        best = (ckpts / "best").resolve() if (ckpts / "best").is_symlink() else None
+        for old in sorted(p for p in ckpts.glob("step-*") if p.is_dir())[:-self.cfg.keep_checkpoints]:
+            if old.resolve() != best:
+                shutil.rmtree(old)
+        return final
+
+    def _point(self, name: str, target: Path) -> None:
+        ckpts = self.run_dir / CHECKPOINTS
+        link = ckpts / f".{name}.tmp"
         if link.is_symlink() or link.exists():
             link.unlink()
-        link.symlink_to(final.name)
-        os.replace(link, ckpts / "last")
-        for old in sorted(p for p in ckpts.glob("step-*") if p.is_dir())[:-self.cfg.keep_checkpoints]:
-            shutil.rmtree(old)
-        return final
+        link.symlink_to(target.name)
+        os.replace(link, ckpts / name)
+
+    # ------------------------------------------------------------------ closed-loop validation
+    def closed_loop(self, checkpoint: Path) -> dict[str, Any]:
+        """Both arms (frozen base, base + this checkpoint) on ``closed_loop_episodes`` validation seeds per task;
+        the results go to ``closed_loop/<checkpoint>/`` (a ``dynagrasp eval --split val`` results directory)."""
+        from dynagrasp_data.eval.job import EvalConfig, run_eval
+
+        cfg = self.cfg
+        policy = self.data_record["store_provenance"].get("policy", {})
+        ev = EvalConfig(vla=cfg.vla, ckpt=cfg.ckpt, tasks=self.recipe["tasks"], episodes=cfg.closed_loop_episodes,
+                        policy_path=policy.get("path"), dynawm=checkpoint, also_base=True,
+                        latency_steps=cfg.closed_loop_latency, workers=cfg.closed_loop_workers, split="val",
+                        out=self.run_dir / "closed_loop" / checkpoint.name, overwrite=True)
+        outcome = run_eval(ev)
+        rate = {arm: [r["success"] for r in outcome.records if r["arm"] == arm] for arm in ("base", "dynawm")}
+        per_task = {t: sum(r["success"] for r in outcome.records if r["arm"] == "dynawm" and r["task"] == t)
+                    for t in ev.tasks}
+        return {"event": "closed_loop", "step": self.step, "split": "val", "latency_steps": cfg.closed_loop_latency,
+                "episodes": len(rate["dynawm"]), "success_dynawm": float(np.mean(rate["dynawm"])),
+                "success_base": float(np.mean(rate["base"])), "dynawm_successes_per_task": per_task,
+                "seconds": outcome.seconds}
+
+    def _best_so_far(self) -> float:
+        metrics = self.run_dir / METRICS_FILE
+        recs = [json.loads(ln) for ln in metrics.read_text().splitlines() if ln] if metrics.exists() else []
+        return max((r["success_dynawm"] for r in recs if r["event"] == "closed_loop"), default=-1.0)
 
     # ------------------------------------------------------------------ validation
     def _val_rows(self) -> tuple[str, np.ndarray]:
@@ -390,19 +458,26 @@ class TrainJob:
 
     @torch.no_grad()
     def validate(self) -> dict[str, Any]:
-        """Flow loss and action errors on the fixed validation rows, sharded over the ranks and summed.
+        """Flow loss and per-channel errors on the fixed validation rows, sharded over the ranks and summed.
 
-        ``err_*``: mean over the unpadded steps of the L2 norm of (chunk - demonstration), 7-D, in action units;
-        ``pos_err_*``: the same over dx, dy, dz (m). ``dynawm``: the regenerated chunk (10 Euler steps from seeded
-        noise); ``base``: the raw base chunk."""
+        For the regenerated chunk (``*_dynawm``: 10 Euler steps; seeded noise for the noise-start variants) and the
+        raw base chunk (``*_base``), against the demonstration, over the unpadded steps:
+        ``pos_mm_*`` mean L2 of (dx, dy, dz) in mm per step; ``rot_mrad_*`` mean L2 of (drx, dry, drz) in mrad;
+        ``grip_acc_*`` the gripper as a decision (command >= 0.5 means closed) agreeing with the demonstration's;
+        ``grip_switch_acc_*`` the same over the steps of chunks in which the demonstration opens or closes (where
+        the decision and its timing matter). ``err_*`` (7-D L2, gripper beside metres) is kept for comparison with
+        older runs; it is dominated by the gripper and is not a model-selection metric."""
         on, rows = self._val_rows()
         if self._val_data is None:
             self._val_data = WindowDataset(self.sources.store_path, dict(zip(self.sources.store_ids, self.sources.refs,
-                                                                             strict=True)), rows, vision=self.vision)
+                                                                             strict=True)), rows, vision=self.vision,
+                                           frames=self.frames, stride=self.model.config.video.frame_stride)
         mine = np.arange(len(rows))[self.rank::self.world]
         model, dev = self.model, self.acc.device
         model.eval()
-        sums = torch.zeros(6, dtype=torch.float64, device=dev)  # loss*steps, steps, err dyn, err base, pos dyn, pos base
+        names = ["loss", "steps", "err_dynawm", "err_base", "pos_dynawm", "pos_base", "rot_dynawm", "rot_base",
+                 "grip_dynawm", "grip_base", "switch_steps", "switch_dynawm", "switch_base"]
+        sums = torch.zeros(len(names), dtype=torch.float64, device=dev)
         for k, lo in enumerate(range(0, len(mine), self.cfg.batch_size)):
             batch = _collate(self._val_data.__getitems__(mine[lo:lo + self.cfg.batch_size].tolist()))
             batch = {key: v.to(dev) for key, v in batch.items()}
@@ -413,24 +488,42 @@ class TrainJob:
                 pred = model.generate(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], generator=g)
             valid = ~batch[ACTION_IS_PAD]  # (b, H)
             act = batch[ACTION].double()  # (b, H, 7)
-            d_pred, d_base = pred.double() - act, batch[BASE_CHUNK].double() - act  # (b, H, 7)
-            n = valid.sum()
-            sums += torch.stack([loss.double() * n, n.double(),
-                                 d_pred.norm(dim=-1)[valid].sum(), d_base.norm(dim=-1)[valid].sum(),
-                                 d_pred[..., :3].norm(dim=-1)[valid].sum(), d_base[..., :3].norm(dim=-1)[valid].sum()])
+            demo_closed = act[..., 6] >= 0.5  # (b, H)
+            switch = (demo_closed != demo_closed[:, :1]).any(dim=1, keepdim=True) & valid  # (b, H)
+            row = [loss.double() * valid.sum(), valid.sum().double()]
+            for part in ("err", "pos", "rot", "grip", "switch"):
+                for chunk in (pred.double(), batch[BASE_CHUNK].double()):
+                    d = chunk - act  # (b, H, 7)
+                    if part == "err":
+                        row.append(d.norm(dim=-1)[valid].sum())
+                    elif part == "pos":
+                        row.append(1e3 * d[..., :3].norm(dim=-1)[valid].sum())
+                    elif part == "rot":
+                        row.append(1e3 * d[..., 3:6].norm(dim=-1)[valid].sum())
+                    else:
+                        agree = ((chunk[..., 6] >= 0.5) == demo_closed).double()  # (b, H)
+                        row.append(agree[valid if part == "grip" else switch].sum())
+                if part == "grip":
+                    row.append(switch.sum().double())
+            sums += torch.stack(row)
         model.train()
         sums = self.acc.reduce(sums, "sum") if self.world > 1 else sums
-        s = sums.tolist()
-        steps = max(s[1], 1.0)
-        return {"event": "val", "step": self.step, "on": on, "samples": len(rows), "val_loss": s[0] / steps,
-                "err_dynawm": s[2] / steps, "err_base": s[3] / steps,
-                "pos_err_dynawm": s[4] / steps, "pos_err_base": s[5] / steps}
+        s = dict(zip(names, sums.tolist(), strict=True))
+        steps, sw = max(s["steps"], 1.0), max(s["switch_steps"], 1.0)
+        out = {"event": "val", "step": self.step, "on": on, "samples": len(rows), "val_loss": s["loss"] / steps}
+        for arm in ("dynawm", "base"):
+            out |= {f"err_{arm}": s[f"err_{arm}"] / steps, f"pos_mm_{arm}": s[f"pos_{arm}"] / steps,
+                    f"rot_mrad_{arm}": s[f"rot_{arm}"] / steps, f"grip_acc_{arm}": s[f"grip_{arm}"] / steps,
+                    f"grip_switch_acc_{arm}": s[f"switch_{arm}"] / sw if s["switch_steps"] else None}
+        out["switch_steps"] = int(s["switch_steps"])
+        return out
 
     # ------------------------------------------------------------------ training
     def loader(self, start: int, end: int) -> torch.utils.data.DataLoader:
         """This rank's training batches of steps ``start .. end - 1``."""
         cfg = self.cfg
-        data = WindowDataset.from_sources(self.sources, "train", vision=self.vision)
+        data = WindowDataset.from_sources(self.sources, "train", vision=self.vision, frames=self.frames,
+                                          stride=self.model.config.video.frame_stride)
         sampler = StepBatchSampler(len(data), cfg.batch_size, cfg.seed, end, start, self.rank, self.world)
         extra: dict[str, Any] = {}
         if cfg.num_workers:
@@ -492,11 +585,19 @@ class TrainJob:
                 if self.is_main:
                     self._log(val_rec, on_event)
                 t_log = time.perf_counter()
-            if self.step % cfg.save_every == 0 or self.step == end:
+            loop_due = cfg.closed_loop_every and (self.step % cfg.closed_loop_every == 0 or self.step == cfg.steps)
+            if self.step % cfg.save_every == 0 or self.step == end or loop_due:
                 if self.is_main:
                     last_ckpt = self.save()
                     if on_event:
                         on_event({"event": "checkpoint", "step": self.step, "path": str(last_ckpt)})
+                    if loop_due:
+                        best = self._best_so_far()
+                        rec = self.closed_loop(last_ckpt)
+                        self._log(rec, on_event)
+                        if rec["success_dynawm"] > best:
+                            self._point("best", last_ckpt)
+                acc.wait_for_everyone()
                 t_log = time.perf_counter()
         acc.wait_for_everyone()
         status = "trained" if self.step >= cfg.steps else "stopped"

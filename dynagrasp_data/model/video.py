@@ -5,9 +5,9 @@ loads V-JEPA 2 checkpoints (``facebook/vjepa2-*``) by hub id or local path, or t
 scratch (the CPU default). Only the encoder is kept; the JEPA predictor of ``VJEPA2Model`` is dropped.
 
 Preprocessing, in ``VideoEncoder.preprocess``:
-  1. uint8 frames are divided by 255; float frames must already be in [0, 1];
-  2. every frame is resized (bilinear, antialiased) to crop_size x crop_size. Our renders are square, so this
-     keeps the whole field of view (V-JEPA 2's own processor resizes the short side to crop * 256 / 224 and
+  1. uint8 frames are resized (step 2) then divided by 255; float frames must already be in [0, 1];
+  2. every frame is resized (bilinear, antialiased; uint8 frames in uint8, :func:`resize_uint8`) to crop_size x
+     crop_size. Our renders are square, so this keeps the whole field of view (V-JEPA 2's own processor resizes the short side to crop * 256 / 224 and
      centre-crops, which would cut the image borders where a fast object enters);
   3. normalised with the ImageNet mean and std, as V-JEPA 2 was trained;
   4. the clip is padded to a multiple of the tubelet by repeating its LAST frame: with tubelet 2 the 5-frame clip
@@ -59,6 +59,17 @@ def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | N
     return model.encoder, model.config
 
 
+def resize_uint8(frames: torch.Tensor, size: int) -> torch.Tensor:
+    """(N, 3, H, W) uint8 -> (N, 3, size, size) uint8: bilinear with antialiasing on the uint8 values (torch's
+    vectorised uint8 kernel, channels-last). The one resize of the package: the video encoder and the frame cache
+    (``dynagrasp cache-frames``) both call it, so a cached frame is bit for bit what the encoder makes of the
+    rendered one."""
+    if frames.shape[-2:] == (size, size):
+        return frames
+    x = frames.contiguous(memory_format=torch.channels_last)
+    return F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False).contiguous()
+
+
 class VideoEncoder(nn.Module):
     """(b, K, L, 3, H, W) uint8 or float in [0, 1] -> visual tokens (b, K * tokens_per_view, width)."""
 
@@ -92,7 +103,10 @@ class VideoEncoder(nn.Module):
         b, K, L, _, H, W = video.shape
         dtype = self.proj.weight.dtype
         if video.dtype == torch.uint8:
-            x = video.to(dtype) / 255.0  # (b, K, L, 3, H, W)
+            if (H, W) != (cfg.crop_size, cfg.crop_size):  # resized in uint8 (10x faster on a CPU than in float)
+                video = resize_uint8(video.flatten(0, 2), cfg.crop_size).unflatten(0, (b, K, L))
+                H = W = cfg.crop_size
+            x = video.to(dtype) / 255.0  # (b, K, L, 3, S, S)
         elif video.is_floating_point():
             if not torch.isfinite(video).all():
                 raise ValueError("video contains NaN or inf")

@@ -80,6 +80,31 @@ def test_an_interrupted_run_resumes_at_the_first_unwritten_shard(tiny_root, tmp_
                                   ChunkStore.open(reference.store).read(slice(None)))
 
 
+def test_coarse_noise_is_a_function_of_the_row_not_of_the_process(tiny_root, tmp_path, monkeypatch):
+    """Killed after one shard and resumed, the noisy (coarse) store equals a clean run byte for byte."""
+    def coarse(out):
+        return CacheConfig(vla="reactive", ckpt="coarse", root=tiny_root, tasks=TASKS, out=out, rows_per_shard=64)
+
+    real = ChunkStore.write_shard
+    calls = []
+
+    def dies_after_one(self, s, chunks):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(s)
+        real(self, s, chunks)
+
+    monkeypatch.setattr(ChunkStore, "write_shard", dies_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        run_cache(coarse(tmp_path / "killed"))
+    monkeypatch.setattr(ChunkStore, "write_shard", real)
+    resumed = ChunkStore.open(run_cache(coarse(tmp_path / "killed")).store).read(slice(None))
+    clean = ChunkStore.open(run_cache(coarse(tmp_path / "clean")).store).read(slice(None))
+    fine = ChunkStore.open(run_cache(_cfg(tiny_root, tmp_path / "fine")).store).read(slice(None))
+    np.testing.assert_array_equal(resumed, clean)
+    assert np.abs(clean[..., :3] - fine[..., :3]).max() > 1e-4  # the noise is really there
+
+
 @pytest.mark.slow
 def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl"}

@@ -6,8 +6,16 @@ import torch
 
 from dynagrasp_data.collect.experts import make_expert
 from dynagrasp_data.eval.bases import ExpertBase, RandomBase, ReactiveBase, lerobot_batch
-from dynagrasp_data.eval.loop import DynaWMRef, FrameHistory, LoopConfig, Regenerator, hold, run_episode
-from tests.eval.conftest import save_tiny_act
+from dynagrasp_data.eval.loop import (
+    DynaWMRef,
+    FrameHistory,
+    LoopConfig,
+    Regenerator,
+    decide_gripper,
+    hold,
+    run_episode,
+)
+from tests.eval.conftest import save_tiny_act, save_tiny_dynawm
 
 SEED = 1_000_000
 
@@ -98,7 +106,7 @@ def test_dynawm_regenerates_the_executed_chunk(env_cache, tiny_dynawm):
     from dynagrasp_data.model import DynaWM
 
     env = env_cache("base-2", render_images=True, max_steps=12)
-    ref = DynaWMRef.resolve(tiny_dynawm)
+    ref = DynaWMRef.resolve(tiny_dynawm, gripper="raw")
     r = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=5), Regenerator(ref))
     obs, info = env.reset(seed=SEED)
     base = ReactiveBase(0.0)
@@ -111,6 +119,52 @@ def test_dynawm_regenerates_the_executed_chunk(env_cache, tiny_dynawm):
     np.testing.assert_allclose(r.actions[:5], want, atol=1e-6)
     assert not np.allclose(r.actions[:5], chunk[0, :5])  # it is not the base chunk
     assert r.dynawm_ms is not None and r.dynawm_ms > 0 and r.chunks == 3
+
+
+def test_frame_history_with_a_stride_keeps_every_stride_th_frame():
+    def obs(v):
+        return {"pixels": {c: np.full((2, 2, 3), v, np.uint8) for c in ("front", "side", "wrist")}}
+
+    h = FrameHistory(5, stride=3)
+    h.reset(obs(0))
+    assert h.window == 13
+    for x in range(1, 14):
+        h.push(obs(x))
+    assert h.video()[0, 0, :, 0, 0, 0].tolist() == [1, 4, 7, 10, 13]  # t-12, t-9, t-6, t-3, t
+
+
+def test_gripper_decision_has_hysteresis():
+    g = np.array([0.1, 0.5, 0.59, 0.6, 0.5, 0.41, 0.4, 0.55, 1.0], np.float32)
+    assert decide_gripper(g, closed=False).tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 1]
+    assert decide_gripper(np.array([0.5, 0.45], np.float32), closed=True).tolist() == [1, 1]
+
+
+@pytest.mark.parametrize("task", ["base-2", "speed-1"])
+def test_untrained_residual_dynawm_reproduces_its_base_episode_by_episode(env_cache, tmp_path, task):
+    """Do-no-harm by construction: at initialisation the default variant returns the base chunk exactly, so the
+    closed-loop DynaWM arm is the base arm, action for action (reactive coarse base, noise seeded per episode)."""
+    ref = DynaWMRef.resolve(save_tiny_dynawm(tmp_path / "residual", variant="residual"))
+    assert ref.variant == "residual" and ref.gripper == "hysteresis"
+    env = env_cache(task, render_images=True, max_steps=60)
+    for seed in (SEED, SEED + 1):
+        base = run_episode(env, ReactiveBase(0.01), seed, LoopConfig())
+        dyn = run_episode(env, ReactiveBase(0.01), seed, LoopConfig(), Regenerator(ref))
+        np.testing.assert_array_equal(dyn.actions, base.actions)
+        assert (dyn.success, dyn.steps) == (base.success, base.steps) and dyn.dynawm_ms > 0
+
+
+@pytest.mark.parametrize("sampling", ["episode", "fresh", "zero"])
+def test_noise_start_sampling_modes(tiny_dynawm, sampling):
+    """``episode`` and ``zero`` give every replan the same starting noise (the same inputs give the same chunk);
+    ``fresh`` draws anew at every replan."""
+    regen = Regenerator(DynaWMRef.resolve(tiny_dynawm, sampling=sampling))
+    regen.reset(SEED)
+    base = np.zeros((1, 10, 7), np.float32)
+    video = np.zeros((1, 3, 5, 3, 16, 16), np.uint8)
+    a, b = (regen.regenerate(base, video, np.zeros(9, np.float32)) for _ in range(2))
+    assert np.array_equal(a, b) == (sampling != "fresh")
+    regen.reset(SEED)
+    assert np.array_equal(regen.regenerate(base, video, np.zeros(9, np.float32)), a)  # a function of the seed
 
 
 @pytest.mark.slow

@@ -18,8 +18,9 @@ from dynagrasp_data.registry import UnknownNameError
 
 
 def test_tables():
-    assert SIZES.names() == ["paper", "small", "debug"]
-    assert VARIANTS.names() == ["full", "no-vision", "direct-start", "no-base-chunk"]
+    assert SIZES.names() == ["paper", "small", "cpu", "debug"]
+    assert VARIANTS.names() == ["residual", "full", "no-vision", "direct-start", "no-base-chunk"]
+    assert DynaWMConfig().variant == "residual" and VARIANTS.get("residual").start == "base"
     paper = SIZES.get("paper")
     assert (paper.dit.depth, paper.dit.width, paper.dit.heads) == (8, 512, 8)
     assert (paper.action.d_state, paper.action.out_dim, paper.horizon, paper.video.num_frames) == (128, 256, 10, 5)
@@ -46,11 +47,18 @@ def test_unknown_names_suggest():
     lambda: DiTConfig(width=100, heads=8),
     lambda: DiTConfig(freq_dim=3),
     lambda: DynaWMConfig(flow_steps=0),
+    lambda: VideoEncoderConfig(frame_stride=0),
     lambda: DynaWMConfig(dit={"width": 8}),
 ])
 def test_bad_values_raise(bad):
     with pytest.raises(ValueError):
         bad()
+
+
+def test_frame_stride_widens_the_history_window():
+    cfg = make_config("cpu", frame_stride=3)
+    assert cfg.video.frame_stride == 3 and cfg.video.window == 13 and SIZES.get("cpu").video.frame_stride == 1
+    assert DynaWMConfig.from_dict(cfg.to_dict()) == cfg
 
 
 def test_dict_round_trip():

@@ -91,6 +91,29 @@ def test_sample_shapes_and_padding_at_episode_start_and_end(tiny, sources):
     assert not torch.equal(frame[0], frame[length - 1])  # the scene moves: the checks above can fail
 
 
+@pytest.mark.parametrize("stride", [1, 3])
+def test_frame_cache_windows_equal_the_video_windows_resized(tiny, sources, tmp_path_factory, stride):
+    """Same samples, same tensors: the frame-cache path gives the video path's windows (decoded by lerobot with
+    ``delta_timestamps``), resized as the encoder resizes them, for the paper's stride and a wider one."""
+    from dynagrasp_data.cache.frames import FramesConfig, resize_frames, run_cache_frames
+
+    root, _ = tiny
+    frames = run_cache_frames(FramesConfig(size=32, root=root, tasks=[TASK],
+                                           out=tmp_path_factory.getbasetemp() / "frames-32")).store
+    table = _all_rows(sources)
+    picks = [0, 1, 5, 13, 40, len(table) - 1]
+    video = WindowDataset.from_sources(dataclasses.replace(sources, train=table), "train", stride=stride)
+    cached = WindowDataset.from_sources(dataclasses.replace(sources, train=table), "train", frames=frames, stride=stride)
+    for a, b in zip(video.__getitems__(picks), cached.__getitems__(picks), strict=True):
+        assert b[VIDEO].shape == (3, 5, 3, 32, 32) and b[VIDEO].dtype == torch.uint8
+        want = resize_frames(a[VIDEO].flatten(0, 1), 32).reshape(3, 5, 3, 32, 32)
+        np.testing.assert_array_equal(b[VIDEO].numpy(), want)
+        assert torch.equal(a[VIDEO_IS_PAD], b[VIDEO_IS_PAD])
+        assert all(torch.equal(a[k], b[k]) for k in (ACTION, BASE_CHUNK, OBS_STATE, ACTION_IS_PAD, "row"))
+    t = int(table[picks[2], 3])
+    assert cached[picks[2]][VIDEO_IS_PAD].tolist() == [t + k * stride < 0 for k in range(-4, 1)]
+
+
 def test_action_window_matches_lerobot_delta_timestamps(tiny, sources):
     """The fast action slice (used without video too) equals lerobot's own ``delta_timestamps`` window."""
     root, _ = tiny

@@ -176,4 +176,4 @@ def test_two_processes(tiny, tmp_path):
     assert [r["step"] for r in train] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in train)
     (val,) = records(out, "val")
     assert val["samples"] == 6 and math.isfinite(val["err_dynawm"])
-    assert DynaWM.from_pretrained(out / "checkpoints/last").config.variant == "full"
+    assert DynaWM.from_pretrained(out / "checkpoints/last").config.variant == "residual"

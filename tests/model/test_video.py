@@ -51,10 +51,14 @@ def test_five_frames_are_padded_with_the_fifth():
 
 
 def test_uint8_and_float_inputs_agree_and_are_resized():
+    from dynagrasp_data.model.video import IMAGENET_STD
+
     enc = make()
-    video = clip(size=40)
-    torch.testing.assert_close(enc(video), enc(video.float() / 255), rtol=1e-5, atol=1e-5)
-    assert enc.preprocess(video).shape[-2:] == (16, 16)
+    same = clip(size=16)  # at the crop size nothing is resized: the two paths are the same
+    torch.testing.assert_close(enc(same), enc(same.float() / 255), rtol=1e-5, atol=1e-5)
+    video = clip(size=40)  # uint8 is resized in uint8, float in float: within one grey level
+    a, b = enc.preprocess(video), enc.preprocess(video.float() / 255)
+    assert a.shape[-2:] == (16, 16) and (a - b).abs().max().item() <= 1 / 255 / min(IMAGENET_STD) + 1e-5
 
 
 def test_bad_video_raises():

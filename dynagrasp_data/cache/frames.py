@@ -1,0 +1,359 @@
+"""The frame cache: every dataset frame's three views decoded once, resized to the model's input size, in Zarr v3.
+
+Training DynaWM from video decodes 15 frames (3 views x 5) per sample, again at every epoch; on a CPU that caps the
+loader at ~30 samples/s. ``dynagrasp cache-frames --size S`` decodes each dataset's videos once, sequentially (one
+decoder per video file, frames in order), resizes every frame to S x S with the video encoder's own resize
+(:func:`dynagrasp_data.model.video.resize_uint8`, so a cached frame is bit for bit what the encoder makes of the
+decoded one), and stores it; ``train`` then reads 5-frame windows with no decoding.
+
+Schema (checked by :meth:`FrameStore.open`; a mismatch raises :class:`StoreSchemaError` naming what is wrong)::
+
+    frames-<S>px.zarr/               group, attrs:
+        format          str           == FORMAT
+        size            int           S, the side of the stored frames
+        cameras         list[str]     features.CAMERAS, the view order
+        resize          str           RESIZE, how frames were resized
+        provenance      dict          datasets [{name, root, fingerprint, episodes, frames}], code_version, created
+        complete        bool          every dataset's every episode written and metadata consolidated
+      <dataset name>/                 one group per dataset, in provenance order
+        frames        (F, K, 3, S, S) uint8   frame f of the dataset (its global index), views in CAMERAS order
+        episode_done  (E,)            bool    episode e's frames written and flushed
+
+Chunking: ``frames`` is stored in Zarr chunks of ``FRAMES_PER_CHUNK`` frames (a 5-frame window touches one or two
+chunks) inside shards of ``FRAMES_PER_SHARD`` frames (files of a few MB, not one per chunk). The write unit of a
+process is a whole dataset (so no two writers ever touch one shard file); inside it, episodes are written in order
+and marked in ``episode_done``, so a killed run resumes at the first episode not marked. Several processes
+(``--workers N``) take whole datasets each.
+
+Once only: a complete store whose provenance matches the datasets on disk is "up to date"; one made from other
+datasets or at another size is refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import multiprocessing as mp
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from dynagrasp_data import __version__
+from dynagrasp_data.cache.store import DatasetRef, StoreMismatchError, StoreSchemaError, provenance_diff
+from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
+
+FORMAT = "dynagrasp-frames/1"
+RESIZE = "dynagrasp_data.model.video.resize_uint8: torch bilinear antialias on uint8, channels-last, to S x S"
+FRAMES_PER_CHUNK = 4
+FRAMES_PER_SHARD = 256
+
+
+def default_frames_path(cache_dir: str | Path, size: int) -> Path:
+    """Where ``cache-frames`` writes, and ``train`` looks for, the frame cache of input size ``size``."""
+    return Path(cache_dir) / f"frames-{size}px.zarr"
+
+
+def resize_frames(frames: np.ndarray | Any, size: int) -> np.ndarray:
+    """(N, 3, H, W) uint8 -> (N, 3, size, size) uint8, exactly as the video encoder resizes uint8 frames."""
+    import torch
+
+    from dynagrasp_data.model.video import resize_uint8
+
+    x = torch.as_tensor(frames)
+    if x.dtype != torch.uint8 or x.ndim != 4 or x.shape[1] != 3:
+        raise ValueError(f"frames must be (N, 3, H, W) uint8, got {tuple(x.shape)} {x.dtype}")
+    return resize_uint8(x, size).numpy()
+
+
+class FrameStore:
+    def __init__(self, group: zarr.Group, path: Path):
+        self.group, self.path = group, path
+
+    # ------------------------------------------------------------------ create / open
+    @classmethod
+    def create(cls, path: str | Path, refs: list[DatasetRef], size: int, overwrite: bool = False) -> FrameStore:
+        path = Path(path)
+        if size < 8:
+            raise ValueError(f"frame size must be >= 8 px, got {size}")
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; pass --overwrite to replace it")
+        if not refs or not any(r.frames for r in refs):
+            raise ValueError("no frames to cache: the selected datasets are empty")
+        group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        K = len(CAMERAS)
+        for r in refs:
+            sub = group.create_group(r.name)
+            n = max(r.frames, 1)
+            sub.create_array("frames", shape=(r.frames, K, 3, size, size), dtype="uint8", fill_value=0,
+                             chunks=(FRAMES_PER_CHUNK, K, 3, size, size),
+                             shards=(min(FRAMES_PER_SHARD, -(-n // FRAMES_PER_CHUNK) * FRAMES_PER_CHUNK), K, 3, size, size),
+                             dimension_names=("frame", "view", "channel", "y", "x"))
+            sub.create_array("episode_done", shape=(len(r.episode_lengths),), dtype="bool", fill_value=False,
+                             chunks=(max(1, len(r.episode_lengths)),))
+        group.attrs.update({
+            "format": FORMAT, "size": size, "cameras": list(CAMERAS), "resize": RESIZE, "complete": False,
+            "provenance": {"datasets": [r.to_json() for r in refs], "code_version": __version__,
+                           "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")},
+        })
+        return cls(group, path)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> FrameStore:
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no frame cache at {path}; make one with `dynagrasp cache-frames`")
+        try:
+            group = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        except Exception as e:  # zarr raises several types for a non-store folder
+            raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
+        store = cls(group, path)
+        store.validate()
+        return store
+
+    def validate(self) -> None:
+        a, where = self.group.attrs, str(self.path)
+        if a.get("format") != FORMAT:
+            raise StoreSchemaError(f"{where}: format {a.get('format')!r}, expected {FORMAT!r}")
+        for key in ("size", "cameras", "resize", "provenance", "complete"):
+            if key not in a:
+                raise StoreSchemaError(f"{where}: attribute {key!r} missing")
+        if list(a["cameras"]) != list(CAMERAS):
+            raise StoreSchemaError(f"{where}: views {a['cameras']}, expected {list(CAMERAS)}")
+        S, K = int(a["size"]), len(CAMERAS)
+        for d in a["provenance"]["datasets"]:
+            if d["name"] not in self.group:
+                raise StoreSchemaError(f"{where}: group {d['name']!r} missing")
+            sub = self.group[d["name"]]
+            for name in ("frames", "episode_done"):
+                if name not in sub:
+                    raise StoreSchemaError(f"{where}/{d['name']}: array {name!r} missing")
+            fr = sub["frames"]
+            if str(fr.dtype) != "uint8" or fr.shape != (d["frames"], K, 3, S, S):
+                raise StoreSchemaError(f"{where}/{d['name']}: frames is {fr.dtype}{fr.shape}, expected uint8"
+                                       f"{(d['frames'], K, 3, S, S)}")
+            if sub["episode_done"].shape != (d["episodes"],):
+                raise StoreSchemaError(f"{where}/{d['name']}: episode_done has {sub['episode_done'].shape[0]} "
+                                       f"entries for {d['episodes']} episodes")
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def size(self) -> int:
+        return int(self.group.attrs["size"])
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return dict(self.group.attrs["provenance"])
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.group.attrs["complete"])
+
+    @property
+    def names(self) -> list[str]:
+        return [d["name"] for d in self.provenance["datasets"]]
+
+    def pending(self, name: str) -> list[int]:
+        return [int(e) for e in np.flatnonzero(~self.group[name]["episode_done"][:])]
+
+    def check(self, refs: list[DatasetRef], size: int | None = None) -> None:
+        """Raise :class:`StoreMismatchError` unless this complete store holds ``refs`` as they are on disk."""
+        problems = []
+        if size is not None and size != self.size:
+            problems.append(f"size: store has {self.size} px, expected {size} px")
+        if self.group.attrs["resize"] != RESIZE:
+            problems.append(f"resize: store made with {self.group.attrs['resize']!r}, this version uses {RESIZE!r}")
+        have = {d["name"]: d for d in self.provenance["datasets"]}
+        missing = [r.name for r in refs if r.name not in have]
+        if missing:
+            problems.append(f"the store has no frames for {missing} (it holds {list(have)})")
+        chosen = [r for r in refs if r.name in have]
+        problems += provenance_diff({"datasets": [have[r.name] for r in chosen]},
+                                    {"datasets": [r.to_json() for r in chosen]})
+        if not self.complete:
+            problems.append("the store is incomplete; finish it with `dynagrasp cache-frames`")
+        if problems:
+            raise StoreMismatchError(f"frame cache {self.path} does not match the datasets:\n  " + "\n  ".join(problems)
+                                     + f"\nrebuild it: `dynagrasp cache-frames --size {size or self.size} --overwrite`")
+
+    # ------------------------------------------------------------------ data
+    def read(self, name: str, frames: np.ndarray | slice) -> np.ndarray:
+        """Frames of dataset ``name`` at global indices ``frames`` (a slice, or sorted ints): (n, K, 3, S, S) uint8."""
+        arr = self.group[name]["frames"]
+        if isinstance(frames, slice):
+            return arr[frames]
+        return arr.get_orthogonal_selection((np.asarray(frames), slice(None), slice(None), slice(None), slice(None)))
+
+    def write_episode(self, name: str, episode: int, start: int, frames: np.ndarray) -> None:
+        sub = self.group[name]
+        S, K = self.size, len(CAMERAS)
+        if frames.dtype != np.uint8 or frames.shape[1:] != (K, 3, S, S):
+            raise ValueError(f"episode frames must be (n, {K}, 3, {S}, {S}) uint8, got {frames.shape} {frames.dtype}")
+        sub["frames"][start:start + len(frames)] = frames
+        sub["episode_done"][episode] = True
+
+    def finalize(self) -> None:
+        left = {n: len(self.pending(n)) for n in self.names if self.pending(n)}
+        if left:
+            raise RuntimeError(f"{self.path}: episodes not written yet: {left}")
+        self.group.attrs["complete"] = True
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            zarr.consolidate_metadata(str(self.path))
+
+
+# ---------------------------------------------------------------------------------------------- decoding
+class EpisodeDecoder:
+    """One dataset's videos, decoded sequentially: ``episode(e) -> (n, K, 3, H, W)`` uint8 at full resolution.
+
+    Frame ``t`` of episode ``e`` is the video frame at index ``round((from_timestamp_e + t / fps) * average_fps)``,
+    the frame ``LeRobotDataset`` returns for it (``decode_video_frames_torchcodec``)."""
+
+    def __init__(self, ref: DatasetRef):
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        self.root = Path(ref.root)
+        self.meta = LeRobotDatasetMetadata(f"dynagrasp/{ref.name}", root=self.root)
+        if int(self.meta.fps) != FPS:
+            raise StoreMismatchError(f"{self.root}: fps {self.meta.fps} in meta/info.json, expected {FPS}")
+        self._decoders: dict[Path, Any] = {}
+
+    def episode(self, e: int) -> np.ndarray:
+        ep = self.meta.episodes[e]
+        n = int(ep["length"])
+        views = []
+        for c in CAMERAS:
+            key = OBS_IMAGES[c]
+            path = self.root / self.meta.get_video_file_path(e, key)
+            dec = self._decoders.get(path) or self._decoder_for(path)
+            fps = dec.metadata.average_fps
+            idx = [round((float(ep[f"videos/{key}/from_timestamp"]) + t / FPS) * fps) for t in range(n)]
+            views.append(dec.get_frames_at(indices=idx).data.numpy())  # (n, 3, H, W)
+        return np.stack(views, axis=1)  # (n, K, 3, H, W)
+
+    def _decoder_for(self, path: Path):
+        from torchcodec.decoders import VideoDecoder
+
+        if not path.is_file():
+            raise FileNotFoundError(f"video {path} is missing; re-collect the dataset (`dynagrasp collect`)")
+        self._decoders[path] = VideoDecoder(str(path), seek_mode="exact")
+        if len(self._decoders) > 2 * len(CAMERAS):  # keep the current files' decoders only
+            self._decoders.pop(next(iter(self._decoders)))
+        return self._decoders[path]
+
+
+def _fill_dataset(path: Path, ref: DatasetRef, on_episode: Callable[[int], None] | None = None) -> int:
+    """Write every pending episode of ``ref`` into the store at ``path``; the number of frames written."""
+    store = FrameStore.open(path, mode="r+")
+    pending = store.pending(ref.name)
+    if not pending:
+        return 0
+    import torch
+
+    torch.set_num_threads(1)
+    dec = EpisodeDecoder(ref)
+    starts = np.concatenate([[0], np.cumsum(ref.episode_lengths)]).astype(np.int64)
+    written = 0
+    for e in pending:
+        full = dec.episode(e)  # (n, K, 3, H, W)
+        n, K = full.shape[:2]
+        small = resize_frames(full.reshape(n * K, *full.shape[2:]), store.size).reshape(n, K, 3, store.size, store.size)
+        store.write_episode(ref.name, e, int(starts[e]), small)
+        written += n
+        if on_episode:
+            on_episode(n)
+    return written
+
+
+def _worker(args: tuple[str, DatasetRef]) -> tuple[str, int]:
+    path, ref = args
+    return ref.name, _fill_dataset(Path(path), ref)
+
+
+@dataclass
+class FramesConfig:
+    size: int
+    root: Path = Path("data/dynagrasp")
+    tasks: list[str] = field(default_factory=list)
+    out: Path = Path("caches")  # a directory (frames-<S>px.zarr inside) or a path ending in .zarr
+    workers: int = 1
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        self.root, self.out = Path(self.root), Path(self.out)
+        if not 8 <= self.size <= 1024:
+            raise ValueError(f"--size must be in [8, 1024] px, got {self.size}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+
+    @property
+    def store_path(self) -> Path:
+        return self.out if self.out.suffix == ".zarr" else default_frames_path(self.out, self.size)
+
+
+@dataclass
+class FramesResult:
+    store: Path
+    status: str  # "up-to-date" | "written" | "resumed"
+    frames: int
+    frames_written: int
+    seconds: float
+    bytes: int
+
+
+def _disk_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def run_cache_frames(cfg: FramesConfig, progress: Callable[[int, int], None] | None = None) -> FramesResult:
+    """Fill (or bring up to date) the frame cache of ``cfg``; ``progress(done_frames, total_frames)``."""
+    from dynagrasp_data.cache.job import dataset_refs
+    from dynagrasp_data.sim.tasks import select_tasks
+
+    t0 = time.perf_counter()
+    tasks = cfg.tasks or select_tasks("all")
+    refs = dataset_refs(cfg.root, tasks)
+    path = cfg.store_path
+    status = "written"
+    if path.exists() and not cfg.overwrite:
+        store = FrameStore.open(path, mode="r+")
+        diff = provenance_diff(store.provenance, {"datasets": [r.to_json() for r in refs]})
+        if store.size != cfg.size:
+            diff.insert(0, f"size: store has {store.size} px, asked for {cfg.size} px")
+        if store.group.attrs["resize"] != RESIZE:
+            diff.insert(0, f"resize: store made with {store.group.attrs['resize']!r}, this version uses {RESIZE!r}")
+        if diff:
+            raise StoreMismatchError(f"{path} was made from something else and would be overwritten:\n  "
+                                     + "\n  ".join(diff) + "\npass --overwrite to rebuild it, or --out elsewhere")
+        if store.complete:
+            return FramesResult(path, "up-to-date", sum(r.frames for r in refs), 0, time.perf_counter() - t0,
+                                _disk_bytes(path))
+        status = "resumed"
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        store = FrameStore.create(path, refs, cfg.size, overwrite=cfg.overwrite)
+    total_all = sum(r.frames for r in refs)
+    todo = [r for r in refs if store.pending(r.name)]
+    total = sum(int(np.sum(np.asarray(r.episode_lengths)[store.pending(r.name)])) for r in todo)
+    done = 0
+
+    def tick(n: int) -> None:
+        nonlocal done
+        done += n
+        if progress:
+            progress(done, total)
+
+    if cfg.workers == 1 or len(todo) <= 1:
+        for r in todo:
+            _fill_dataset(path, r, tick)
+    else:
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(todo))) as pool:
+            for _, n in pool.imap_unordered(_worker, [(str(path), r) for r in todo]):
+                tick(n)
+    store = FrameStore.open(path, mode="r+")
+    store.finalize()
+    return FramesResult(path, status, total_all, done, time.perf_counter() - t0, _disk_bytes(path))

@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli.main import app
+from dynagrasp_data.cache.frames import FramesConfig, FrameStore, resize_frames, run_cache_frames
+from dynagrasp_data.cache.job import dataset_refs
+from dynagrasp_data.cache.store import StoreMismatchError
+from dynagrasp_data.features import CAMERAS, OBS_IMAGES
+from dynagrasp_data.model.config import VideoEncoderConfig
+from dynagrasp_data.model.video import VideoEncoder
+
+TASKS = ["base-2", "speed-1"]
+
+
+def _cfg(root, out, size=32, **kw):
+    return FramesConfig(size=size, root=root, tasks=TASKS, out=out, **kw)
+
+
+def test_cached_frames_are_lerobots_frames_resized_as_the_encoder_resizes(tiny_root, tmp_path):
+    r = run_cache_frames(_cfg(tiny_root, tmp_path))
+    assert r.status == "written" and r.frames_written == r.frames > 100
+    store = FrameStore.open(r.store)
+    assert store.complete and store.size == 32
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2", return_uint8=True)
+    enc = VideoEncoder(VideoEncoderConfig(hidden_size=12, num_layers=1, num_heads=2, patch_size=8, crop_size=32,
+                                          tubelet_size=1, num_frames=1), width=8)
+    for i in (0, 17, len(ds) - 1):  # first episode, inside it, last frame of the last episode
+        item = ds[i]
+        full = torch.stack([item[OBS_IMAGES[c]] for c in CAMERAS])  # (K, 3, 256, 256) uint8
+        cached = torch.from_numpy(store.read("base-2", slice(i, i + 1))[0])  # (K, 3, 32, 32)
+        np.testing.assert_array_equal(cached.numpy(), resize_frames(full, 32))
+        # what the encoder sees from the cache equals what it sees from the video within the rounding to uint8
+        a = enc.preprocess(full[:, None][None])  # (K, 1, 3, 32, 32)
+        b = enc.preprocess(cached[:, None][None])
+        assert torch.equal(a, b)  # bit for bit: the cache holds what the encoder makes of the decoded frame
+    assert run_cache_frames(_cfg(tiny_root, tmp_path)).status == "up-to-date"
+
+
+def test_killed_run_resumes_to_the_same_store_and_mismatch_is_refused(tiny_root, tmp_path, monkeypatch):
+    real = FrameStore.write_episode
+    calls = []
+
+    def dies(self, *a, **kw):
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        calls.append(a)
+        real(self, *a, **kw)
+
+    monkeypatch.setattr(FrameStore, "write_episode", dies)
+    with pytest.raises(KeyboardInterrupt):
+        run_cache_frames(_cfg(tiny_root, tmp_path / "k"))
+    monkeypatch.setattr(FrameStore, "write_episode", real)
+    partial = FrameStore.open(tmp_path / "k" / "frames-32px.zarr")
+    assert not partial.complete and partial.pending("base-2") == [1]
+    r = run_cache_frames(_cfg(tiny_root, tmp_path / "k"))
+    assert r.status == "resumed" and r.frames_written == r.frames - len(calls[0][3])
+    clean = run_cache_frames(_cfg(tiny_root, tmp_path / "c", workers=2))
+    for name in TASKS:
+        np.testing.assert_array_equal(FrameStore.open(r.store).read(name, slice(None)),
+                                      FrameStore.open(clean.store).read(name, slice(None)))
+    with pytest.raises(StoreMismatchError, match="datasets"):
+        run_cache_frames(FramesConfig(size=32, root=tiny_root, tasks=["base-2"], out=r.store))
+    with pytest.raises(StoreMismatchError, match="size"):
+        FrameStore.open(r.store).check(dataset_refs(tiny_root, TASKS), size=64)
+
+
+def test_cli(tiny_root, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(app, ["cache-frames", "--size", "16", "--root", str(tiny_root), "--task", "base-2",
+                            "--out", str(tmp_path)])
+    assert r.exit_code == 0 and "written" in r.output, r.output
+    r = runner.invoke(app, ["cache-frames", "--size", "16", "--root", str(tiny_root), "--task", "base-2",
+                            "--out", str(tmp_path)])
+    assert r.exit_code == 0 and "up to date" in r.output
+    r = runner.invoke(app, ["cache-frames", "--size", "3", "--root", str(tiny_root), "--task", "base-2"])
+    assert r.exit_code == 2 and "--size" in r.output
+    r = runner.invoke(app, ["cache-frames", "--size", "16", "--root", str(tiny_root), "--task", "base-1"])
+    assert r.exit_code == 2 and "dynagrasp collect --task base-1" in r.output
