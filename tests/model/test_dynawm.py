@@ -99,6 +99,23 @@ def test_direct_start_with_zero_velocity_returns_the_base_chunk():
     assert (full.generate(base, video, state, generator=gen(0)) - base).abs().max() > 1e-3
 
 
+def test_residual_is_the_base_at_initialisation_and_learns_away_from_it(one_thread):
+    """Do-no-harm by construction: the default variant returns the base chunk bit for bit before training, draws
+    no noise, and training moves it towards the demonstrations."""
+    m = model("residual")
+    assert m.config.variant == "residual" == make_config("debug").variant
+    base, video, state, action = batch(8)
+    assert torch.equal(m.generate(base, video, state), base)
+    assert torch.equal(m.generate(base, video, state, generator=gen(0)), m.generate(base, video, state, generator=gen(1)))
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    for _ in range(60):
+        opt.zero_grad()
+        m.loss(base, video, state, action, generator=gen(0)).backward()
+        opt.step()
+    out = m.generate(base, video, state)
+    assert (out - action).abs().mean() < 0.6 * (base - action).abs().mean()
+
+
 def test_direct_start_trains_from_the_base_chunk():
     """x0 = normalised base chunk: with zero velocity the loss is exactly |x1 - x0|^2, independent of the seed."""
     m = model("direct-start")

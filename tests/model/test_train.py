@@ -177,3 +177,31 @@ def test_two_processes(tiny, tmp_path):
     (val,) = records(out, "val")
     assert val["samples"] == 6 and math.isfinite(val["err_dynawm"])
     assert DynaWM.from_pretrained(out / "checkpoints/last").config.variant == "residual"
+
+
+def test_validation_reports_each_channel_and_the_residual_starts_at_the_base(tiny, tmp_path):
+    """Per-channel validation (mm, mrad, the gripper as a decision); before training the default variant's chunk
+    is the base chunk, so every DynaWM figure equals the base chunk's."""
+    job = TrainJob(config(tiny, tmp_path / "run", variant="residual"))
+    val = job.validate()
+    for k in ("err", "pos_mm", "rot_mrad", "grip_acc", "grip_switch_acc"):
+        assert val[f"{k}_dynawm"] == val[f"{k}_base"], k
+    assert val["pos_mm_base"] > 0.1 and 0 < val["grip_acc_base"] <= 1 and val["switch_steps"] > 0
+
+
+@pytest.mark.slow
+def test_closed_loop_validation_runs_on_validation_seeds_and_picks_the_best(tiny, tmp_path):
+    from dynagrasp_data.collect.runner import VALIDATION_SEEDS
+    from dynagrasp_data.eval.loop import find_dynawm_dir
+
+    out = tmp_path / "run"
+    run_train(config(tiny, out, variant="residual", steps=4, save_every=2, closed_loop_every=2,
+                     closed_loop_episodes=1, closed_loop_workers=1))
+    loops = records(out, "closed_loop")
+    assert [r["step"] for r in loops] == [2, 4] and all(r["split"] == "val" and r["episodes"] == 1 for r in loops)
+    for step in (2, 4):
+        eps = [json.loads(ln) for ln in (out / "closed_loop" / f"step-{step:07d}" / "episodes.jsonl").read_text().splitlines()]
+        assert {(e["arm"], e["seed"]) for e in eps} == {("base", VALIDATION_SEEDS.start), ("dynawm", VALIDATION_SEEDS.start)}
+    best_step = max(loops, key=lambda r: (r["success_dynawm"], -r["step"]))["step"]
+    best = (out / "checkpoints" / "best").resolve()
+    assert best.name == f"step-{best_step:07d}" and find_dynawm_dir(out).resolve() == best
