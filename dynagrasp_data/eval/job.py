@@ -118,7 +118,8 @@ class EvalConfig:
         if self.seed_start is None:
             self.seed_start = seeds.start
         if self.seed_start not in seeds or self.seed_start + self.episodes > seeds.stop:
-            raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the {SPLIT_NAMES[self.split]} "
+            raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the "
+                             f"{SPLIT_NAMES[self.split]} "
                              f"range [{seeds.start}, {seeds.stop}) (--split eval | val; collection seeds are reserved)")
         if self.also_base and self.dynawm is None:
             raise ValueError("also_base needs a DynaWM checkpoint (--dynawm): without one only the base arm runs")

@@ -164,7 +164,10 @@ class _DatasetHandle:
         self.ds = LeRobotDataset(f"dynagrasp/{ref.name}", root=ref.root,
                                  delta_timestamps=image_delta_timestamps(stride=stride) if vision else None,
                                  return_uint8=True)
-        self.low = self.ds.hf_dataset.with_format("numpy", columns=[ACTION, OBS_STATE, "episode_index", "frame_index"])
+        # the low-dimensional columns (16 numbers a frame, ~18 MB for all of DynaGrasp-1600), read once per process:
+        # slicing the Arrow table per sample costs more than a frame-cache read
+        table = self.ds.hf_dataset.with_format("numpy", columns=[ACTION, OBS_STATE, "episode_index", "frame_index"])[:]
+        self.low = {k: np.ascontiguousarray(np.stack(v) if v.dtype == object else v) for k, v in table.items()}
         self.start = np.asarray(self.ds.meta.episodes["dataset_from_index"], np.int64)
         self.length = np.asarray(self.ds.meta.episodes["length"], np.int64)
         if tuple(self.length) != tuple(ref.episode_lengths):
@@ -229,7 +232,7 @@ class WindowDataset(torch.utils.data.Dataset):
         if not 0 <= t < h.length[ep]:
             raise IndexError(f"frame {t} outside episode {ep} ({h.length[ep]} frames)")
         i, end = int(h.start[ep] + t), int(h.start[ep] + h.length[ep])
-        low = h.low[i:min(i + H, end)]
+        low = {k: v[i:min(i + H, end)] for k, v in h.low.items()}
         if int(low["episode_index"][0]) != ep or int(low["frame_index"][0]) != t:
             raise StoreMismatchError(f"store row {row} names episode {ep} frame {t}, but the dataset has episode "
                                      f"{int(low['episode_index'][0])} frame {int(low['frame_index'][0])} there")
@@ -274,7 +277,7 @@ class WindowDataset(torch.utils.data.Dataset):
         for d in np.unique(take[:, 1]):
             h, mine = handles[int(d)], take[:, 1] == d
             ep, t = take[mine, 2], take[mine, 3]
-            cols = h.low[:]  # this dataset's low-dimensional columns, transiently
+            cols = h.low  # this dataset's low-dimensional columns
             i = h.start[ep] + t  # (n_d,)
             steps = i[:, None] + np.arange(self.horizon)[None]  # (n_d, H)
             valid = steps < (h.start[ep] + h.length[ep])[:, None]  # (n_d, H)

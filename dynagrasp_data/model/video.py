@@ -7,8 +7,8 @@ scratch (the CPU default). Only the encoder is kept; the JEPA predictor of ``VJE
 Preprocessing, in ``VideoEncoder.preprocess``:
   1. uint8 frames are resized (step 2) then divided by 255; float frames must already be in [0, 1];
   2. every frame is resized (bilinear, antialiased; uint8 frames in uint8, :func:`resize_uint8`) to crop_size x
-     crop_size. Our renders are square, so this keeps the whole field of view (V-JEPA 2's own processor resizes the short side to crop * 256 / 224 and
-     centre-crops, which would cut the image borders where a fast object enters);
+     crop_size. Our renders are square, so this keeps the whole field of view (V-JEPA 2's own processor resizes the
+     short side to crop * 256 / 224 and centre-crops, which would cut the image borders where a fast object enters);
   3. normalised with the ImageNet mean and std, as V-JEPA 2 was trained;
   4. the clip is padded to a multiple of the tubelet by repeating its LAST frame: with tubelet 2 the 5-frame clip
      becomes frames (1, 2, 3, 4, 5, 5), so the newest frame forms the last tubelet with itself instead of being
@@ -102,23 +102,24 @@ class VideoEncoder(nn.Module):
                              f"got {tuple(video.shape)}")
         b, K, L, _, H, W = video.shape
         dtype = self.proj.weight.dtype
+        mean, std = self.mean.to(dtype), self.std.to(dtype)  # (1, 3, 1, 1)
         if video.dtype == torch.uint8:
+            x = video.flatten(0, 2)  # (b*K*L, 3, H, W)
             if (H, W) != (cfg.crop_size, cfg.crop_size):  # resized in uint8 (10x faster on a CPU than in float)
-                video = resize_uint8(video.flatten(0, 2), cfg.crop_size).unflatten(0, (b, K, L))
-                H = W = cfg.crop_size
-            x = video.to(dtype) / 255.0  # (b, K, L, 3, S, S)
+                x = resize_uint8(x, cfg.crop_size)  # (b*K*L, 3, S, S)
+            x = torch.addcmul(-mean / std, x.to(dtype), 1.0 / (255.0 * std))  # (x / 255 - mean) / std, one pass
         elif video.is_floating_point():
             if not torch.isfinite(video).all():
                 raise ValueError("video contains NaN or inf")
             if video.min() < 0 or video.max() > 1:
                 raise ValueError(f"float video must be in [0, 1], got [{video.min().item():.3g}, {video.max().item():.3g}]")
-            x = video.to(dtype)  # (b, K, L, 3, H, W)
+            x = video.to(dtype).flatten(0, 2)  # (b*K*L, 3, H, W)
+            if (H, W) != (cfg.crop_size, cfg.crop_size):
+                x = F.interpolate(x, size=(cfg.crop_size, cfg.crop_size), mode="bilinear", antialias=True,
+                                  align_corners=False)
+            x = (x - mean) / std  # (b*K*L, 3, S, S)
         else:
             raise ValueError(f"video must be uint8 or floating point, got {video.dtype}")
-        x = x.flatten(0, 2)  # (b*K*L, 3, H, W)
-        if (H, W) != (cfg.crop_size, cfg.crop_size):
-            x = F.interpolate(x, size=(cfg.crop_size, cfg.crop_size), mode="bilinear", antialias=True, align_corners=False)
-        x = (x - self.mean.to(dtype)) / self.std.to(dtype)  # (b*K*L, 3, S, S)
         x = x.unflatten(0, (b * K, L))  # (b*K, L, 3, S, S)
         pad = cfg.padded_frames - L
         if pad:
