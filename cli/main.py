@@ -33,6 +33,7 @@ app.command("cache-frames")(cache_cmds.cache_frames)
 app.command("eval")(eval_cmds.eval_cmd)
 app.command("report")(eval_cmds.report)
 app.command("train")(train_cmds.train)
+app.command("probe")(train_cmds.probe)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -111,3 +111,40 @@ def train(
         console.print(f"{result.run_dir} is already trained to step {result.step}; nothing to do")
     else:
         console.print(f"{result.status} to step {result.step}; checkpoint {result.checkpoint}")
+
+
+def probe(
+    dynawm: Path = typer.Option(..., "--dynawm", help="DynaWM checkpoint dir or `dynagrasp train` run dir"),
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root"),
+    task: str = typer.Option("all", "--task", help="all (every dataset under --root), a family, a task, or a list"),
+    frames: Path = typer.Option(Path("caches/frames-128px.zarr"), "--frames", help="frame cache at the model's size"),
+    every: int = typer.Option(4, "--every", help="probe every N-th frame"),
+    max_episodes: int = typer.Option(None, "--max-episodes", help="per task (default: all)"),
+    out: Path = typer.Option(None, "--out", help="write the result as JSON here"),
+) -> None:
+    """Linear probe: do DynaWM's visual tokens carry the target's position and velocity (vs the state alone)?"""
+    import json
+
+    from dynagrasp_data.cache.job import dataset_refs
+    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
+    from dynagrasp_data.model.probe import FEATURES, TARGETS, collect, run_probe
+    from dynagrasp_data.model.train import resolve_tasks
+
+    if every < 1:
+        raise bad_input(f"--every must be >= 1, got {every}")
+    try:
+        ckpt = find_dynawm_dir(dynawm)
+        data = collect(ckpt, dataset_refs(root, resolve_tasks(root, task)), frames, every, max_episodes)
+    except (UnknownNameError, MissingDynaWMError, StoreMismatchError, StoreSchemaError, FileNotFoundError,
+            ValueError) as e:
+        raise bad_input(str(e)) from None
+    result = {"checkpoint": str(ckpt), **run_probe(data)}
+    console.print(f"probe of {ckpt}: {result['frames']} frames of {result['episodes']} episodes "
+                  f"({result['test_episodes']} held out); R^2 on the held-out episodes:")
+    console.print("features      " + "  ".join(f"{t:>6}" for t in TARGETS))
+    for f in FEATURES:
+        console.print(f"{f:<13} " + "  ".join(f"{result['r2'][f][t]:6.3f}" for t in TARGETS))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1))

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The whole pipeline at smoke scale on the embedded default (2 tasks, a few episodes, a few optimiser steps):
-# collect -> finetune-base (ACT, coarse) -> cache-chunks -> train DynaWM (small) -> eval both arms -> report.
+# collect -> finetune-base (ACT, coarse) -> cache-chunks -> cache-frames -> train DynaWM (cpu) -> eval both arms -> report.
 # It shows every stage working end to end on a 2-core CPU machine with no network in ~10-15 minutes; its numbers
 # mean nothing. The full-scale recipe (GPU, 32 tasks x 50 episodes, the VLAs) is docs/reproduce.md.
 set -euo pipefail
@@ -17,9 +17,10 @@ $dg collect --task "$TASKS" --episodes 2 --root "$D/data"
 $dg info --root "$D/data"
 $dg finetune-base --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --out "$D/checkpoints" --steps 10 --batch-size 4
 $dg cache-chunks --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --checkpoints "$D/checkpoints" --out "$D/caches"
-$dg train --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --cache "$D/caches/act-coarse.zarr" --size small \
-  --steps 30 --batch-size 4 --val-every 30 --val-samples 32 --save-every 30 --num-workers 0 --out "$D/runs/act-coarse-full"
-$dg eval --vla act --ckpt coarse --checkpoints "$D/checkpoints" --dynawm "$D/runs/act-coarse-full" --also-base \
+$dg cache-frames --size 128 --root "$D/data" --task "$TASKS" --out "$D/caches"   # train reads it: no video decoding
+$dg train --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --cache "$D/caches/act-coarse.zarr" --size cpu \
+  --steps 30 --batch-size 4 --val-every 30 --val-samples 32 --save-every 30 --num-workers 0 --out "$D/runs/act-coarse-residual"
+$dg eval --vla act --ckpt coarse --checkpoints "$D/checkpoints" --dynawm "$D/runs/act-coarse-residual" --also-base \
   --task "$TASKS" --episodes 2 --max-steps 150 --workers 2 --out "$D/results"
 $dg report --results "$D/results" --out "$D/report"
 echo "== demo done: everything is under $D (SMOKE SCALE; the full recipe is docs/reproduce.md) =="
