@@ -33,10 +33,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from bench_train import TASKS, build, frames, peak_rss  # noqa: E402
 
 
-def frame_cache(root: Path, store: Path, size: int) -> Path:
+def frame_cache(root: Path, size: int) -> Path:
+    """The frame cache of ``root``, kept away from the chunk store (``train`` would find it there and the video arm
+    would read it too); the cache arm names it explicitly."""
     from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
 
-    return run_cache_frames(FramesConfig(size=size, root=root, tasks=TASKS, out=store.parent)).store
+    return run_cache_frames(FramesConfig(size=size, root=root, tasks=TASKS, out=root.parent / f"{root.name}-frames")).store
 
 
 def synthetic(b: int, px: int, seed: int = 0) -> list[dict]:
@@ -115,7 +117,7 @@ def main() -> None:
 
     px = make_config("cpu").video.crop_size
     single, double = build(args.work, args.episodes), build(args.work, 2 * args.episodes)
-    f1, f2 = frame_cache(*single, px), frame_cache(*double, px)
+    f1, f2 = frame_cache(single[0], px), frame_cache(double[0], px)
     n1 = frames(single[0])
     disk = sum(p.stat().st_size for p in f1.rglob("*") if p.is_file())
     print(f"data: {TASKS}, {n1} frames ({args.episodes} episodes per task); frame cache {px} px: {disk / 1e6:.1f} MB, "
@@ -127,6 +129,7 @@ def main() -> None:
         small = job_for(*single, "small", args, tmp, None)
         cpu_video = job_for(*single, "cpu", args, tmp, None)
         cpu = job_for(*single, "cpu", args, tmp, f1)
+        assert cpu_video.frames is None and cpu.frames == f1, "the video arm must decode the videos"
         s_small, s_cpu = synthetic(b, 256), synthetic(b, px)
         rows = {k: [] for k in ("video loader", "frame-cache loader", "small synthetic", "cpu synthetic", "cpu real")}
         for r in range(args.rounds):

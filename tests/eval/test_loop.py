@@ -250,3 +250,50 @@ def test_loop_config_rejects_bad_values():
         LoopConfig(n_action_steps=11)
     with pytest.raises(ValueError, match="latency_steps"):
         LoopConfig(latency_steps=-1)
+
+
+def test_eval_inputs_on_a_replayed_demonstration_equal_the_training_sample(tmp_path_factory):
+    """Diagnostic (a): replaying a recorded episode through the closed loop's own pieces (FrameHistory with the
+    checkpoint's stride, the env's state, the live reactive base) gives DynaWM the training sample's inputs:
+    state and base chunk exactly, pixels within the video codec's error."""
+    from dynagrasp_data.cache.job import CacheConfig, dataset_refs, episode_seeds, run_cache
+    from dynagrasp_data.features import ACTION, OBS_STATE
+    from dynagrasp_data.model.data import BASE_CHUNK, VIDEO, WindowDataset, open_sources
+    from dynagrasp_data.sim.env import make_env
+    from tests.model.test_data import TASK, build_tiny
+
+    root, _ = build_tiny(tmp_path_factory.getbasetemp() / "dynawm-tiny")
+    store = run_cache(CacheConfig(vla="reactive", ckpt="fine", root=root, tasks=[TASK],
+                                  out=tmp_path_factory.mktemp("fine"), rows_per_shard=64)).store
+    src = open_sources(dataset_refs(root, [TASK]), store, "reactive", "fine", val_fraction=0.0)
+    stride = 3
+    data = WindowDataset.from_sources(src, "train", stride=stride)
+    ep = 1
+    rows = {int(t): k for k, (_, _, e, t) in enumerate(src.train) if e == ep}
+    _, handles = data._open()
+    h = handles[src.store_ids[0]]
+    actions = h.low[ACTION][h.start[ep]:h.start[ep] + h.length[ep]]  # what the expert executed
+    env = make_env(TASK)
+    obs, info = env.reset(seed=episode_seeds(root / TASK)[ep])
+    base = ReactiveBase(0.0)
+    base.reset(env, 0)
+    history = FrameHistory(5, stride)
+    history.reset(obs)
+    checked = 0
+    for t in range(len(rows)):
+        if t in (0, 7, 20, len(rows) - 1):
+            item = data[rows[t]]
+            np.testing.assert_array_equal(obs["agent_pos"], item[OBS_STATE].numpy())
+            np.testing.assert_array_equal(base.chunk(env, obs, info)[0], item[BASE_CHUNK].numpy())
+            live, train = history.video()[0].astype(np.float32), item[VIDEO].numpy().astype(np.float32)
+            assert live.shape == train.shape == (3, 5, 3, 256, 256)
+            err = np.abs(live - train)
+            assert err.mean() < 3.0 and np.percentile(err, 99) < 24, (t, err.mean(), np.percentile(err, 99))  # h264
+            if t:  # the check can fail: the window one frame off is further from the live one than the codec error
+                off = np.abs(live - data[rows[t - 1]][VIDEO].numpy().astype(np.float32)).mean()
+                assert off > err.mean(), (t, off, err.mean())
+            checked += 1
+        obs, _, _, _, info = env.step(actions[t])
+        history.push(obs)
+    assert checked == 4
+

@@ -1,0 +1,45 @@
+"""Training curves of one `dynagrasp train` run: open-loop validation per channel and closed-loop validation success
+against steps, DynaWM next to the raw base chunk, as one PNG.
+
+    .venv/bin/python scripts/plot_run.py runs/reactive-coarse-residual docs/img/measured/curves.png
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def main(run: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines() if ln]
+    train = [r for r in recs if r["event"] == "train"]
+    val = [r for r in recs if r["event"] == "val"]
+    loop = [r for r in recs if r["event"] == "closed_loop"]
+    fig, ax = plt.subplots(1, 4, figsize=(17, 3.6))
+    ax[0].plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8)
+    ax[0].set(title="flow-matching loss (train)", xlabel="step", yscale="log")
+    for a, key, title in ((ax[1], "pos_mm", "position error per step (mm)"),
+                          (ax[2], "grip_switch_acc", "gripper decision where the demo switches")):
+        for arm, style in (("dynawm", "-o"), ("base", "--")):
+            a.plot([r["step"] for r in val], [r[f"{key}_{arm}"] for r in val], style, label=arm)
+        a.set(title=f"{title} (val episodes)", xlabel="step")
+        a.legend()
+    for arm, style in (("dynawm", "-o"), ("base", "--")):
+        ax[3].plot([r["step"] for r in loop], [100 * r[f"success_{arm}"] for r in loop], style, label=arm)
+    n = loop[0]["episodes"] if loop else 0
+    ax[3].set(title=f"closed loop, validation seeds ({n} episodes)", xlabel="step", ylabel="success (%)")
+    ax[3].legend()
+    fig.suptitle(run.name)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), Path(sys.argv[2]))
