@@ -54,12 +54,14 @@ def synthetic(b: int, px: int, seed: int = 0) -> list[dict]:
 
 
 def job_for(root: Path, store: Path, size: str, args, tmp: Path, frames_path: Path | None):
+    """A training job reading ``frames_path``, or decoding the videos when it is None."""
     from dynagrasp_data.model.train import TrainConfig, TrainJob
 
     total = 4 * args.rounds * (args.steps + 1)
     return TrainJob(TrainConfig(vla="reactive", root=root, cache=store, size=size, variant="residual",
                                 steps=10 * total, batch_size=args.batch_size, num_workers=args.workers,
-                                frames=frames_path, out=tmp / f"run-{size}-{frames_path is not None}"))
+                                frames=frames_path, frame_cache=frames_path is not None,
+                                out=tmp / f"run-{size}-{frames_path is not None}"))
 
 
 def timed(job, next_batch, steps: int, b: int) -> float:

@@ -28,6 +28,8 @@ def train(
                                      help="control steps between history frames (default: the size's, 1 = the paper)"),
     frames: Path = typer.Option(None, "--frames", help="frame cache (default frames-<S>px.zarr beside --cache, if "
                                                        "there; else frames are decoded from the videos)"),
+    frame_cache: bool = typer.Option(True, "--frame-cache/--no-frame-cache",
+                                     help="--no-frame-cache: decode the videos even where a frame cache is there"),
     steps: int = typer.Option(30_000, "--steps", help="optimizer steps (the LR schedule spans them)"),
     batch_size: int = typer.Option(32, "--batch-size", help="samples per step and process"),
     lr: float = typer.Option(1e-4, "--lr", help="peak learning rate (AdamW)"),
@@ -60,7 +62,8 @@ def train(
 
     try:
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
-                          variant=variant, frame_stride=frame_stride, frames=frames, steps=steps, batch_size=batch_size,
+                          variant=variant, frame_stride=frame_stride, frames=frames,
+                          frame_cache=frame_cache, steps=steps, batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,

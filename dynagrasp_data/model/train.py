@@ -108,6 +108,7 @@ class TrainConfig:
     #: the frame cache (``dynagrasp cache-frames``); None: ``frames-<crop>px.zarr`` beside the chunk store when it
     #: exists, else frames are decoded from the videos
     frames: Path | None = None
+    frame_cache: bool = True  # False: decode the videos even where a frame cache is there
     steps: int = 30_000
     batch_size: int = 32  # per process
     lr: float = 1e-4
@@ -192,6 +193,8 @@ class TrainConfig:
         """The frame cache to read (see ``frames``), or None to decode the videos."""
         from dynagrasp_data.cache.frames import default_frames_path
 
+        if not self.frame_cache:
+            return None
         if self.frames is not None:
             return Path(self.frames)
         auto = default_frames_path(Path(self.cache).parent, self.model_config().video.crop_size)
