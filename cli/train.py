@@ -28,6 +28,8 @@ def train(
                                      help="control steps between history frames (default: the size's, 1 = the paper)"),
     frames: Path = typer.Option(None, "--frames", help="frame cache (default frames-<S>px.zarr beside --cache, if "
                                                        "there; else frames are decoded from the videos)"),
+    latency_steps: int = typer.Option(0, "--latency-steps", help="K of the closed loop to train for: targets start K "
+                                      "steps after the observation and catch up the held steps' motion"),
     frame_cache: bool = typer.Option(True, "--frame-cache/--no-frame-cache",
                                      help="--no-frame-cache: decode the videos even where a frame cache is there"),
     steps: int = typer.Option(30_000, "--steps", help="optimizer steps (the LR schedule spans them)"),
@@ -52,7 +54,8 @@ def train(
     closed_loop_every: int = typer.Option(0, "--closed-loop-every", help="steps between closed-loop validations on "
                                           "the validation seeds (0: none); checkpoints/best is the best of them"),
     closed_loop_episodes: int = typer.Option(2, "--closed-loop-episodes", help="closed-loop validation episodes per task"),
-    closed_loop_latency: int = typer.Option(0, "--closed-loop-latency", help="K of the closed-loop validation"),
+    closed_loop_latency: int = typer.Option(None, "--closed-loop-latency",
+                                            help="K of the closed-loop validation (default: --latency-steps)"),
     closed_loop_workers: int = typer.Option(2, "--closed-loop-workers", help="episode processes of the validation"),
 ) -> None:
     """Train DynaWM on one base policy's cached chunks and the demonstrations (resumable; multi-process with
@@ -63,7 +66,7 @@ def train(
     try:
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
                           variant=variant, frame_stride=frame_stride, frames=frames,
-                          frame_cache=frame_cache, steps=steps, batch_size=batch_size,
+                          frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,

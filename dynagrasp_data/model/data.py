@@ -179,8 +179,10 @@ class WindowDataset(torch.utils.data.Dataset):
     ``(row, store dataset id, episode, frame)``, ``refs`` maps a store dataset id to its :class:`DatasetRef`."""
 
     def __init__(self, store_path: str | Path, refs: dict[int, DatasetRef], samples: np.ndarray, vision: bool = True,
-                 horizon: int = HORIZON, frames: str | Path | None = None, history: int = HISTORY, stride: int = 1):
+                 horizon: int = HORIZON, frames: str | Path | None = None, history: int = HISTORY, stride: int = 1,
+                 latency: int = 0):
         self.store_path, self.refs, self.vision, self.horizon = Path(store_path), dict(refs), vision, horizon
+        self.latency = latency  # K: the target chunk is the one to execute after K held steps (see _target)
         self.frames = Path(frames) if frames is not None and vision else None  # the frame cache, or None: videos
         self.offsets = history_offsets(history, stride)
         self.samples = np.ascontiguousarray(samples, dtype=np.int64)
@@ -193,9 +195,9 @@ class WindowDataset(torch.utils.data.Dataset):
 
     @classmethod
     def from_sources(cls, sources: TrainingSources, part: str, vision: bool = True, frames: str | Path | None = None,
-                     stride: int = 1) -> WindowDataset:
+                     stride: int = 1, latency: int = 0) -> WindowDataset:
         return cls(sources.store_path, dict(zip(sources.store_ids, sources.refs, strict=True)),
-                   getattr(sources, part), vision, frames=frames, stride=stride)
+                   getattr(sources, part), vision, frames=frames, stride=stride, latency=latency)
 
     def __getstate__(self) -> dict[str, Any]:  # what goes to a worker: paths and the sample table, no handles
         return {**self.__dict__, "_opened": None, "_frames": None}
@@ -236,8 +238,7 @@ class WindowDataset(torch.utils.data.Dataset):
         if int(low["episode_index"][0]) != ep or int(low["frame_index"][0]) != t:
             raise StoreMismatchError(f"store row {row} names episode {ep} frame {t}, but the dataset has episode "
                                      f"{int(low['episode_index'][0])} frame {int(low['frame_index'][0])} there")
-        n = len(low[ACTION])  # valid steps
-        action = np.concatenate([low[ACTION], np.repeat(low[ACTION][-1:], H - n, axis=0)])  # (H, 7)
+        action, n = self._target(h.low[ACTION], i, end)  # (H, 7), valid steps
         out = {
             ACTION: torch.from_numpy(action.astype(np.float32)),
             ACTION_IS_PAD: torch.arange(H) >= n,
@@ -260,6 +261,21 @@ class WindowDataset(torch.utils.data.Dataset):
             out[VIDEO] = torch.stack([item[OBS_IMAGES[c]] for c in CAMERAS])  # (K, L, 3, H, W) uint8
             out[VIDEO_IS_PAD] = item[f"{OBS_IMAGES[CAMERAS[0]]}_is_pad"]  # (L,)
         return out
+
+    def _target(self, actions: np.ndarray, i: int, end: int) -> tuple[np.ndarray, int]:
+        """The demonstrated chunk for an observation at global frame ``i`` (episode ends at ``end``): (H, 7), valid.
+
+        Latency K = 0: actions i .. i+H-1. K > 0 (the closed loop holds the arm K steps, then executes the chunk):
+        actions i+K .. i+K+H-1, with the K held steps' motion (dx..drz summed) spread evenly over the valid steps,
+        so executing the chunk after the hold brings the arm back onto the demonstration. Past the episode's end the
+        last action is repeated (masked)."""
+        H, K = self.horizon, self.latency
+        j = min(i + K, end - 1)
+        chunk = np.array(actions[j:min(j + H, end)], np.float32)  # (n, 7)
+        n = len(chunk)
+        if j > i:
+            chunk[:, :6] += actions[i:j, :6].sum(axis=0) / n  # catch up the motion the held arm did not make
+        return np.concatenate([chunk, np.repeat(chunk[-1:], H - n, axis=0)]), n
 
     # ------------------------------------------------------------------ normaliser statistics
     def statistics_arrays(self, max_rows: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -87,9 +87,11 @@ STATE_FILE, NORM_FILE, PROVENANCE_FILE = "training_state.pt", "normalization.jso
 NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); actions: cached base chunks (all H "
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
+#: Recipe fields added after runs were made, with the value a run that does not record them had.
+RECIPE_ADDED = {"latency_steps": 0}
 #: Recipe fields a resumed run must share with the run it continues.
-RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "steps", "batch_size", "lr", "weight_decay", "warmup_steps",
-          "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows", "norm_eps")
+RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_steps", "steps", "batch_size", "lr",
+          "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows", "norm_eps")
 
 
 @dataclass
@@ -109,6 +111,9 @@ class TrainConfig:
     #: exists, else frames are decoded from the videos
     frames: Path | None = None
     frame_cache: bool = True  # False: decode the videos even where a frame cache is there
+    #: K of the closed loop this DynaWM is for: its targets are the demonstrated chunk K steps after the observation
+    #: plus the held steps' motion (:meth:`~dynagrasp_data.model.data.WindowDataset._target`); 0: the paper's
+    latency_steps: int = 0
     steps: int = 30_000
     batch_size: int = 32  # per process
     lr: float = 1e-4
@@ -141,7 +146,7 @@ class TrainConfig:
     #: succeeded most (the earliest on ties). 0: none.
     closed_loop_every: int = 0
     closed_loop_episodes: int = 2  # per task
-    closed_loop_latency: int = 0  # K of the closed-loop validation
+    closed_loop_latency: int | None = None  # K of the closed-loop validation (None: latency_steps)
     closed_loop_workers: int = 2  # episode processes (training waits meanwhile)
 
     def __post_init__(self) -> None:
@@ -153,6 +158,8 @@ class TrainConfig:
         self.tasks = list(self.tasks)
         self.cache = Path(self.cache) if self.cache is not None else Path("caches") / f"{self.vla}-{self.ckpt}.zarr"
         self.out = Path(self.out) if self.out is not None else Path("runs") / f"{self.vla}-{self.ckpt}-{self.variant}"
+        if self.latency_steps < 0:
+            raise ValueError(f"latency_steps must be >= 0, got {self.latency_steps!r}")
         if self.frame_stride is not None and self.frame_stride < 1:
             raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride!r}")
         if self.frame_stride is None:
@@ -176,6 +183,8 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers!r}")
+        if self.closed_loop_latency is None:
+            self.closed_loop_latency = self.latency_steps
         if self.closed_loop_every < 0 or self.closed_loop_episodes < 1 or self.closed_loop_latency < 0 \
                 or self.closed_loop_workers < 1:
             raise ValueError("closed_loop_every must be >= 0, closed_loop_episodes and closed_loop_workers >= 1, "
@@ -348,8 +357,8 @@ class TrainJob:
                                     f"{CHECKPOINTS}/last/; a run that ended before its first checkpoint has nothing "
                                     "to continue: delete the directory and start again)")
         saved = json.loads(run.read_text())
-        diffs = [f"{k}: run has {saved['recipe'].get(k)!r}, now {v!r}" for k, v in self.recipe.items()
-                 if saved["recipe"].get(k) != v]
+        had = {**RECIPE_ADDED, **saved["recipe"]}
+        diffs = [f"{k}: run has {had.get(k)!r}, now {v!r}" for k, v in self.recipe.items() if had.get(k) != v]
         if saved.get("world_size") != self.world:
             diffs.append(f"processes: run has {saved.get('world_size')}, now {self.world} (the data order depends on it)")
 
@@ -474,7 +483,8 @@ class TrainJob:
         if self._val_data is None:
             self._val_data = WindowDataset(self.sources.store_path, dict(zip(self.sources.store_ids, self.sources.refs,
                                                                              strict=True)), rows, vision=self.vision,
-                                           frames=self.frames, stride=self.model.config.video.frame_stride)
+                                           frames=self.frames, stride=self.model.config.video.frame_stride,
+                                           latency=self.cfg.latency_steps)
         mine = np.arange(len(rows))[self.rank::self.world]
         model, dev = self.model, self.acc.device
         model.eval()
@@ -526,7 +536,7 @@ class TrainJob:
         """This rank's training batches of steps ``start .. end - 1``."""
         cfg = self.cfg
         data = WindowDataset.from_sources(self.sources, "train", vision=self.vision, frames=self.frames,
-                                          stride=self.model.config.video.frame_stride)
+                                          stride=self.model.config.video.frame_stride, latency=cfg.latency_steps)
         sampler = StepBatchSampler(len(data), cfg.batch_size, cfg.seed, end, start, self.rank, self.world)
         extra: dict[str, Any] = {}
         if cfg.num_workers:

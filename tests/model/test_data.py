@@ -114,6 +114,25 @@ def test_frame_cache_windows_equal_the_video_windows_resized(tiny, sources, tmp_
     assert cached[picks[2]][VIDEO_IS_PAD].tolist() == [t + k * stride < 0 for k in range(-4, 1)]
 
 
+def test_latency_targets_start_k_steps_later_and_catch_up_the_held_motion(tiny, sources):
+    table = _all_rows(sources)
+    now = WindowDataset.from_sources(dataclasses.replace(sources, train=table), "train", vision=False)
+    late = WindowDataset.from_sources(dataclasses.replace(sources, train=table), "train", vision=False, latency=3)
+    ep = int(table[0, 2])
+    pos = {int(t): k for k, t in enumerate(table[:, 3]) if table[k, 2] == ep}
+    a = torch.stack([now[pos[t]][ACTION][0] for t in range(len(pos))])  # (T, 7) the episode's actions
+    for t in (0, 11, len(pos) - 12, len(pos) - 2):
+        item = late[pos[t]]
+        j = min(t + 3, len(pos) - 1)
+        n = min(10, len(pos) - j)
+        want = a[j:j + n].clone()
+        want[:, :6] += a[t:j, :6].sum(0) / n
+        torch.testing.assert_close(item[ACTION][:n], want)
+        assert item[ACTION_IS_PAD].tolist() == [k >= n for k in range(10)]
+        torch.testing.assert_close(item[ACTION][:n, :3].sum(0), a[t:j + n, :3].sum(0))  # same total motion
+        assert torch.equal(item[OBS_STATE], now[pos[t]][OBS_STATE]) and torch.equal(item[BASE_CHUNK], now[pos[t]][BASE_CHUNK])
+
+
 def test_action_window_matches_lerobot_delta_timestamps(tiny, sources):
     """The fast action slice (used without video too) equals lerobot's own ``delta_timestamps`` window."""
     root, _ = tiny
