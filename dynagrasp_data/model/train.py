@@ -91,7 +91,8 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
 RECIPE_ADDED = {"latency_steps": 0}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_steps", "steps", "batch_size", "lr",
-          "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows", "norm_eps")
+          "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
+          "norm_eps")
 
 
 @dataclass
