@@ -19,8 +19,10 @@ Schema (checked by :meth:`FrameStore.open`; a mismatch raises :class:`StoreSchem
         frames        (F, K, 3, S, S) uint8   frame f of the dataset (its global index), views in CAMERAS order
         episode_done  (E,)            bool    episode e's frames written and flushed
 
-Chunking: ``frames`` is stored in Zarr chunks of ``FRAMES_PER_CHUNK`` frames (a 5-frame window touches one or two
-chunks) inside shards of ``FRAMES_PER_SHARD`` frames (files of a few MB, not one per chunk). The write unit of a
+Chunking: ``frames`` is stored in Zarr chunks of ``FRAMES_PER_CHUNK`` (4) frames inside shards of
+``FRAMES_PER_SHARD`` frames (files of a few MB, not one per chunk); ``train`` reads the windows of a whole batch in
+one Zarr call per dataset. Zarr's cost per chunk outweighs decompressing a few unused frames: with one frame per
+chunk, stride-3 windows loaded at 117 samples/s, with four at 291 (same batches, same machine, one process). The write unit of a
 process is a whole dataset (so no two writers ever touch one shard file); inside it, episodes are written in order
 and marked in ``episode_done``, so a killed run resumes at the first episode not marked. Several processes
 (``--workers N``) take whole datasets each.
@@ -73,6 +75,7 @@ def resize_frames(frames: np.ndarray | Any, size: int) -> np.ndarray:
 class FrameStore:
     def __init__(self, group: zarr.Group, path: Path):
         self.group, self.path = group, path
+        self._arrays: dict[str, Any] = {}  # dataset name -> its frames array (a group lookup costs ~1 ms)
 
     # ------------------------------------------------------------------ create / open
     @classmethod
@@ -183,7 +186,9 @@ class FrameStore:
     # ------------------------------------------------------------------ data
     def read(self, name: str, frames: np.ndarray | slice) -> np.ndarray:
         """Frames of dataset ``name`` at global indices ``frames`` (a slice, or sorted ints): (n, K, 3, S, S) uint8."""
-        arr = self.group[name]["frames"]
+        if name not in self._arrays:
+            self._arrays[name] = self.group[name]["frames"]
+        arr = self._arrays[name]
         if isinstance(frames, slice):
             return arr[frames]
         return arr.get_orthogonal_selection((np.asarray(frames), slice(None), slice(None), slice(None), slice(None)))

@@ -221,15 +221,27 @@ class WindowDataset(torch.utils.data.Dataset):
         return self.__getitems__([i])[0]
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
-        """A batch of samples; the base chunks of all its rows come from one Zarr selection."""
+        """A batch of samples; the base chunks of all its rows come from one Zarr selection, and so do the frame-cache
+        windows of all its samples of one dataset (a Zarr call costs milliseconds whatever it reads)."""
         store, handles = self._open()
         picked = self.samples[np.asarray(indices, dtype=np.int64)]  # (b, 4)
         rows, inverse = np.unique(picked[:, 0], return_inverse=True)
         chunks = store.read(rows)[inverse]  # (b, H, 7)
-        return [self._item(handles[int(d)], int(r), int(d), int(e), int(t), chunks[k])
+        clips: list[np.ndarray | None] = [None] * len(picked)
+        if self._frames is not None:
+            for d in np.unique(picked[:, 1]):
+                h, mine = handles[int(d)], np.flatnonzero(picked[:, 1] == d)
+                first = h.start[picked[mine, 2]]  # (m,) each sample's episode start
+                want = np.maximum(first[:, None] + picked[mine, 3][:, None] + self.offsets[None], first[:, None])
+                frames, where = np.unique(want, return_inverse=True)  # (u,), (m * L,)
+                got = self._frames.read(h.name, frames)  # (u, K, 3, S, S)
+                for k, w in zip(mine, where.reshape(len(mine), -1), strict=True):
+                    clips[k] = got[w]  # (L, K, 3, S, S)
+        return [self._item(handles[int(d)], int(r), int(d), int(e), int(t), chunks[k], clips[k])
                 for k, (r, d, e, t) in enumerate(picked)]
 
-    def _item(self, h: _DatasetHandle, row: int, d: int, ep: int, t: int, chunk: np.ndarray) -> dict[str, torch.Tensor]:
+    def _item(self, h: _DatasetHandle, row: int, d: int, ep: int, t: int, chunk: np.ndarray,
+              clip: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         H = self.horizon
         if not 0 <= t < h.length[ep]:
             raise IndexError(f"frame {t} outside episode {ep} ({h.length[ep]} frames)")
@@ -247,13 +259,9 @@ class WindowDataset(torch.utils.data.Dataset):
             "row": torch.tensor(row), "dataset_index": torch.tensor(d),
             "episode_index": torch.tensor(ep), "frame_index": torch.tensor(t),
         }
-        if self._frames is not None:
-            first = int(h.start[ep])
-            want = i + self.offsets  # (L,) global frame indices, oldest first
-            clip = self._frames.read(h.name, slice(max(int(want[0]), first), i + 1))  # (n, K, 3, S, S)
-            pick = np.maximum(want, first) - max(int(want[0]), first)  # clamped to the episode's first frame
-            out[VIDEO] = torch.from_numpy(np.ascontiguousarray(clip[pick].swapaxes(0, 1)))  # (K, L, 3, S, S) uint8
-            out[VIDEO_IS_PAD] = torch.from_numpy(want < first)  # (L,)
+        if clip is not None:  # the frame-cache window (L, K, 3, S, S), clamped to the episode's first frame
+            out[VIDEO] = torch.from_numpy(np.ascontiguousarray(clip.swapaxes(0, 1)))  # (K, L, 3, S, S) uint8
+            out[VIDEO_IS_PAD] = torch.from_numpy(i + self.offsets < int(h.start[ep]))  # (L,)
         elif self.vision:
             item = h.ds[i]
             if int(item["episode_index"]) != ep or int(item["frame_index"]) != t:
