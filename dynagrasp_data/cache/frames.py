@@ -46,7 +46,7 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
-from dynagrasp_data.cache.store import DatasetRef, StoreMismatchError, StoreSchemaError, provenance_diff
+from dynagrasp_data.cache.store import DatasetRef, StoreMismatchError, StoreSchemaError, open_group, provenance_diff
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
 
 FORMAT = "dynagrasp-frames/1"
@@ -108,13 +108,7 @@ class FrameStore:
     @classmethod
     def open(cls, path: str | Path, mode: str = "r") -> FrameStore:
         path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no frame cache at {path}; make one with `dynagrasp cache-frames`")
-        try:
-            group = zarr.open_group(str(path), mode=mode, zarr_format=3)
-        except Exception as e:  # zarr raises several types for a non-store folder
-            raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
-        store = cls(group, path)
+        store = cls(open_group(path, mode, f"no frame cache at {path}; make one with `dynagrasp cache-frames`"), path)
         store.validate()
         return store
 

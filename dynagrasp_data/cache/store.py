@@ -93,6 +93,17 @@ def provenance_diff(have: dict[str, Any], want: dict[str, Any]) -> list[str]:
     return out
 
 
+def open_group(path: Path, mode: str, missing: str) -> zarr.Group:
+    """The Zarr v3 group at ``path``: ``FileNotFoundError(missing)`` when there is none, :class:`StoreSchemaError`
+    when the folder is not a Zarr v3 group."""
+    if not path.exists():
+        raise FileNotFoundError(missing)
+    try:
+        return zarr.open_group(str(path), mode=mode, zarr_format=3)
+    except Exception as e:  # zarr raises several types for a non-store folder
+        raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
+
+
 class ChunkStore:
     def __init__(self, group: zarr.Group, path: Path):
         self.group, self.path = group, path
@@ -138,13 +149,7 @@ class ChunkStore:
     @classmethod
     def open(cls, path: str | Path, mode: str = "r") -> ChunkStore:
         path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no chunk store at {path}; make one with `dynagrasp cache-chunks`")
-        try:
-            group = zarr.open_group(str(path), mode=mode, zarr_format=3)
-        except Exception as e:  # zarr raises several types for a non-store folder
-            raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
-        store = cls(group, path)
+        store = cls(open_group(path, mode, f"no chunk store at {path}; make one with `dynagrasp cache-chunks`"), path)
         store.validate()
         return store
 
