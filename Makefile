@@ -29,4 +29,5 @@ bench: setup
 	$(VENV)/python bench/bench_cache.py
 	$(VENV)/python bench/bench_model.py
 	$(VENV)/python bench/bench_train.py
+	$(VENV)/python bench/bench_fastpath.py
 	LP_NUM_THREADS=1 taskset -c 0 $(VENV)/python bench/bench_eval.py
