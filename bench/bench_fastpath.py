@@ -57,28 +57,34 @@ def job_for(root: Path, store: Path, size: str, args, tmp: Path, frames_path: Pa
     """A training job reading ``frames_path``, or decoding the videos when it is None."""
     from dynagrasp_data.model.train import TrainConfig, TrainJob
 
-    total = 4 * args.rounds * (args.steps + 1)
+    total = 20 * args.rounds * (args.steps + 1)
     return TrainJob(TrainConfig(vla="reactive", root=root, cache=store, size=size, variant="residual",
                                 steps=10 * total, batch_size=args.batch_size, num_workers=args.workers,
                                 frames=frames_path, frame_cache=frames_path is not None,
                                 out=tmp / f"run-{size}-{frames_path is not None}"))
 
 
-def timed(job, next_batch, steps: int, b: int) -> float:
-    job.update(next_batch())  # warm-up
+def timed(job, next_batch, steps: int, b: int, warm: int = 1) -> float:
+    for _ in range(warm):  # untimed: a loader's workers deliver their first batches after their start
+        job.update(next_batch())
     t = time.perf_counter()
     for _ in range(steps):
         job.update(next_batch())
     return steps * b / (time.perf_counter() - t)
 
 
-def loader_alone(job, n_batches: int, workers: int) -> float:
-    batches = iter(job.loader(0, 2 * workers + n_batches))
-    for _ in range(2 * workers):  # every worker started and delivered
+def loader_alone(job, seconds: float, workers: int) -> float:
+    """Samples/s of ``job``'s DataLoader alone over at least ``seconds`` (and 4 batches), after every worker has
+    delivered 4 batches (a worker's first batches pay its start: imports, opening the datasets)."""
+    batches = iter(job.loader(0, 100_000))
+    for _ in range(4 * workers):
         next(batches)
-    t = time.perf_counter()
-    n = sum(len(x["row"]) for x in batches)
-    return n / (time.perf_counter() - t)
+    n, k, t = 0, 0, time.perf_counter()
+    while k < 4 or time.perf_counter() - t < seconds:
+        n, k = n + len(next(batches)["row"]), k + 1
+    rate = n / (time.perf_counter() - t)
+    del batches
+    return rate
 
 
 def chunk_ms(size: str, repeats: int = 9) -> float:
@@ -111,7 +117,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--steps", type=int, default=4, help="timed steps per block")
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--loader-batches", type=int, default=12)
+    ap.add_argument("--loader-seconds", type=float, default=4.0, help="per loader block")
     ap.add_argument("--mem-steps", type=int, default=40)
     args = ap.parse_args()
 
@@ -135,12 +141,13 @@ def main() -> None:
         s_small, s_cpu = synthetic(b, 256), synthetic(b, px)
         rows = {k: [] for k in ("video loader", "frame-cache loader", "small synthetic", "cpu synthetic", "cpu real")}
         for r in range(args.rounds):
-            rows["video loader"].append(loader_alone(cpu_video, args.loader_batches, args.workers))
-            rows["frame-cache loader"].append(loader_alone(cpu, args.loader_batches, args.workers))
-            rows["small synthetic"].append(timed(small, lambda: s_small[small.step % 2], max(1, args.steps // 2), b))
-            rows["cpu synthetic"].append(timed(cpu, lambda: s_cpu[cpu.step % 2], args.steps * 4, b))
-            it = iter(cpu.loader(cpu.step, cpu.step + 4 * args.steps + 1))
-            rows["cpu real"].append(timed(cpu, it.__next__, args.steps * 4, b))
+            rows["video loader"].append(loader_alone(cpu_video, args.loader_seconds, args.workers))
+            rows["frame-cache loader"].append(loader_alone(cpu, args.loader_seconds, args.workers))
+            rows["small synthetic"].append(timed(small, lambda: s_small[small.step % 2], args.steps, b))
+            rows["cpu synthetic"].append(timed(cpu, lambda: s_cpu[cpu.step % 2], args.steps * 8, b))
+            warm = 2 * args.workers
+            it = iter(cpu.loader(cpu.step, cpu.step + 8 * args.steps + warm))
+            rows["cpu real"].append(timed(cpu, it.__next__, args.steps * 8, b, warm=warm))
             del it
             print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rows.items()) + " samples/s",
                   flush=True)

@@ -107,13 +107,17 @@ def cache_frames(
     out: Path = typer.Option(Path("caches"), "--out", help="folder (store named frames-<S>px.zarr) or a .zarr path"),
     workers: int = typer.Option(1, "--workers", help="processes, each decoding whole datasets"),
     overwrite: bool = typer.Option(False, "--overwrite", help="rebuild a store made from something else"),
+    compression: str = typer.Option("none", "--compression",
+                                     help="none: raw chunks, ~10x faster to read (9 * S * S bytes a frame); "
+                                          "zstd: ~5x smaller, read through Zarr"),
 ) -> None:
     """Decode every frame's three views once, resized to the model's input size, into a Zarr frame cache."""
     from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
     from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
 
     try:
-        cfg = FramesConfig(size=size, root=root, tasks=_tasks(task), out=out, workers=workers, overwrite=overwrite)
+        cfg = FramesConfig(size=size, root=root, tasks=_tasks(task), out=out, workers=workers, overwrite=overwrite,
+                           compression=compression)
     except (UnknownNameError, ValueError) as e:
         raise bad_input(str(e)) from None
     columns = (TextColumn("[bold]frames {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())

@@ -13,19 +13,27 @@ Schema (checked by :meth:`FrameStore.open`; a mismatch raises :class:`StoreSchem
         size            int           S, the side of the stored frames
         cameras         list[str]     features.CAMERAS, the view order
         resize          str           RESIZE, how frames were resized
+        compression     str           "none" | "zstd" (COMPRESSIONS; absent in stores made before it: "zstd")
         provenance      dict          datasets [{name, root, fingerprint, episodes, frames}], code_version, created
         complete        bool          every dataset's every episode written and metadata consolidated
       <dataset name>/                 one group per dataset, in provenance order
         frames        (F, K, 3, S, S) uint8   frame f of the dataset (its global index), views in CAMERAS order
         episode_done  (E,)            bool    episode e's frames written and flushed
 
-Chunking: ``frames`` is stored in Zarr chunks of ``FRAMES_PER_CHUNK`` (4) frames inside shards of
-``FRAMES_PER_SHARD`` frames (files of a few MB, not one per chunk); ``train`` reads the windows of a whole batch in
-one Zarr call per dataset. Zarr's cost per chunk outweighs decompressing a few unused frames: with one frame per
-chunk, stride-3 windows loaded at 117 samples/s, with four at 291 (same batches, same machine, one process). The write unit of a
-process is a whole dataset (so no two writers ever touch one shard file); inside it, episodes are written in order
-and marked in ``episode_done``, so a killed run resumes at the first episode not marked. Several processes
-(``--workers N``) take whole datasets each.
+Layout (``compression``, attribute of the store, chosen at creation with ``cache-frames --compression``):
+
+- ``none`` (default): raw uint8 chunks of ``RAW_FRAMES_PER_CHUNK`` (256) frames, no codec but Zarr's ``bytes``, every
+  chunk written (also all-zero ones). A raw chunk file is the C-order array itself, so ``train`` reads a frame with one
+  ``pread`` of its ``K * 3 * S * S`` bytes at a computed offset (:class:`_RawFrames`): a batch of stride-3 windows
+  loads at ~4,600 samples/s in one process, against ~440 through Zarr's decoder pipeline (zstd below, same batches,
+  same machine), because Zarr's cost per chunk (~0.2-0.5 ms of Python and asyncio) dominates reads of 147 KB.
+  Costs the disk: S * S * 9 bytes per frame (147 KB at 128 px, ~7 GB for Base + Speed).
+- ``zstd``: Zarr chunks of ``FRAMES_PER_CHUNK`` (4) frames, zstd, inside shards of ``FRAMES_PER_SHARD`` frames;
+  about 5x smaller, read through Zarr (the windows of a batch in one call per dataset), ~10x slower to read.
+
+The write unit of a process is a whole dataset (so no two writers ever touch one chunk or shard file); inside it,
+episodes are written in order and marked in ``episode_done``, so a killed run resumes at the first episode not
+marked. Several processes (``--workers N``) take whole datasets each.
 
 Once only: a complete store whose provenance matches the datasets on disk is "up to date"; one made from other
 datasets or at another size is refused unless ``overwrite``.
@@ -35,6 +43,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import multiprocessing as mp
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -51,8 +60,10 @@ from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
 
 FORMAT = "dynagrasp-frames/1"
 RESIZE = "dynagrasp_data.model.video.resize_uint8: torch bilinear antialias on uint8, channels-last, to S x S"
-FRAMES_PER_CHUNK = 4
-FRAMES_PER_SHARD = 256
+FRAMES_PER_CHUNK = 4  # zstd layout: frames per chunk ...
+FRAMES_PER_SHARD = 256  # ... and per shard file
+RAW_FRAMES_PER_CHUNK = 256  # raw layout: frames per chunk file
+COMPRESSIONS = ("none", "zstd")
 
 
 def default_frames_path(cache_dir: str | Path, size: int) -> Path:
@@ -76,11 +87,15 @@ class FrameStore:
     def __init__(self, group: zarr.Group, path: Path):
         self.group, self.path = group, path
         self._arrays: dict[str, Any] = {}  # dataset name -> its frames array (a group lookup costs ~1 ms)
+        self._raw: dict[str, _RawFrames] = {}  # dataset name -> its direct reader (raw layout, read-only stores)
 
     # ------------------------------------------------------------------ create / open
     @classmethod
-    def create(cls, path: str | Path, refs: list[DatasetRef], size: int, overwrite: bool = False) -> FrameStore:
+    def create(cls, path: str | Path, refs: list[DatasetRef], size: int, overwrite: bool = False,
+               compression: str = "none") -> FrameStore:
         path = Path(path)
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
         if size < 8:
             raise ValueError(f"frame size must be >= 8 px, got {size}")
         if path.exists() and not overwrite:
@@ -92,14 +107,21 @@ class FrameStore:
         for r in refs:
             sub = group.create_group(r.name)
             n = max(r.frames, 1)
+            if compression == "none":  # see the module docstring: _RawFrames reads these files directly
+                layout: dict[str, Any] = {"chunks": (min(RAW_FRAMES_PER_CHUNK, n), K, 3, size, size),
+                                          "compressors": None, "filters": None,
+                                          "config": {"write_empty_chunks": True}}
+            else:
+                layout = {"chunks": (FRAMES_PER_CHUNK, K, 3, size, size),
+                          "shards": (min(FRAMES_PER_SHARD, -(-n // FRAMES_PER_CHUNK) * FRAMES_PER_CHUNK), K, 3, size,
+                                     size)}
             sub.create_array("frames", shape=(r.frames, K, 3, size, size), dtype="uint8", fill_value=0,
-                             chunks=(FRAMES_PER_CHUNK, K, 3, size, size),
-                             shards=(min(FRAMES_PER_SHARD, -(-n // FRAMES_PER_CHUNK) * FRAMES_PER_CHUNK), K, 3, size, size),
-                             dimension_names=("frame", "view", "channel", "y", "x"))
+                             dimension_names=("frame", "view", "channel", "y", "x"), **layout)
             sub.create_array("episode_done", shape=(len(r.episode_lengths),), dtype="bool", fill_value=False,
                              chunks=(max(1, len(r.episode_lengths)),))
         group.attrs.update({
-            "format": FORMAT, "size": size, "cameras": list(CAMERAS), "resize": RESIZE, "complete": False,
+            "format": FORMAT, "size": size, "cameras": list(CAMERAS), "resize": RESIZE, "compression": compression,
+            "complete": False,
             "provenance": {"datasets": [r.to_json() for r in refs], "code_version": __version__,
                            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")},
         })
@@ -121,6 +143,8 @@ class FrameStore:
                 raise StoreSchemaError(f"{where}: attribute {key!r} missing")
         if list(a["cameras"]) != list(CAMERAS):
             raise StoreSchemaError(f"{where}: views {a['cameras']}, expected {list(CAMERAS)}")
+        if a.get("compression", "zstd") not in COMPRESSIONS:
+            raise StoreSchemaError(f"{where}: compression {a['compression']!r}, expected one of {COMPRESSIONS}")
         S, K = int(a["size"]), len(CAMERAS)
         for d in a["provenance"]["datasets"]:
             if d["name"] not in self.group:
@@ -141,6 +165,10 @@ class FrameStore:
     @property
     def size(self) -> int:
         return int(self.group.attrs["size"])
+
+    @property
+    def compression(self) -> str:
+        return str(self.group.attrs.get("compression", "zstd"))
 
     @property
     def provenance(self) -> dict[str, Any]:
@@ -182,10 +210,28 @@ class FrameStore:
         """Frames of dataset ``name`` at global indices ``frames`` (a slice, or sorted ints): (n, K, 3, S, S) uint8."""
         if name not in self._arrays:
             self._arrays[name] = self.group[name]["frames"]
+            if self.complete and self.group.read_only and _RawFrames.applies(self._arrays[name]):
+                self._raw[name] = _RawFrames(self.path / name / "frames", self._arrays[name])
         arr = self._arrays[name]
+        if name in self._raw:
+            idx = np.arange(arr.shape[0])[frames] if isinstance(frames, slice) else np.asarray(frames, np.int64)
+            return self._raw[name].read(idx)
         if isinstance(frames, slice):
             return arr[frames]
         return arr.get_orthogonal_selection((np.asarray(frames), slice(None), slice(None), slice(None), slice(None)))
+
+    def read_windows(self, name: str, windows: np.ndarray, out: np.ndarray, rows: np.ndarray) -> None:
+        """Fill ``out[rows[i], :, j] = frame windows[i, j]`` of dataset ``name``: ``windows`` (m, L) global frame
+        indices, ``out`` (b, K, L, 3, S, S) uint8 (C-contiguous), ``rows`` (m,) indices into its first axis."""
+        if name not in self._arrays:
+            self.read(name, np.zeros(0, np.int64))  # opens the array (and its direct reader)
+        raw = self._raw.get(name)
+        if raw is not None:
+            raw.read_windows(windows, out, rows)
+            return
+        frames, where = np.unique(windows, return_inverse=True)  # (u,), (m * L,)
+        got = self.read(name, frames)  # (u, K, 3, S, S)
+        out[rows] = got[where.reshape(windows.shape)].swapaxes(1, 2)  # (m, L, K, ...) -> (m, K, L, ...)
 
     def write_episode(self, name: str, episode: int, start: int, frames: np.ndarray) -> None:
         sub = self.group[name]
@@ -203,6 +249,86 @@ class FrameStore:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             zarr.consolidate_metadata(str(self.path))
+
+
+class _RawFrames:
+    """Frames of one raw-layout array (codecs: ``bytes`` only, regular chunks along the frame axis), read with one
+    ``os.preadv`` per frame straight into the output: a raw Zarr v3 chunk file is its C-order array, so frame ``f``
+    lies at byte ``(f % chunk) * frame_bytes`` of chunk ``f // chunk``. Each chunk file's size is checked when first
+    opened, so a truncated or missing file is named instead of read as zeros."""
+
+    def __init__(self, path: Path, arr: Any):
+        self.path, self.shape = path, tuple(arr.shape)
+        self.per_chunk = int(arr.chunks[0])
+        self.frame_bytes = int(np.prod(self.shape[1:]))
+        self._key = arr.metadata.encode_chunk_key
+        self._fds: dict[int, int] = {}
+
+    @staticmethod
+    def applies(arr: Any) -> bool:
+        from zarr.codecs import BytesCodec
+
+        meta = arr.metadata
+        return (getattr(meta, "zarr_format", None) == 3 and str(arr.dtype) == "uint8"
+                and len(meta.codecs) == 1 and isinstance(meta.codecs[0], BytesCodec)
+                and tuple(arr.chunks[1:]) == tuple(arr.shape[1:]))
+
+    def _fd(self, c: int) -> int:
+        fd = self._fds.get(c)
+        if fd is None:
+            file = self.path / self._key((c,) + (0,) * (len(self.shape) - 1))
+            want = self.per_chunk * self.frame_bytes
+            try:
+                fd = os.open(file, os.O_RDONLY)
+            except FileNotFoundError:
+                raise StoreSchemaError(f"frame cache chunk {file} is missing; rebuild the store with "
+                                       "`dynagrasp cache-frames --overwrite`") from None
+            if os.fstat(fd).st_size != want:
+                os.close(fd)
+                raise StoreSchemaError(f"frame cache chunk {file} has {os.path.getsize(file)} bytes, expected {want} "
+                                       "(damaged); rebuild the store with `dynagrasp cache-frames --overwrite`")
+            self._fds[c] = fd
+        return fd
+
+    def read(self, frames: np.ndarray) -> np.ndarray:
+        """(n,) frame indices -> (n, *frame shape) uint8."""
+        if len(frames) and (frames.min() < 0 or frames.max() >= self.shape[0]):
+            raise IndexError(f"frames outside [0, {self.shape[0]}) in {self.path}")
+        out = np.empty((len(frames), *self.shape[1:]), np.uint8)
+        if not len(frames):
+            return out
+        view, fb = memoryview(out).cast("B"), self.frame_bytes
+        for k, f in enumerate(frames.tolist()):
+            c, o = divmod(f, self.per_chunk)
+            if os.preadv(self._fd(c), [view[k * fb:(k + 1) * fb]], o * fb) != fb:
+                raise StoreSchemaError(f"short read in {self.path} chunk {c}; the store is damaged")
+        return out
+
+    def read_windows(self, windows: np.ndarray, out: np.ndarray, rows: np.ndarray) -> None:
+        """See :meth:`FrameStore.read_windows`: one ``preadv`` per (sample, frame) scatters the frame's K views straight
+        into ``out[row, :, j]`` (a view's 3 * S * S bytes are contiguous in both the file and ``out``)."""
+        m, L = windows.shape
+        K = self.shape[1]
+        if out.dtype != np.uint8 or not out.flags.c_contiguous or out.shape[1:] != (K, L, *self.shape[2:]):
+            raise ValueError(f"out must be C-contiguous uint8 (b, {K}, {L}, {self.shape[2:]}), got {out.shape}")
+        if m and (windows.min() < 0 or windows.max() >= self.shape[0]):
+            raise IndexError(f"frames outside [0, {self.shape[0]}) in {self.path}")
+        if not m:
+            return
+        fb, vb = self.frame_bytes, self.frame_bytes // K
+        flat = memoryview(out).cast("B")
+        step_v, step_b = L * vb, K * L * vb  # bytes between views / samples in out
+        for i, row in enumerate(rows.tolist()):
+            for j, f in enumerate(windows[i].tolist()):
+                c, o = divmod(f, self.per_chunk)
+                at = row * step_b + j * vb
+                bufs = [flat[at + v * step_v:at + v * step_v + vb] for v in range(K)]
+                if os.preadv(self._fd(c), bufs, o * fb) != fb:
+                    raise StoreSchemaError(f"short read in {self.path} chunk {c}; the store is damaged")
+
+    def __del__(self, _close: Callable[[int], None] = os.close) -> None:  # os may be gone at interpreter exit
+        for fd in self._fds.values():
+            _close(fd)
 
 
 # ---------------------------------------------------------------------------------------------- decoding
@@ -281,9 +407,12 @@ class FramesConfig:
     out: Path = Path("caches")  # a directory (frames-<S>px.zarr inside) or a path ending in .zarr
     workers: int = 1
     overwrite: bool = False
+    compression: str = "none"  # COMPRESSIONS: "none" reads ~10x faster, "zstd" is ~5x smaller on disk
 
     def __post_init__(self) -> None:
         self.root, self.out = Path(self.root), Path(self.out)
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"--compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
         if not 8 <= self.size <= 1024:
             raise ValueError(f"--size must be in [8, 1024] px, got {self.size}")
         if self.workers < 1:
@@ -325,6 +454,8 @@ def run_cache_frames(cfg: FramesConfig, progress: Callable[[int, int], None] | N
             diff.insert(0, f"size: store has {store.size} px, asked for {cfg.size} px")
         if store.group.attrs["resize"] != RESIZE:
             diff.insert(0, f"resize: store made with {store.group.attrs['resize']!r}, this version uses {RESIZE!r}")
+        if store.compression != cfg.compression:
+            diff.insert(0, f"compression: store is {store.compression!r}, asked for {cfg.compression!r}")
         if diff:
             raise StoreMismatchError(f"{path} was made from something else and would be overwritten:\n  "
                                      + "\n  ".join(diff) + "\npass --overwrite to rebuild it, or --out elsewhere")
@@ -334,7 +465,7 @@ def run_cache_frames(cfg: FramesConfig, progress: Callable[[int, int], None] | N
         status = "resumed"
     else:
         path.parent.mkdir(parents=True, exist_ok=True)
-        store = FrameStore.create(path, refs, cfg.size, overwrite=cfg.overwrite)
+        store = FrameStore.create(path, refs, cfg.size, overwrite=cfg.overwrite, compression=cfg.compression)
     total_all = sum(r.frames for r in refs)
     todo = [r for r in refs if store.pending(r.name)]
     total = sum(int(np.sum(np.asarray(r.episode_lengths)[store.pending(r.name)])) for r in todo)

@@ -22,8 +22,8 @@ the actions and the state are sliced from the same dataset's parquet table (``hf
 (``tests/model/test_data.py`` checks the slice against lerobot's own ``delta_timestamps`` action window).
 Every read checks that the frame found is the one the store row names.
 
-Nothing is loaded into memory up front: items are decoded on demand, the chunk store is read per batch
-(``__getitems__``: one Zarr selection for all rows of a batch), and only the (rows, 4) sample table travels to the
+Loaded per process on first use: the low-dimensional columns and the base chunks (a few hundred bytes a frame); the
+frames are read per batch (from the frame cache, or decoded), and only the (rows, 4) sample table travels to the
 DataLoader workers. Each process opens its own datasets and store on first use (decoders and Zarr's I/O thread do
 not survive a fork); the training job starts workers with the ``spawn`` context.
 
@@ -200,7 +200,7 @@ class WindowDataset(torch.utils.data.Dataset):
                    getattr(sources, part), vision, frames=frames, stride=stride, latency=latency)
 
     def __getstate__(self) -> dict[str, Any]:  # what goes to a worker: paths and the sample table, no handles
-        return {**self.__dict__, "_opened": None, "_frames": None}
+        return {**self.__dict__, "_opened": None, "_frames": None, "_chunks": None}
 
     def _open(self) -> tuple[ChunkStore, dict[int, _DatasetHandle]]:
         if self._opened is None or self._opened[0] != os.getpid():
@@ -211,6 +211,9 @@ class WindowDataset(torch.utils.data.Dataset):
             stride = int(self.offsets[-1] - self.offsets[-2]) if len(self.offsets) > 1 else 1
             handles = {d: _DatasetHandle(ref, decode, stride) for d, ref in self.refs.items()}
             self._frames = FrameStore.open(self.frames) if self.frames is not None else None
+            # the base chunks, read once per process like the low-dimensional columns (280 bytes a row, ~13 MB for
+            # Base + Speed): one Zarr selection per batch cost ~16 ms, more than the batch's frames
+            self._chunks = store.read(slice(None))  # (rows, H, 7) float32
             self._opened = (os.getpid(), store, handles)
         return self._opened[1], self._opened[2]
 
@@ -221,53 +224,64 @@ class WindowDataset(torch.utils.data.Dataset):
         return self.__getitems__([i])[0]
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
-        """A batch of samples; the base chunks of all its rows come from one Zarr selection, and so do the frame-cache
-        windows of all its samples of one dataset (a Zarr call costs milliseconds whatever it reads)."""
-        store, handles = self._open()
-        picked = self.samples[np.asarray(indices, dtype=np.int64)]  # (b, 4)
-        rows, inverse = np.unique(picked[:, 0], return_inverse=True)
-        chunks = store.read(rows)[inverse]  # (b, H, 7)
-        clips: list[np.ndarray | None] = [None] * len(picked)
-        if self._frames is not None:
-            for d in np.unique(picked[:, 1]):
-                h, mine = handles[int(d)], np.flatnonzero(picked[:, 1] == d)
-                first = h.start[picked[mine, 2]]  # (m,) each sample's episode start
-                want = np.maximum(first[:, None] + picked[mine, 3][:, None] + self.offsets[None], first[:, None])
-                frames, where = np.unique(want, return_inverse=True)  # (u,), (m * L,)
-                got = self._frames.read(h.name, frames)  # (u, K, 3, S, S)
-                for k, w in zip(mine, where.reshape(len(mine), -1), strict=True):
-                    clips[k] = got[w]  # (L, K, 3, S, S)
-        return [self._item(handles[int(d)], int(r), int(d), int(e), int(t), chunks[k], clips[k])
-                for k, (r, d, e, t) in enumerate(picked)]
+        """The samples at ``indices``, one dict each (views of :meth:`batch`)."""
+        out = self.batch(indices)
+        return [{k: v[i] for k, v in out.items()} for i in range(len(indices))]
 
-    def _item(self, h: _DatasetHandle, row: int, d: int, ep: int, t: int, chunk: np.ndarray,
-              clip: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-        H = self.horizon
-        if not 0 <= t < h.length[ep]:
-            raise IndexError(f"frame {t} outside episode {ep} ({h.length[ep]} frames)")
-        i, end = int(h.start[ep] + t), int(h.start[ep] + h.length[ep])
-        low = {k: v[i:min(i + H, end)] for k, v in h.low.items()}
-        if int(low["episode_index"][0]) != ep or int(low["frame_index"][0]) != t:
-            raise StoreMismatchError(f"store row {row} names episode {ep} frame {t}, but the dataset has episode "
-                                     f"{int(low['episode_index'][0])} frame {int(low['frame_index'][0])} there")
-        action, n = self._target(h.low[ACTION], i, end)  # (H, 7), valid steps
+    def batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        """The samples at ``indices`` as one batch (the module docstring's keys, a leading batch dimension).
+
+        Built in place: base chunks from memory, the low-dimensional columns sliced from memory, and with a frame cache
+        every window read straight into the batch's video tensor (:meth:`FrameStore.read_windows`; in a DataLoader
+        worker the tensor is allocated in shared memory, so handing the batch to the training process copies
+        nothing)."""
+        _, handles = self._open()
+        picked = self.samples[np.asarray(indices, dtype=np.int64)]  # (b, 4)
+        b, H = len(picked), self.horizon
+        action = np.empty((b, H, 7), np.float32)
+        valid = np.empty(b, np.int64)
+        state = np.empty((b, STATE_DIM), np.float32)
+        first = np.empty(b, np.int64)  # each sample's episode start (global frame index)
+        for k, (r, d, e, t) in enumerate(picked.tolist()):
+            h = handles[d]
+            if not 0 <= t < h.length[e]:
+                raise IndexError(f"frame {t} outside episode {e} ({h.length[e]} frames)")
+            i, end = int(h.start[e] + t), int(h.start[e] + h.length[e])
+            if int(h.low["episode_index"][i]) != e or int(h.low["frame_index"][i]) != t:
+                raise StoreMismatchError(f"store row {r} names episode {e} frame {t}, but the dataset has episode "
+                                         f"{int(h.low['episode_index'][i])} frame {int(h.low['frame_index'][i])} there")
+            action[k], valid[k] = self._target(h.low[ACTION], i, end)  # (H, 7), valid steps
+            state[k], first[k] = h.low[OBS_STATE][i], h.start[e]
         out = {
-            ACTION: torch.from_numpy(action.astype(np.float32)),
-            ACTION_IS_PAD: torch.arange(H) >= n,
-            BASE_CHUNK: torch.from_numpy(np.ascontiguousarray(chunk, dtype=np.float32)),
-            OBS_STATE: torch.from_numpy(np.asarray(low[OBS_STATE][0], np.float32)),
-            "row": torch.tensor(row), "dataset_index": torch.tensor(d),
-            "episode_index": torch.tensor(ep), "frame_index": torch.tensor(t),
+            ACTION: torch.from_numpy(action),
+            ACTION_IS_PAD: torch.arange(H)[None] >= torch.from_numpy(valid)[:, None],  # (b, H)
+            BASE_CHUNK: torch.from_numpy(np.ascontiguousarray(self._chunks[picked[:, 0]], dtype=np.float32)),
+            OBS_STATE: torch.from_numpy(state),
+            **{key: torch.from_numpy(np.ascontiguousarray(picked[:, c])) for c, key in enumerate(SOURCE_KEYS)},
         }
-        if clip is not None:  # the frame-cache window (L, K, 3, S, S), clamped to the episode's first frame
-            out[VIDEO] = torch.from_numpy(np.ascontiguousarray(clip.swapaxes(0, 1)))  # (K, L, 3, S, S) uint8
-            out[VIDEO_IS_PAD] = torch.from_numpy(i + self.offsets < int(h.start[ep]))  # (L,)
-        elif self.vision:
-            item = h.ds[i]
-            if int(item["episode_index"]) != ep or int(item["frame_index"]) != t:
-                raise StoreMismatchError(f"store row {row}: LeRobotDataset item {i} is not episode {ep} frame {t}")
-            out[VIDEO] = torch.stack([item[OBS_IMAGES[c]] for c in CAMERAS])  # (K, L, 3, H, W) uint8
-            out[VIDEO_IS_PAD] = item[f"{OBS_IMAGES[CAMERAS[0]]}_is_pad"]  # (L,)
+        if not self.vision:
+            return out
+        at = first + picked[:, 3]  # (b,) global frame of each observation
+        want = at[:, None] + self.offsets[None]  # (b, L)
+        out[VIDEO_IS_PAD] = torch.from_numpy(want < first[:, None])  # (b, L) frames before the episode's start
+        if self._frames is not None:
+            S, K = self._frames.size, len(CAMERAS)
+            video = torch.empty((b, K, len(self.offsets), 3, S, S), dtype=torch.uint8)
+            if torch.utils.data.get_worker_info() is not None:
+                video.share_memory_()  # filled below in place: the batch leaves the worker with no copy
+            clamped = np.maximum(want, first[:, None])  # (b, L) clamped to the episode's first frame
+            for d in np.unique(picked[:, 1]):
+                mine = np.flatnonzero(picked[:, 1] == d)
+                self._frames.read_windows(handles[int(d)].name, clamped[mine], video.numpy(), mine)
+            out[VIDEO] = video  # (b, K, L, 3, S, S) uint8
+            return out
+        clips = []
+        for k, (r, d, e, t) in enumerate(picked.tolist()):
+            item = handles[d].ds[int(at[k])]
+            if int(item["episode_index"]) != e or int(item["frame_index"]) != t:
+                raise StoreMismatchError(f"store row {r}: LeRobotDataset item {int(at[k])} is not episode {e} frame {t}")
+            clips.append(torch.stack([item[OBS_IMAGES[c]] for c in CAMERAS]))  # (K, L, 3, H, W) uint8
+        out[VIDEO] = torch.stack(clips)  # (b, K, L, 3, H, W)
         return out
 
     def _target(self, actions: np.ndarray, i: int, end: int) -> tuple[np.ndarray, int]:
@@ -291,12 +305,12 @@ class WindowDataset(torch.utils.data.Dataset):
         states (n, 9)) over ``max_rows`` samples evenly spaced through the table (all when None or fewer).
 
         Reads the low-dimensional columns only (no video); in the calling process."""
-        store, handles = self._open()
+        _, handles = self._open()
         n = len(self.samples)
         take = self.samples if max_rows is None or n <= max_rows else \
             self.samples[np.unique(np.linspace(0, n - 1, max_rows).round().astype(np.int64))]
         take = take[np.argsort(take[:, 0], kind="stable")]
-        base = store.read(take[:, 0])  # (n, H, 7)
+        base = self._chunks[take[:, 0]]  # (n, H, 7)
         actions, states = [], np.empty((len(take), STATE_DIM), np.float32)
         for d in np.unique(take[:, 1]):
             h, mine = handles[int(d)], take[:, 1] == d

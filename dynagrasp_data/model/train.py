@@ -57,7 +57,7 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -267,8 +267,43 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)  # a decoding worker does not need torch's thread pool
 
 
-def _collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    return torch.utils.data.default_collate(items)
+def _collate(items: list[dict[str, torch.Tensor]] | dict[str, Any]) -> dict[str, Any]:
+    """A batch from a list of samples, or one already built by :class:`_Batches` as it is (runs in the worker)."""
+    return items if isinstance(items, dict) else torch.utils.data.default_collate(items)
+
+
+def _tensors(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+
+
+class BatchLoader:
+    """The training DataLoader, yielding batches of tensors (the workers send the small arrays as numpy)."""
+
+    def __init__(self, loader: torch.utils.data.DataLoader):
+        self.loader = loader
+        self.dataset: WindowDataset = loader.dataset.data
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        return map(_tensors, self.loader)
+
+
+class _Batches(torch.utils.data.Dataset):
+    """A :class:`WindowDataset` whose DataLoader fetches build whole batches (:meth:`WindowDataset.batch`)."""
+
+    def __init__(self, data: WindowDataset):
+        self.data = data
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitems__(self, indices: list[int]) -> dict[str, Any]:
+        """The batch, its small arrays as numpy: a worker pickles those by value, while each tensor would travel
+        as its own shared-memory segment and file descriptor (~1 ms a batch each); the video (built in shared memory)
+        stays a tensor."""
+        return {k: v if v.nbytes > 1 << 16 else v.numpy() for k, v in self.data.batch(indices).items()}
 
 
 @dataclass
@@ -493,7 +528,7 @@ class TrainJob:
                  "grip_dynawm", "grip_base", "switch_steps", "switch_dynawm", "switch_base"]
         sums = torch.zeros(len(names), dtype=torch.float64, device=dev)
         for k, lo in enumerate(range(0, len(mine), self.cfg.batch_size)):
-            batch = _collate(self._val_data.__getitems__(mine[lo:lo + self.cfg.batch_size].tolist()))
+            batch = self._val_data.batch(mine[lo:lo + self.cfg.batch_size].tolist())
             batch = {key: v.to(dev) for key, v in batch.items()}
             g = torch.Generator(device=dev).manual_seed(noise_seed(self.cfg.seed, k, self.rank, stream=1))
             with self.acc.autocast():
@@ -533,7 +568,7 @@ class TrainJob:
         return out
 
     # ------------------------------------------------------------------ training
-    def loader(self, start: int, end: int) -> torch.utils.data.DataLoader:
+    def loader(self, start: int, end: int) -> BatchLoader:
         """This rank's training batches of steps ``start .. end - 1``."""
         cfg = self.cfg
         data = WindowDataset.from_sources(self.sources, "train", vision=self.vision, frames=self.frames,
@@ -543,8 +578,9 @@ class TrainJob:
         if cfg.num_workers:
             extra = {"multiprocessing_context": "spawn", "prefetch_factor": cfg.prefetch_factor,
                      "worker_init_fn": _worker_init}
-        return torch.utils.data.DataLoader(data, batch_sampler=sampler, num_workers=cfg.num_workers,
-                                           collate_fn=_collate, pin_memory=self.acc.device.type == "cuda", **extra)
+        return BatchLoader(torch.utils.data.DataLoader(_Batches(data), batch_sampler=sampler,
+                                                       num_workers=cfg.num_workers, collate_fn=_collate,
+                                                       pin_memory=self.acc.device.type == "cuda", **extra))
 
     def update(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, float]:
         """One optimizer step on ``batch`` (already on the device): (loss, grad norm before clipping, lr used)."""

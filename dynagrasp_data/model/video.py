@@ -101,33 +101,36 @@ class VideoEncoder(nn.Module):
             raise ValueError(f"video must be (batch, {cfg.num_views} views, {cfg.num_frames} frames, 3, H, W), "
                              f"got {tuple(video.shape)}")
         b, K, L, _, H, W = video.shape
+        S, Fp = cfg.crop_size, cfg.padded_frames
+        if Fp % cfg.tubelet_size:
+            raise ValueError(f"{Fp} frames are not a multiple of the tubelet {cfg.tubelet_size}: "
+                             "V-JEPA would drop the trailing frames")
         dtype = self.proj.weight.dtype
-        mean, std = self.mean.to(dtype), self.std.to(dtype)  # (1, 3, 1, 1)
+        mean, std = self.mean.to(dtype).view(1, 3, 1, 1, 1), self.std.to(dtype).view(1, 3, 1, 1, 1)
+        # written in the (b*K, 3, F, S, S) layout V-JEPA 2's patch embedding (a Conv3d) permutes its input to, and
+        # returned as the (b*K, F, 3, S, S) view of it: the backbone's permute then costs no copy
+        out = torch.empty(b * K, 3, Fp, S, S, dtype=dtype, device=video.device)
+        head = out[:, :, :L]  # (b*K, 3, L, S, S)
         if video.dtype == torch.uint8:
             x = video.flatten(0, 2)  # (b*K*L, 3, H, W)
-            if (H, W) != (cfg.crop_size, cfg.crop_size):  # resized in uint8 (10x faster on a CPU than in float)
-                x = resize_uint8(x, cfg.crop_size)  # (b*K*L, 3, S, S)
-            x = torch.addcmul(-mean / std, x.to(dtype), 1.0 / (255.0 * std))  # (x / 255 - mean) / std, one pass
+            if (H, W) != (S, S):  # resized in uint8 (10x faster on a CPU than in float)
+                x = resize_uint8(x, S)  # (b*K*L, 3, S, S)
+            x = x.unflatten(0, (b * K, L)).transpose(1, 2)  # (b*K, 3, L, S, S)
+            torch.addcmul(-mean / std, x, 1.0 / (255.0 * std), out=head)  # (x / 255 - mean) / std, one pass
         elif video.is_floating_point():
             if not torch.isfinite(video).all():
                 raise ValueError("video contains NaN or inf")
             if video.min() < 0 or video.max() > 1:
                 raise ValueError(f"float video must be in [0, 1], got [{video.min().item():.3g}, {video.max().item():.3g}]")
             x = video.to(dtype).flatten(0, 2)  # (b*K*L, 3, H, W)
-            if (H, W) != (cfg.crop_size, cfg.crop_size):
-                x = F.interpolate(x, size=(cfg.crop_size, cfg.crop_size), mode="bilinear", antialias=True,
-                                  align_corners=False)
-            x = (x - mean) / std  # (b*K*L, 3, S, S)
+            if (H, W) != (S, S):
+                x = F.interpolate(x, size=(S, S), mode="bilinear", antialias=True, align_corners=False)
+            head.copy_(x.unflatten(0, (b * K, L)).transpose(1, 2)).sub_(mean).div_(std)
         else:
             raise ValueError(f"video must be uint8 or floating point, got {video.dtype}")
-        x = x.unflatten(0, (b * K, L))  # (b*K, L, 3, S, S)
-        pad = cfg.padded_frames - L
-        if pad:
-            x = torch.cat((x, x[:, -1:].expand(-1, pad, -1, -1, -1)), dim=1)  # (b*K, F, 3, S, S)  repeat the last frame
-        if x.shape[1] % cfg.tubelet_size:
-            raise ValueError(f"{x.shape[1]} frames are not a multiple of the tubelet {cfg.tubelet_size}: "
-                             "V-JEPA would drop the trailing frames")
-        return x
+        if Fp > L:
+            out[:, :, L:] = out[:, :, L - 1:L]  # repeat the last frame up to a whole number of tubelets
+        return out.transpose(1, 2)  # (b*K, F, 3, S, S)
 
     def forward(self, video: torch.Tensor) -> torch.Tensor:
         b = video.shape[0]

@@ -80,3 +80,34 @@ def test_cli(tiny_root, tmp_path):
     assert r.exit_code == 2 and "--size" in r.output
     r = runner.invoke(app, ["cache-frames", "--size", "16", "--root", str(tiny_root), "--task", "base-1"])
     assert r.exit_code == 2 and "dynagrasp collect --task base-1" in r.output
+
+
+def test_raw_reader_equals_zarr_and_the_zstd_layout_and_names_damage(tiny_root, tmp_path):
+    from dynagrasp_data.cache.frames import _RawFrames
+    from dynagrasp_data.cache.store import StoreSchemaError
+
+    raw = run_cache_frames(_cfg(tiny_root, tmp_path / "raw", size=16))
+    zst = run_cache_frames(_cfg(tiny_root, tmp_path / "zstd", size=16, compression="zstd"))
+    a, b = FrameStore.open(raw.store), FrameStore.open(zst.store)
+    assert (a.compression, b.compression) == ("none", "zstd")
+    assert raw.bytes > 2 * zst.bytes  # the raw layout trades disk for reading speed
+    rng = np.random.default_rng(0)
+    for name in TASKS:
+        n = a.group[name]["frames"].shape[0]
+        assert _RawFrames.applies(a.group[name]["frames"]) and not _RawFrames.applies(b.group[name]["frames"])
+        idx = np.unique(rng.integers(0, n, 40))
+        idx = np.concatenate([[0], idx, [n - 1]])  # first and last frame (the last chunk is a partial one)
+        fast = a.read(name, idx)
+        assert name in a._raw  # the direct reader served it
+        np.testing.assert_array_equal(fast, b.read(name, idx))
+        np.testing.assert_array_equal(fast, a.group[name]["frames"].get_orthogonal_selection((idx,) + (slice(None),) * 4))
+        np.testing.assert_array_equal(a.read(name, slice(3, 9)), b.read(name, slice(3, 9)))
+    with pytest.raises(StoreMismatchError, match="compression"):
+        run_cache_frames(_cfg(tiny_root, tmp_path / "raw", size=16, compression="zstd"))
+    # a truncated chunk file is named, not read as zeros
+    chunk = next((raw.store / "speed-1" / "frames" / "c").rglob("0"))
+    while chunk.is_dir():
+        chunk = next(chunk.iterdir())
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    with pytest.raises(StoreSchemaError, match="damaged"):
+        FrameStore.open(raw.store).read("speed-1", np.array([0, 1]))

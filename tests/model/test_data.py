@@ -112,6 +112,13 @@ def test_frame_cache_windows_equal_the_video_windows_resized(tiny, sources, tmp_
         assert all(torch.equal(a[k], b[k]) for k in (ACTION, BASE_CHUNK, OBS_STATE, ACTION_IS_PAD, "row"))
     t = int(table[picks[2], 3])
     assert cached[picks[2]][VIDEO_IS_PAD].tolist() == [t + k * stride < 0 for k in range(-4, 1)]
+    if stride == 1:  # a spawned DataLoader worker builds the batch in shared memory: the same batch arrives
+        from dynagrasp_data.model.train import BatchLoader, _Batches, _collate
+
+        loader = BatchLoader(torch.utils.data.DataLoader(_Batches(cached), batch_sampler=[picks], num_workers=1,
+                                                         collate_fn=_collate, multiprocessing_context="spawn"))
+        got, want = next(iter(loader)), cached.batch(picks)
+        assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
 
 
 def test_latency_targets_start_k_steps_later_and_catch_up_the_held_motion(tiny, sources):
