@@ -1,6 +1,6 @@
 """The fast CPU training path (frame cache + size ``cpu``) against today's (videos + size ``small``), side by side.
 
-Prints four ratios, each of medians over ``--rounds`` alternating blocks measured in this one run:
+Prints four ratios, each the median over ``--rounds`` alternating rounds of the ratio within a round:
 
 1. loader: training samples/s of the frame-cache loader alone (no model) vs the video loader alone, the same sample
    table, the same DataLoader settings (``--workers`` spawned workers). Target >= 10.
@@ -152,12 +152,16 @@ def main() -> None:
             print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rows.items()) + " samples/s",
                   flush=True)
         med = {k: statistics.median(v) for k, v in rows.items()}
+
+        def ratio(a: str, b: str) -> float:  # median over rounds of the round's ratio (a round shares its noise)
+            return statistics.median(x / y for x, y in zip(rows[a], rows[b], strict=True))
+
         print(f"loader alone: frame cache {med['frame-cache loader']:.1f} vs video {med['video loader']:.1f} samples/s: "
-              f"ratio {med['frame-cache loader'] / med['video loader']:.1f} (target >= 10)")
+              f"ratio {ratio('frame-cache loader', 'video loader'):.1f} (target >= 10)")
         print(f"training, synthetic batches: cpu {med['cpu synthetic']:.1f} vs small {med['small synthetic']:.2f} "
-              f"samples/s: ratio {med['cpu synthetic'] / med['small synthetic']:.1f} (target >= 10)")
+              f"samples/s: ratio {ratio('cpu synthetic', 'small synthetic'):.1f} (target >= 10)")
         print(f"cpu fed by the frame cache {med['cpu real']:.1f} vs synthetic {med['cpu synthetic']:.1f} samples/s: "
-              f"ratio {med['cpu real'] / med['cpu synthetic']:.3f} (target >= 0.9)", flush=True)
+              f"ratio {ratio('cpu real', 'cpu synthetic'):.3f} (target >= 0.9)", flush=True)
     ms_cpu, ms_small = chunk_ms("cpu"), chunk_ms("small")
     print(f"chunk latency, batch 1, one thread, 256 px input: cpu {ms_cpu:.1f} ms vs small {ms_small:.1f} ms "
           f"(target <= 40 ms)", flush=True)
