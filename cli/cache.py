@@ -34,16 +34,23 @@ def finetune_base(
     imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
     save_every: int = typer.Option(None, "--save-every", help="checkpoint every N steps; a killed run resumes from the last"),
     num_workers: int = typer.Option(0, "--num-workers", help="lerobot-train data-loading workers (raise on a GPU machine)"),
+    resize: int = typer.Option(None, "--resize", help="Diffusion: input resolution in px (e.g. 96; the policy resizes "
+                                                       "its 256 px views, recorded in the checkpoint)"),
+    down_dims: str = typer.Option(None, "--down-dims", help="Diffusion: U-Net widths, e.g. 128,256,512"),
     overwrite: bool = typer.Option(False, "--overwrite"),
 ) -> None:
     """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
     from dynagrasp_data.cache.finetune import FinetuneConfig, run_finetune
 
     try:
+        try:
+            dims = None if down_dims is None else tuple(int(d) for d in down_dims.split(","))
+        except ValueError:
+            raise ValueError(f"--down-dims must be comma-separated integers, e.g. 128,256,512; got {down_dims!r}") from None
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
-                             num_workers=num_workers)
+                             num_workers=num_workers, resize=resize, down_dims=dims)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None

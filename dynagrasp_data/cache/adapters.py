@@ -33,6 +33,9 @@ class FrozenLeRobotPolicy:
         cfg.device = device
         self.config = cfg
         self.type = cfg.type
+        if getattr(cfg, "n_obs_steps", 1) != 1:
+            raise ValueError(f"{self.path}: a {cfg.type} checkpoint with n_obs_steps={cfg.n_obs_steps}; dynagrasp feeds "
+                             "one observation per chunk (finetune-base trains with --policy.n_obs_steps=1)")
         self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
         self.policy.eval()
         self.policy.requires_grad_(False)
@@ -51,6 +54,10 @@ class FrozenLeRobotPolicy:
         with self._torch.inference_mode():
             self.policy.reset()
             b = self.pre(dict(batch))
+            if self.type == "diffusion" and b["observation.state"].ndim == 2:
+                # lerobot's offline predict_action_chunk adds the observation-step axis to the images, not to the
+                # state it then reads n_obs_steps from: (B, 9) -> (B, 1, 9)
+                b["observation.state"] = b["observation.state"].unsqueeze(1)
             actions = self.policy.predict_action_chunk(b)
             actions = self.post(actions)
         return check_chunk(actions, self.horizon, f"{self.type} policy at {self.path}")

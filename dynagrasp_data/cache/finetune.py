@@ -42,6 +42,15 @@ POLICY_FLAGS: dict[str, list[str]] = {
     "xvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.action_mode=auto"],
 }
 
+#: The knobs that decide a from-scratch policy's CPU cost, per lerobot policy type: FinetuneConfig field -> the
+#: lerobot-train flag it becomes. They land in the checkpoint's config.json (the policy resizes its own inputs), so
+#: caching and evaluation feed every checkpoint the same 256 px frames and the policy sees what it was trained on.
+#: Measured with lerobot-train on obstacle-2, batch 16, 2 cores: Diffusion at 96 px with U-Net 128/256/512 ~1.3 s a
+#: step, at its defaults (U-Net 512/1024/2048) ~7 s.
+COST_KNOBS: dict[str, dict[str, str]] = {
+    "diffusion": {"resize": "--policy.resize_shape=[{v},{v}]", "down_dims": "--policy.down_dims=[{v}]"},
+}
+
 
 @dataclass
 class FinetuneConfig:
@@ -60,6 +69,8 @@ class FinetuneConfig:
     extra_args: list[str] = field(default_factory=list)
     overwrite: bool = False
     save_every: int | None = None  # lerobot checkpoint interval in steps (None: only the last); a killed run resumes
+    resize: int | None = None  # input resolution (px, square) the policy resizes its 256 px views to (COST_KNOBS)
+    down_dims: tuple[int, ...] | None = None  # Diffusion's U-Net widths (COST_KNOBS)
 
     def __post_init__(self) -> None:
         spec = BASE_POLICIES.get(self.vla)
@@ -76,6 +87,18 @@ class FinetuneConfig:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        knobs = COST_KNOBS.get(spec.lerobot_type or "", {})
+        for name in ("resize", "down_dims"):
+            if getattr(self, name) is not None and name not in knobs:
+                have = [t for t, k in COST_KNOBS.items() if name in k]
+                raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
+                                 f"policies that take it: {', '.join(have)}")
+        if self.resize is not None and not 16 <= self.resize <= 256:
+            raise ValueError(f"--resize must be in [16, 256] px (the views are 256 px), got {self.resize}")
+        if self.down_dims is not None:
+            self.down_dims = tuple(int(d) for d in self.down_dims)
+            if not self.down_dims or any(d <= 0 or d % 8 for d in self.down_dims):
+                raise ValueError(f"--down-dims must be positive multiples of 8 (GroupNorm groups), got {self.down_dims}")
         self.root, self.out = Path(self.root), Path(self.out)
 
     @property
@@ -131,6 +154,13 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     ]
     if spec.lerobot_type in ("act", "diffusion") and not cfg.imagenet_backbone:
         cmd.append("--policy.pretrained_backbone_weights=null")
+        if spec.lerobot_type == "diffusion":  # BatchNorm -> GroupNorm: lerobot's advice for a ResNet from scratch
+            cmd.append("--policy.use_group_norm=true")
+    knobs = COST_KNOBS.get(spec.lerobot_type or "", {})
+    if cfg.resize is not None:
+        cmd.append(knobs["resize"].format(v=cfg.resize))
+    if cfg.down_dims is not None:
+        cmd.append(knobs["down_dims"].format(v=",".join(map(str, cfg.down_dims))))
     return cmd + list(cfg.extra_args)
 
 

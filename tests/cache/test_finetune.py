@@ -2,7 +2,9 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
 from dynagrasp_data.cache.finetune import FinetuneConfig, lerobot_train_command, merged_dataset, run_finetune
@@ -132,3 +134,32 @@ def test_a_killed_finetune_is_checked_against_its_setting_and_resumed(tiny_root,
     assert (model_dir / "model.safetensors").read_bytes() == bytes([2]) * 16  # the step-2 model, not step 1's
     with pytest.raises(ValueError, match="num_workers"):
         FinetuneConfig(vla="act", ckpt="coarse", num_workers=-1)
+
+
+def test_finetune_diffusion_at_a_reduced_resolution_through_lerobot_train(tiny_root, tmp_path):
+    """Diffusion (lerobot's ``diffusion`` extra installed with the project) trains through lerobot-train with the
+    CPU knobs; the resolution lands in the checkpoint, which loads frozen and gives 10 x 7 chunks."""
+    cfg = FinetuneConfig(vla="diffusion", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, steps=2,
+                         batch_size=2, resize=32, down_dims=(16, 32),
+                         extra_args=["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8",
+                                     "--policy.num_inference_steps=2"])
+    assert "--policy.resize_shape=[32,32]" in lerobot_train_command(cfg, "r", tiny_root, 2, tmp_path / "run")
+    model_dir = run_finetune(cfg)
+    saved = json.loads((model_dir / "config.json").read_text())
+    assert saved["type"] == "diffusion" and saved["resize_shape"] == [32, 32] and saved["down_dims"] == [16, 32]
+    policy = FrozenLeRobotPolicy(model_dir)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2")
+    batch = torch.utils.data.default_collate([ds[0], ds[5]])
+    chunk = policy.chunk({**batch, "task": list(batch["task"])}, seed=0)
+    assert chunk.shape == (2, 10, 7) and np.isfinite(chunk).all()
+
+
+def test_cost_knobs_are_refused_where_lerobot_has_none():
+    with pytest.raises(ValueError, match="not an option of 'act'.*diffusion"):
+        FinetuneConfig(vla="act", ckpt="coarse", resize=96)
+    with pytest.raises(ValueError, match="multiples of 8"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", down_dims=(12,))
+    with pytest.raises(ValueError, match=r"\[16, 256\]"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", resize=8)

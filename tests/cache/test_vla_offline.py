@@ -324,3 +324,52 @@ def test_xvla_7d_action_modes_through_frozen_policy(action_mode, tmp_path):
     policy, tok_dir = _tiny_xvla(tmp_path, action_mode)
     assert policy.model.dim_action == 20  # padded inside the model, trimmed to 7 by the action space
     _save_load_and_check(tmp_path, policy, _stats(), tokenizer_name=str(tok_dir))
+
+
+def test_every_registered_lerobot_policy_type_imports():
+    """A fresh install brings every registered base policy's dependencies (diffusion needs ``diffusers``: lerobot's
+    ``diffusion`` extra, once missing): lerobot's factory imports each policy class."""
+    from lerobot.policies.factory import get_policy_class
+
+    from dynagrasp_data.cache.policies import BASE_POLICIES
+
+    types = [BASE_POLICIES.get(n).lerobot_type for n in BASE_POLICIES if BASE_POLICIES.get(n).kind == "lerobot"]
+    assert {"act", "diffusion", "smolvla", "pi0", "pi05", "xvla"} <= set(types)
+    for t in types:
+        assert get_policy_class(t).name == t  # ImportError here: a missing extra in pyproject.toml
+
+
+def test_diffusion_through_frozen_policy(tmp_path):
+    """A tiny Diffusion Policy with finetune-base's chunk settings and a reduced input resolution, saved in lerobot's
+    layout and loaded frozen: 10 x 7 chunks from 256 px frames, deterministic in the seed (DDPM/DDIM noise comes
+    from torch's global generator)."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from dynagrasp_data.cache.finetune import POLICY_FLAGS
+
+    flags = dict(f.removeprefix("--policy.").split("=") for f in POLICY_FLAGS["diffusion"])
+    cfg = DiffusionConfig(**_features(), n_obs_steps=int(flags["n_obs_steps"]), horizon=int(flags["horizon"]),
+                          n_action_steps=int(flags["n_action_steps"]), drop_n_last_frames=int(flags["drop_n_last_frames"]),
+                          resize_shape=(32, 32), crop_ratio=1.0, down_dims=(16, 32), diffusion_step_embed_dim=16,
+                          spatial_softmax_num_keypoints=8, pretrained_backbone_weights=None, use_group_norm=True,
+                          num_inference_steps=3, device="cpu")
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg)
+    stats = _stats()
+    stats.update({f"observation.images.{c}": {"mean": np.full((3, 1, 1), 0.5, np.float32),
+                                              "std": np.full((3, 1, 1), 0.25, np.float32),
+                                              "min": np.zeros((3, 1, 1), np.float32),
+                                              "max": np.ones((3, 1, 1), np.float32)} for c in CAMS})
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    ckpt = tmp_path / "pretrained_model"
+    for obj in (policy, pre, post):
+        obj.save_pretrained(ckpt)
+    frozen = FrozenLeRobotPolicy(ckpt)
+    assert frozen.type == "diffusion" and tuple(frozen.config.resize_shape) == (32, 32)
+    assert not any(p.requires_grad for p in frozen.policy.parameters())
+    a, b, c = frozen.chunk(_batch(), seed=0), frozen.chunk(_batch(), seed=0), frozen.chunk(_batch(), seed=1)
+    assert a.shape == (B, H, 7) and a.dtype == np.float32 and np.isfinite(a).all()
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
