@@ -16,6 +16,7 @@ from cli import collect as collect_cmds  # noqa: E402
 from cli import eval as eval_cmds  # noqa: E402
 from cli import sim as sim_cmds  # noqa: E402
 from cli import train as train_cmds  # noqa: E402
+from cli import verify as verify_cmds  # noqa: E402
 
 app = typer.Typer(
     add_completion=False,
@@ -27,6 +28,7 @@ app.command("tasks")(sim_cmds.tasks)
 app.command("render")(sim_cmds.render)
 app.command("collect")(collect_cmds.collect)
 app.command("info")(collect_cmds.info)
+app.command("verify")(verify_cmds.verify)
 app.command("finetune-base")(cache_cmds.finetune_base)
 app.command("cache-chunks")(cache_cmds.cache_chunks)
 app.command("cache-frames")(cache_cmds.cache_frames)

@@ -82,13 +82,18 @@ def dataset_fingerprint(root: Path) -> str:
 
 
 def dataset_refs(root: Path, tasks: list[str]) -> list[DatasetRef]:
+    """The task datasets under ``root``, each checked first (:func:`dynagrasp_data.verify.check_dataset` without
+    opening the videos): a damaged one raises :class:`~dynagrasp_data.verify.DamagedError` naming the file."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from dynagrasp_data.verify import check_dataset, raise_if
 
     refs = []
     for t in tasks:
         d = root / t
         if not (d / "meta" / "info.json").is_file():
             raise FileNotFoundError(f"no dataset for task {t!r} at {d}; collect it with `dynagrasp collect --task {t}`")
+        raise_if(check_dataset(d, open_videos=False))
         meta = LeRobotDatasetMetadata(f"dynagrasp/{t}", root=d)
         lengths = tuple(int(x) for x in meta.episodes["length"])
         refs.append(DatasetRef(t, str(d.resolve()), dataset_fingerprint(d), lengths))
@@ -221,7 +226,7 @@ def load_policy(cfg: CacheConfig):
 @dataclass
 class CacheResult:
     store: Path
-    status: str  # "up-to-date" | "written" | "resumed"
+    status: str  # "up-to-date" | "written" | "resumed" | "repaired"
     rows: int
     rows_written: int
     seconds: float
@@ -232,8 +237,12 @@ class CacheResult:
 
 
 def run_cache(cfg: CacheConfig, progress: Callable[[int, int], None] | None = None) -> CacheResult:
-    """Fill (or bring up to date) the chunk store of ``cfg``. ``progress(done_rows, total_rows)`` is called."""
+    """Fill (or bring up to date) the chunk store of ``cfg``. ``progress(done_rows, total_rows)`` is called.
+
+    An existing store is checked first (:func:`dynagrasp_data.verify.check_chunk_store`): damaged shards (missing,
+    unreadable, NaN) are marked unwritten and written again, so "up to date" means intact."""
     from dynagrasp_data.sim.tasks import select_tasks
+    from dynagrasp_data.verify import check_chunk_store, raise_if
 
     t0 = time.perf_counter()
     rank, world, barrier = _dist()
@@ -251,7 +260,15 @@ def run_cache(cfg: CacheConfig, progress: Callable[[int, int], None] | None = No
             if diff:
                 raise StoreMismatchError(f"{path} was made from something else and would be overwritten:\n  "
                                          + "\n  ".join(diff) + "\npass --overwrite to rebuild it, or --out elsewhere")
-            status = "up-to-date" if store.complete else "resumed"
+            damaged = check_chunk_store(path)
+            if any(p.shard is None for p in damaged):
+                raise_if([p for p in damaged if p.shard is None])
+            if damaged:  # rows are a function of (policy, checkpoint, row): rewriting a shard restores it exactly
+                shard_done = store.group["shard_done"]
+                for p in damaged:
+                    shard_done[p.shard] = False
+                store.group.attrs["complete"] = False
+            status = "up-to-date" if store.complete else ("repaired" if damaged else "resumed")
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
             store = ChunkStore.create(path, refs, provenance, rows_per_shard=cfg.rows_per_shard, overwrite=cfg.overwrite)

@@ -393,6 +393,12 @@ class TaskStore:
                 f"{path}: meta/info.json counts {info['total_episodes']} episodes but {SIDECAR} records "
                 f"{len(sidecar['episodes'])}; the dataset was changed outside dynagrasp collect"
             )
+        from dynagrasp_data.verify import check_dataset
+
+        damaged = check_dataset(path)  # appending to a damaged dataset would bury the damage under new episodes
+        if damaged:
+            raise DatasetError(f"damaged, refusing to append to it: {damaged[0]}"
+                               + (f" (and {len(damaged) - 1} more: `dynagrasp verify {path}`)" if len(damaged) > 1 else ""))
 
     def _rollback(self, journal: dict, jdir: Path) -> None:
         before: dict[str, list[int]] = journal["files"]

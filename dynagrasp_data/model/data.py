@@ -136,9 +136,13 @@ def check_store(store: ChunkStore, refs: list[DatasetRef], vla: str, ckpt: str) 
 
 def open_sources(refs: list[DatasetRef], store_path: str | Path, vla: str, ckpt: str, val_fraction: float,
                  split_seed: int = 0) -> TrainingSources:
-    """Check the store against ``refs`` and build the train / validation sample tables (split by episode)."""
+    """Check the store against ``refs`` and for damage (:func:`dynagrasp_data.verify.check_chunk_store`), and build
+    the train / validation sample tables (split by episode)."""
+    from dynagrasp_data.verify import check_chunk_store, raise_if
+
     store = ChunkStore.open(store_path)
     ids = check_store(store, refs, vla, ckpt)
+    raise_if(check_chunk_store(store_path))
     split = split_episodes([r.name for r in refs], [len(r.episode_lengths) for r in refs], val_fraction, split_seed)
     index = store.index().astype(np.int64)  # (N, 3): dataset id, episode, frame
     table = np.concatenate([np.arange(len(index))[:, None], index], axis=1)  # (N, 4)

@@ -340,8 +340,10 @@ class TrainJob:
         self.frames = cfg.frames_path() if VARIANTS.get(cfg.variant).vision else None
         if self.frames is not None:
             from dynagrasp_data.cache.frames import FrameStore
+            from dynagrasp_data.verify import check_frame_store, raise_if
 
             FrameStore.open(self.frames).check(self.sources.refs, size=cfg.model_config().video.crop_size)
+            raise_if(check_frame_store(self.frames))  # files present (and raw chunks whole); cheap
         self.step = 0
         resume_from = self._check_run_dir()
         self.acc.wait_for_everyone()  # every rank has checked the run directory before the main one writes to it

@@ -1,0 +1,150 @@
+"""Integrity checks (``dynagrasp_data/verify.py``): each kind of damage is found by ``verify`` and refused (or
+repaired) by the command that would use the damaged input."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from dynagrasp_data.cache.job import CacheConfig, dataset_refs, run_cache
+from dynagrasp_data.cache.store import ChunkStore
+from dynagrasp_data.verify import DamagedError, check_chunk_store, check_dataset, check_frame_store, check_path
+
+TASKS = ["base-2", "speed-1"]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    from dynagrasp_data.collect.runner import CollectConfig, collect
+
+    r = tmp_path_factory.mktemp("verify-ds")
+    collect(CollectConfig(tasks=["base-2"], episodes=2, root=r))
+    collect(CollectConfig(tasks=["speed-1"], episodes=1, root=r))
+    return r
+
+
+@pytest.fixture
+def copy(root, tmp_path):
+    """A private copy of the collection root, free to damage."""
+    shutil.copytree(root, tmp_path / "ds")
+    return tmp_path / "ds"
+
+
+def _store(ds, out, **kw):
+    return run_cache(CacheConfig(vla="reactive", ckpt="fine", root=ds, tasks=TASKS, out=out, rows_per_shard=64, **kw))
+
+
+def _shard_file(path, s):
+    arr = ChunkStore.open(path).group["chunks"]
+    return path / "chunks" / arr.metadata.encode_chunk_key((s, 0, 0))
+
+
+def test_undamaged_inputs_verify_clean(copy, tmp_path):
+    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
+
+    store = _store(copy, tmp_path / "c").store
+    frames = run_cache_frames(FramesConfig(size=16, root=copy, tasks=TASKS, out=tmp_path / "f")).store
+    assert check_path(copy) == ("collection", [])
+    assert check_path(copy / "base-2", full=True) == ("dataset", [])
+    assert check_path(store) == ("chunk-store", [])
+    assert check_path(frames, full=True) == ("frame-store", [])
+    r = CliRunner().invoke(app, ["verify", str(copy), str(store), str(frames)])
+    assert r.exit_code == 0 and r.output.count("intact") == 3, r.output
+
+
+@pytest.mark.parametrize("damage", ["deleted", "truncated"])
+def test_a_damaged_shard_is_found_and_cache_chunks_rewrites_it_exactly(copy, tmp_path, damage):
+    path = _store(copy, tmp_path / "c").store
+    clean = ChunkStore.open(path).read(slice(None))
+    f = _shard_file(path, 1)
+    if damage == "deleted":
+        f.unlink()
+    else:
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    problems = check_chunk_store(path)
+    assert [p.shard for p in problems] == [1] and str(f) in problems[0].path
+    assert "cache-chunks --vla reactive --ckpt fine" in problems[0].fix
+    r = _store(copy, tmp_path / "c")  # "up to date" only for an intact store: the shard is rewritten
+    assert r.status == "repaired" and r.rows_written == 64
+    np.testing.assert_array_equal(ChunkStore.open(path).read(slice(None)), clean)
+    assert check_chunk_store(path) == [] and _store(copy, tmp_path / "c").status == "up-to-date"
+
+
+def test_a_damaged_index_is_refused_by_cache_chunks_and_train(copy, tmp_path):
+    from dynagrasp_data.model.data import open_sources
+
+    path = _store(copy, tmp_path / "c").store
+    idx = path / "index" / "c" / "0" / "0"
+    idx.write_bytes(idx.read_bytes()[:10])
+    problems = check_chunk_store(path)
+    assert problems and "index" in problems[0].what and problems[0].shard is None
+    with pytest.raises(DamagedError, match="row index damaged"):
+        _store(copy, tmp_path / "c")
+    with pytest.raises(DamagedError, match="index"):
+        open_sources(dataset_refs(copy, TASKS), path, "reactive", "fine", 0.5)
+    r = CliRunner().invoke(app, ["verify", str(path)])
+    assert r.exit_code == 1 and "index" in r.output and "Traceback" not in r.output
+
+
+def _data_file(ds):
+    return sorted((ds / "data").rglob("*.parquet"))[0]
+
+
+def _video(ds):
+    return sorted((ds / "videos").rglob("*.mp4"))[0]
+
+
+@pytest.mark.parametrize("damage", ["truncated parquet", "deleted mp4", "truncated mp4", "edited fps"])
+def test_damaged_datasets_are_found_and_refused(copy, tmp_path, damage):
+    from dynagrasp_data.collect.recorder import DatasetError, TaskStore
+
+    ds = copy / "base-2"
+    if damage == "truncated parquet":
+        f = _data_file(ds)
+        f.write_bytes(f.read_bytes()[:200])
+    elif damage == "deleted mp4":
+        f = _video(ds)
+        f.unlink()
+    elif damage == "truncated mp4":
+        f = _video(ds)
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    else:
+        f = ds / "meta" / "info.json"
+        info = json.loads(f.read_text())
+        f.write_text(json.dumps({**info, "fps": 15}))
+    problems = check_dataset(ds)
+    assert problems and problems[0].path == str(f), problems
+    assert "dynagrasp collect --task base-2" in problems[0].fix or "fps" in problems[0].what
+    before = sorted((p.relative_to(ds), p.stat().st_size) for p in ds.rglob("*") if p.is_file())
+    with pytest.raises(DatasetError, match="damaged|fps"):  # collect refuses to append to it
+        TaskStore.open(copy, "base-2")
+    with pytest.raises(DamagedError, match="damaged"):  # the cheap check every job runs (no video decoded)
+        dataset_refs(copy, TASKS)
+    r = CliRunner().invoke(app, ["verify", str(copy)])
+    assert r.exit_code == 1 and f.name in r.output and "Traceback" not in r.output, r.output
+    after = sorted((p.relative_to(ds), p.stat().st_size) for p in ds.rglob("*") if p.is_file())
+    assert before == after  # nothing was touched
+
+
+@pytest.mark.parametrize("damage", ["deleted", "truncated"])
+def test_a_damaged_frame_cache_is_found(copy, tmp_path, damage):
+    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
+
+    frames = run_cache_frames(FramesConfig(size=16, root=copy, tasks=TASKS, out=tmp_path / "f")).store
+    f = next(p for p in (frames / "speed-1" / "frames").rglob("*") if p.is_file() and p.name != "zarr.json")
+    if damage == "deleted":
+        f.unlink()
+    else:
+        f.write_bytes(f.read_bytes()[:50])
+    problems = check_frame_store(frames)
+    assert len(problems) == 1 and problems[0].path == str(f) and "cache-frames --size 16" in problems[0].fix
+
+
+def test_verify_bad_paths_exit_2(tmp_path):
+    r = CliRunner().invoke(app, ["verify", str(tmp_path / "nope")])
+    assert r.exit_code == 2 and "does not exist" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, ["verify", str(tmp_path)])
+    assert r.exit_code == 2 and "not a dataset" in " ".join(r.output.split())
