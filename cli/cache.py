@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from cli.sim import bad_input
+from cli.sim import bad_input, check_out
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
@@ -42,6 +42,7 @@ def finetune_base(
     """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
     from dynagrasp_data.cache.finetune import FinetuneConfig, run_finetune
 
+    check_out(out)
     try:
         try:
             dims = None if down_dims is None else tuple(int(d) for d in down_dims.split(","))
@@ -74,6 +75,7 @@ def cache_chunks(
     from dynagrasp_data.cache.policies import ChunkShapeError, MissingCheckpointError
     from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
 
+    check_out(out)
     try:
         cfg = CacheConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, policy_path=policy_path,
                           checkpoint_root=checkpoints, batch_size=batch_size, num_workers=num_workers,
@@ -122,6 +124,7 @@ def cache_frames(
     from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
     from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
 
+    check_out(out)
     try:
         cfg = FramesConfig(size=size, root=root, tasks=_tasks(task), out=out, workers=workers, overwrite=overwrite,
                            compression=compression)

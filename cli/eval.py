@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from cli.sim import bad_input
+from cli.sim import bad_input, check_out
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
@@ -121,6 +121,8 @@ def eval_cmd(
     from dynagrasp_data.eval.job import EvalConfig, ResultsMismatchError, prepare_eval, run_eval
     from dynagrasp_data.sim.tasks import select_tasks
 
+    if out is not None:
+        check_out(out)
     try:
         cfg = EvalConfig(vla=vla, ckpt=ckpt, tasks=select_tasks(task), episodes=episodes, policy_path=policy_path,
                          checkpoint_root=checkpoints, dynawm=dynawm, also_base=also_base, latency_steps=latency_steps,
@@ -170,6 +172,7 @@ def report(
 
     if bins < 1:
         raise bad_input(f"--bins must be >= 1, got {bins}")
+    check_out(out)
     try:
         rep = build_report(results, out, speed_bins_n=bins, plots=plots)
     except ResultsError as e:

@@ -20,6 +20,17 @@ def bad_input(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
+def check_out(path: Path, flag: str = "--out", is_dir: bool = True) -> None:
+    """Raise bad input when ``path`` cannot be written: it (a directory output) or one of its parents is a file."""
+    if is_dir and path.is_file():
+        raise bad_input(f"{flag} {path} is a file, not a directory; pick another {flag}")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise bad_input(f"{flag} {path}: {parent} is a file, not a directory; pick another {flag}")
+            break
+
+
 def tasks(
     family: str = typer.Option("all", "--task", "-t", help="all, a family, a task name, or a comma-separated list"),
     as_json: bool = typer.Option(False, "--json", help="print a JSON list instead of a table"),
@@ -78,5 +89,8 @@ def render(
         raise bad_input(f"--out must end in .png or .mp4, got {out.name!r}")
     if steps <= 0:
         raise bad_input(f"--steps must be positive, got {steps}")
+    if seed < 0:
+        raise bad_input(f"--seed must be >= 0, got {seed}")
+    check_out(out, is_dir=False)
     path = render_preview(task, seed, out, steps=steps, quality=quality)
     console.print(f"wrote {path}")

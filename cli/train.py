@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from cli.sim import bad_input
+from cli.sim import bad_input, check_out
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
@@ -63,6 +63,8 @@ def train(
     from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
     from dynagrasp_data.model.train import TrainConfig, TrainJob, resolve_tasks
 
+    if out is not None:
+        check_out(out)
     try:
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
                           variant=variant, frame_stride=frame_stride, frames=frames,
@@ -139,6 +141,8 @@ def probe(
 
     if every < 1:
         raise bad_input(f"--every must be >= 1, got {every}")
+    if out is not None:
+        check_out(out, is_dir=False)
     try:
         ckpt = find_dynawm_dir(dynawm)
         data = collect(ckpt, dataset_refs(root, resolve_tasks(root, task)), frames, every, max_episodes)

@@ -28,7 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dynagrasp_data.cache.job import dataset_refs
-from dynagrasp_data.cache.policies import BASE_POLICIES, check_ckpt_kind, checkpoint_dir, checkpoint_hash
+from dynagrasp_data.cache.policies import (
+    BASE_POLICIES,
+    check_ckpt_kind,
+    check_policy_path,
+    checkpoint_dir,
+    checkpoint_hash,
+)
 from dynagrasp_data.features import ACTION
 
 #: Chunk settings per policy type so that every chunk has at least H = 10 steps (the chunk store's horizon).
@@ -87,6 +93,11 @@ class FinetuneConfig:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        from dynagrasp_data.devices import check_device
+
+        check_device(self.device)
+        if self.policy_path is not None:
+            check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
         knobs = COST_KNOBS.get(spec.lerobot_type or "", {})
         for name in ("resize", "down_dims"):
             if getattr(self, name) is not None and name not in knobs:
@@ -179,9 +190,9 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     dest.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     if cfg.policy_path:
-        src = Path(cfg.policy_path)
-        if src.exists():
-            shutil.copytree(src / "pretrained_model" if (src / "pretrained_model").is_dir() else src, model_dir)
+        src = check_policy_path(cfg.policy_path)
+        if isinstance(src, Path):
+            shutil.copytree(src, model_dir)
             record = {"registered_from": str(src.resolve())}
         else:
             model_dir.mkdir()

@@ -21,6 +21,7 @@ Checkpoints live in ``checkpoints/<name>/<fine|coarse>/`` in lerobot's layout (`
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,12 +92,7 @@ def resolve_policy_path(vla: str, ckpt: str, policy_path: str | Path | None = No
     if spec.kind == "privileged":
         raise ValueError(f"{vla!r} has no weights to load")
     if policy_path is not None:
-        p = Path(policy_path)
-        if p.exists():
-            return p / "pretrained_model" if (p / "pretrained_model" / "config.json").is_file() else p
-        if "/" in str(policy_path) and not str(policy_path).startswith((".", "/")):
-            return str(policy_path)  # a hub id: loaded by lerobot (needs network access to the Hub)
-        raise MissingCheckpointError(f"--policy-path {policy_path} does not exist")
+        return check_policy_path(policy_path)
     d = checkpoint_dir(vla, ckpt, root) / "pretrained_model"
     if (d / "HUB_ID").is_file():  # registered with `finetune-base --policy-path <hub id>`
         return (d / "HUB_ID").read_text().strip()
@@ -106,6 +102,29 @@ def resolve_policy_path(vla: str, ckpt: str, policy_path: str | Path | None = No
             "or point --policy-path at a lerobot checkpoint directory or hub id"
         )
     return d
+
+
+_HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def check_policy_path(policy_path: str | Path) -> Path | str:
+    """``--policy-path``: a local LeRobot pretrained model (a directory holding ``config.json`` and
+    ``model.safetensors``, or one whose ``pretrained_model/`` does) as its Path, or a well-formed Hub id
+    (``owner/name``) as a str; :class:`MissingCheckpointError` / ValueError naming the value otherwise."""
+    p = Path(policy_path)
+    if p.exists():
+        for d in (p / "pretrained_model", p):
+            if (d / "config.json").is_file() and (d / "model.safetensors").is_file():
+                return d
+        raise ValueError(f"--policy-path {policy_path} is not a LeRobot pretrained model (no config.json + "
+                         "model.safetensors in it or in its pretrained_model/)")
+    text = str(policy_path)
+    if text.startswith((".", "/", "~")) or text.count("/") != 1:
+        raise MissingCheckpointError(f"--policy-path {policy_path} does not exist (and is not a Hub id owner/name)")
+    if not _HUB_ID.fullmatch(text):
+        raise ValueError(f"--policy-path {policy_path!r} is neither a local directory nor a well-formed Hub id "
+                         "(owner/name: letters, digits, '-', '_', '.')")
+    return text  # a hub id: loaded by lerobot (needs network access to the Hub)
 
 
 def checkpoint_hash(path: str | Path) -> str:

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import uuid
@@ -168,8 +169,8 @@ class WriterConfig:
     def __post_init__(self):
         if self.vcodec not in VCODECS:
             raise ValueError(f"vcodec must be one of {VCODECS}, got {self.vcodec!r}")
-        if self.commit_every_s < 0:
-            raise ValueError(f"commit_every_s must be >= 0, got {self.commit_every_s}")
+        if not math.isfinite(self.commit_every_s) or self.commit_every_s < 0:
+            raise ValueError(f"--commit-every must be a number of seconds >= 0, got {self.commit_every_s}")
         if self.stats_stride < 1:
             raise ValueError(f"stats_stride must be >= 1, got {self.stats_stride}")
 

@@ -386,16 +386,16 @@ class CollectConfig:
         for t in self.tasks:
             get_task(t)  # UnknownNameError with suggestions
         if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
         if self.seed_start not in COLLECT_SEEDS:
             raise ValueError(
-                f"seed_start must lie in the collection range [{COLLECT_SEEDS.start}, {COLLECT_SEEDS.stop}), "
+                f"--seed-start must lie in the collection range [{COLLECT_SEEDS.start}, {COLLECT_SEEDS.stop}), "
                 f"got {self.seed_start} (validation and evaluation seeds are reserved)"
             )
         if self.source not in SOURCES:
-            raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
+            raise ValueError(f"--source must be one of {SOURCES}, got {self.source!r}")
         if self.source == "teleop" and self.workers != 1:
             raise ValueError(f"teleop runs in one process; got workers={self.workers}")
         self.writer = WriterConfig(vcodec=self.vcodec, commit_every_s=self.commit_every_s)  # validates vcodec

@@ -107,13 +107,26 @@ class EvalConfig:
         LoopConfig(n_action_steps=self.n_action_steps, latency_steps=self.latency_steps)  # validates both
         for name in ("episodes", "workers", "torch_threads"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.videos < 0:
-            raise ValueError(f"videos must be >= 0, got {self.videos}")
+            raise ValueError(f"--videos must be >= 0, got {self.videos}")
         if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise ValueError(f"--max-steps must be >= 1, got {self.max_steps}")
+        horizon = self.max_steps or min(get_task(t).max_steps for t in self.tasks)
+        if self.latency_steps >= horizon:
+            raise ValueError(f"--latency-steps {self.latency_steps} >= the episode's {horizon} steps: no chunk would "
+                             "ever run")
+        from dynagrasp_data.devices import check_device
+
+        check_device(self.device)  # also for bases that run no torch: a typo must not pass silently
         if self.split not in SPLITS:
-            raise ValueError(f"split must be one of {tuple(SPLITS)}, got {self.split!r}")
+            raise ValueError(f"--split must be one of {tuple(SPLITS)}, got {self.split!r}")
+        from dynagrasp_data.eval.loop import GRIPPER_MODES, SAMPLING
+
+        if self.sampling not in SAMPLING:  # checked without --dynawm too: a typo must not pass silently
+            raise ValueError(f"--sampling must be one of {SAMPLING}, got {self.sampling!r}")
+        if self.gripper not in GRIPPER_MODES:
+            raise ValueError(f"--gripper must be one of {GRIPPER_MODES}, got {self.gripper!r}")
         seeds = SPLITS[self.split]
         if self.seed_start is None:
             self.seed_start = seeds.start

@@ -178,6 +178,9 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
                 raise ResultsError(f"{r['task']} seed {r['seed']} of the same system is in both {seen[key]} and {f}")
             seen[key] = f
             records.append({**r, "source": str(f.parent)})
+    if not records:
+        raise ResultsError(f"no episodes in {', '.join(map(str, dict.fromkeys(files)))} (empty results); "
+                           "run `dynagrasp eval` first")
     return records
 
 

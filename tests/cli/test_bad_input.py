@@ -1,0 +1,133 @@
+"""Bad input over every command: exit 2, a one-line message that names the bad value, no traceback, and the
+collection root the command was pointed at left exactly as it was."""
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """A collection root with one base-2 episode, a plain file, an empty file and a folder that is no dataset."""
+    from dynagrasp_data.collect.runner import CollectConfig, collect
+
+    tmp = tmp_path_factory.mktemp("bad-input")
+    root = tmp / "data"
+    collect(CollectConfig(tasks=["base-2"], episodes=1, root=root))
+    (tmp / "file.txt").write_text("not a directory")
+    (tmp / "empty.jsonl").write_text("")
+    (tmp / "folder").mkdir()
+    (tmp / "folder" / "x.txt").write_text("x")
+    return {"root": str(root), "file": str(tmp / "file.txt"), "empty": str(tmp / "empty.jsonl"),
+            "folder": str(tmp / "folder"), "missing": str(tmp / "missing"), "tmp": str(tmp)}
+
+
+R = ["--root", "{root}", "--task", "base-2"]
+CASES = [
+    # (id, argv, what the message must name)
+    ("render unknown task", ["render", "--task", "obstacel-2"], "obstacle-2"),
+    ("render negative seed", ["render", "--task", "base-1", "--seed", "-1"], "--seed"),
+    ("render bad suffix", ["render", "--task", "base-1", "--out", "{tmp}/x.gif"], ".png or .mp4"),
+    ("render out under a file", ["render", "--task", "base-1", "--out", "{file}/x.png"], "file.txt"),
+    ("render zero steps", ["render", "--task", "base-1", "--out", "{tmp}/x.mp4", "--steps", "0"], "--steps"),
+    ("tasks unknown family", ["tasks", "--task", "sped"], "speed"),
+    ("collect unknown task", ["collect", "--task", "nope-1", "--root", "{root}"], "nope-1"),
+    ("collect zero episodes", ["collect", *R, "--episodes", "0"], "--episodes"),
+    ("collect negative episodes", ["collect", *R, "--episodes", "-2"], "--episodes"),
+    ("collect commit-every nan", ["collect", *R, "--commit-every", "nan"], "--commit-every"),
+    ("collect commit-every negative", ["collect", *R, "--commit-every", "-5"], "--commit-every"),
+    ("collect root is a file", ["collect", "--task", "base-2", "--root", "{file}"], "file.txt"),
+    ("collect zero workers", ["collect", *R, "--workers", "0"], "--workers"),
+    ("collect unknown codec", ["collect", *R, "--vcodec", "divx"], "divx"),
+    ("collect negative seed start", ["collect", *R, "--seed-start", "-1"], "--seed-start"),
+    ("collect unknown source", ["collect", *R, "--source", "robot"], "robot"),
+    ("info missing root", ["info", "--root", "{missing}"], "missing"),
+    ("info root is a file", ["info", "--root", "{file}"], "file.txt"),
+    ("verify missing path", ["verify", "{missing}"], "missing"),
+    ("verify a plain folder", ["verify", "{folder}"], "folder"),
+    ("finetune unknown policy", ["finetune-base", "--vla", "gpt5", *R], "gpt5"),
+    ("finetune unknown ckpt", ["finetune-base", "--vla", "act", "--ckpt", "medium", *R], "medium"),
+    ("finetune privileged policy", ["finetune-base", "--vla", "reactive", *R], "reactive"),
+    ("finetune zero batch", ["finetune-base", "--vla", "act", *R, "--batch-size", "0"], "batch_size"),
+    ("finetune zero steps", ["finetune-base", "--vla", "act", *R, "--steps", "0"], "steps"),
+    ("finetune negative epochs", ["finetune-base", "--vla", "act", *R, "--epochs", "-1"], "epochs"),
+    ("finetune zero save-every", ["finetune-base", "--vla", "act", *R, "--save-every", "0"], "save_every"),
+    ("finetune device gpu", ["finetune-base", "--vla", "act", *R, "--device", "gpu"], "gpu"),
+    ("finetune device cuda", ["finetune-base", "--vla", "act", *R, "--device", "cuda", "--out", "{tmp}/ck"], "cuda"),
+    ("finetune missing policy path", ["finetune-base", "--vla", "act", "--policy-path", "{missing}", "--out",
+                                      "{tmp}/ck1"], "missing"),
+    ("finetune data folder as policy", ["finetune-base", "--vla", "act", "--policy-path", "{root}", "--out",
+                                        "{tmp}/ck2"], "pretrained"),
+    ("finetune bad hub id", ["finetune-base", "--vla", "act", "--policy-path", "not a/hub id!", "--out", "{tmp}/ck3"],
+     "hub id"),
+    ("finetune resize on act", ["finetune-base", "--vla", "act", *R, "--resize", "96"], "--resize"),
+    ("finetune down-dims not ints", ["finetune-base", "--vla", "diffusion", *R, "--down-dims", "a,b"], "--down-dims"),
+    ("finetune out is a file", ["finetune-base", "--vla", "act", *R, "--out", "{file}"], "file.txt"),
+    ("cache unknown policy", ["cache-chunks", "--vla", "gpt5", *R], "gpt5"),
+    ("cache unknown ckpt", ["cache-chunks", "--vla", "reactive", "--ckpt", "x", *R], "'x'"),
+    ("cache missing root", ["cache-chunks", "--vla", "reactive", "--root", "{missing}", "--task", "base-2"],
+     "missing"),
+    ("cache unknown task", ["cache-chunks", "--vla", "reactive", "--root", "{root}", "--task", "nope-1"], "nope-1"),
+    ("cache zero batch", ["cache-chunks", "--vla", "reactive", *R, "--batch-size", "0"], "batch"),
+    ("cache out under a file", ["cache-chunks", "--vla", "reactive", *R, "--out", "{file}/s.zarr"], "file.txt"),
+    ("cache missing policy path", ["cache-chunks", "--vla", "act", *R, "--policy-path", "{missing}"], "missing"),
+    ("cache act without checkpoint", ["cache-chunks", "--vla", "act", *R, "--checkpoints", "{folder}"],
+     "finetune-base"),
+    ("frames size too small", ["cache-frames", "--size", "3", *R], "--size"),
+    ("frames zero workers", ["cache-frames", "--size", "16", *R, "--workers", "0"], "--workers"),
+    ("frames unknown compression", ["cache-frames", "--size", "16", *R, "--compression", "lz4"], "lz4"),
+    ("frames missing root", ["cache-frames", "--size", "16", "--root", "{missing}", "--task", "base-2"], "missing"),
+    ("train unknown policy", ["train", "--vla", "gpt5", *R], "gpt5"),
+    ("train unknown size", ["train", "--vla", "reactive", *R, "--size", "huge"], "huge"),
+    ("train unknown variant", ["train", "--vla", "reactive", *R, "--variant", "magic"], "magic"),
+    ("train zero steps", ["train", "--vla", "reactive", *R, "--steps", "0"], "steps"),
+    ("train zero batch", ["train", "--vla", "reactive", *R, "--batch-size", "0"], "batch"),
+    ("train negative lr", ["train", "--vla", "reactive", *R, "--lr", "-1"], "lr"),
+    ("train zero stride", ["train", "--vla", "reactive", *R, "--frame-stride", "0"], "stride"),
+    ("train negative latency", ["train", "--vla", "reactive", *R, "--latency-steps", "-1"], "latency"),
+    ("train val fraction 1.5", ["train", "--vla", "reactive", *R, "--val-fraction", "1.5"], "val"),
+    ("train missing store", ["train", "--vla", "reactive", *R, "--cache", "{missing}/s.zarr"], "chunk store"),
+    ("train out is a file", ["train", "--vla", "reactive", *R, "--out", "{file}"], "file.txt"),
+    ("train negative closed-loop", ["train", "--vla", "reactive", *R, "--closed-loop-every", "-1"], "closed"),
+    ("eval unknown policy", ["eval", "--vla", "gpt5", "--task", "base-2"], "gpt5"),
+    ("eval zero episodes", ["eval", "--vla", "reactive", "--task", "base-2", "--episodes", "0"], "--episodes"),
+    ("eval negative latency", ["eval", "--vla", "reactive", "--task", "base-2", "--latency-steps", "-1"], "latency"),
+    ("eval latency beyond episode", ["eval", "--vla", "reactive", "--task", "base-2", "--latency-steps", "1000",
+                                     "--max-steps", "20"], "latency"),
+    ("eval missing dynawm", ["eval", "--vla", "reactive", "--task", "base-2", "--dynawm", "{missing}"], "missing"),
+    ("eval device gpu", ["eval", "--vla", "reactive", "--task", "base-2", "--device", "gpu"], "gpu"),
+    ("eval device cuda", ["eval", "--vla", "reactive", "--task", "base-2", "--device", "cuda"], "cuda"),
+    ("eval unknown split", ["eval", "--vla", "reactive", "--task", "base-2", "--split", "test"], "test"),
+    ("eval unknown sampling", ["eval", "--vla", "reactive", "--task", "base-2", "--sampling", "magic"], "magic"),
+    ("eval unknown gripper", ["eval", "--vla", "reactive", "--task", "base-2", "--gripper", "magic"], "magic"),
+    ("eval zero workers", ["eval", "--vla", "reactive", "--task", "base-2", "--workers", "0"], "--workers"),
+    ("eval out is a file", ["eval", "--vla", "reactive", "--task", "base-2", "--out", "{file}"], "file.txt"),
+    ("report missing results", ["report", "--results", "{missing}"], "missing"),
+    ("report empty results", ["report", "--results", "{empty}", "--out", "{tmp}/rep"], "empty.jsonl"),
+    ("report out is a file", ["report", "--results", "{empty}", "--out", "{file}"], "file.txt"),
+    ("probe missing run", ["probe", "--dynawm", "{missing}", "--root", "{root}", "--task", "base-2"], "missing"),
+]
+
+
+def _listing(root: str) -> list:
+    from pathlib import Path
+
+    return sorted((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in Path(root).rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize(("argv", "names"), [pytest.param(a, n, id=i) for i, a, n in CASES])
+def test_bad_input_exits_2_naming_it(env, argv, names):
+    before = _listing(env["root"])
+    r = runner.invoke(app, [a.format(**env) for a in argv])
+    out = " ".join(r.output.split())  # rich wraps long lines
+    assert r.exit_code == 2, f"exit {r.exit_code}: {r.output}{r.exception!r}"
+    assert names.format(**env) in out, out
+    assert "Traceback" not in r.output
+    assert _listing(env["root"]) == before  # the collection root is untouched
+
+
+def test_the_table_is_large():
+    assert len(CASES) >= 60
