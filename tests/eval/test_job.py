@@ -160,6 +160,7 @@ def test_no_vision_dynawm_does_not_render(tmp_path, monkeypatch):
 def test_a_failing_worker_is_reported_not_waited_for(tmp_path):
     (tmp_path / "broken").mkdir()  # exists, so it resolves; loading it fails inside the workers
     (tmp_path / "broken" / "config.json").write_text("{}")
+    (tmp_path / "broken" / "model.safetensors").write_bytes(b"")  # looks like a checkpoint, is not one
     cfg = EvalConfig(vla="act", policy_path=str(tmp_path / "broken"), tasks=["base-1"], episodes=2, workers=2,
                      out=tmp_path / "o")
     with pytest.raises(RuntimeError, match=r"an evaluation worker failed \(start-up\)"):
