@@ -16,20 +16,10 @@ from dynagrasp_data.verify import DamagedError, check_chunk_store, check_dataset
 TASKS = ["base-2", "speed-1"]
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    from dynagrasp_data.collect.runner import CollectConfig, collect
-
-    r = tmp_path_factory.mktemp("verify-ds")
-    collect(CollectConfig(tasks=["base-2"], episodes=2, root=r))
-    collect(CollectConfig(tasks=["speed-1"], episodes=1, root=r))
-    return r
-
-
 @pytest.fixture
-def copy(root, tmp_path):
-    """A private copy of the collection root, free to damage."""
-    shutil.copytree(root, tmp_path / "ds")
+def copy(tiny_root, tmp_path):
+    """A private copy of the collection root (``tests/conftest.py``), free to damage."""
+    shutil.copytree(tiny_root, tmp_path / "ds")
     return tmp_path / "ds"
 
 
