@@ -58,9 +58,6 @@ class CacheConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
-        if self.rows_per_shard % self.batch_size:
-            raise ValueError(f"batch_size ({self.batch_size}) must divide rows_per_shard ({self.rows_per_shard}) so "
-                             "that resumed and multi-rank runs form the same batches")
 
     @property
     def store_path(self) -> Path:
@@ -141,8 +138,14 @@ def _lerobot_shards(policy, refs, store: ChunkStore, shards: list[int], batch_si
 
     spans = [store.shard_rows(s) for s in shards]
     index = np.concatenate([store.index(slice(lo, hi)) for lo, hi in spans])
+    # batches never cross a shard boundary: each starts at its shard's start + k * batch_size whichever shards are
+    # pending, so the seed below (the batch's first row) is the same in a clean, a resumed and a multi-rank run
+    batches, pos = [], 0
+    for lo, hi in spans:
+        batches += [list(range(pos + a, pos + min(a + batch_size, hi - lo))) for a in range(0, hi - lo, batch_size)]
+        pos += hi - lo
     loader = torch.utils.data.DataLoader(
-        FrameSource(refs, index), batch_size=batch_size, shuffle=False, num_workers=num_workers,
+        FrameSource(refs, index), batch_sampler=batches, num_workers=num_workers,
         multiprocessing_context="spawn" if num_workers else None,
     )
     rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
@@ -151,8 +154,7 @@ def _lerobot_shards(policy, refs, store: ChunkStore, shards: list[int], batch_si
     k = 0
     offset = 0
     for batch in loader:
-        # Seeded by the batch's first row: batches start at shard starts, so with batch_size dividing the shard
-        # size a resumed or multi-rank run sees the same batches, hence the same noise, as a single run.
+        # seeded by the batch's first row (see above): a resumed or multi-rank run draws a single run's noise
         chunks = policy.chunk(batch, seed=int(rows[offset]))
         offset += len(chunks)
         pending.append(chunks)

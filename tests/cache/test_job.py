@@ -153,3 +153,63 @@ def test_cli_exit_codes(tiny_root, tmp_path):
     assert r.exit_code == 0 and "written" in r.output
     assert json.loads(json.dumps(ChunkStore.open(tmp_path / "reactive-fine.zarr").provenance))["policy"]["name"] == "reactive"
     assert job_mod.SIDECAR == "meta/dynagrasp.json"
+
+
+def _tiny_diffusion(root, out):
+    """A tiny Diffusion Policy (DDIM noise from torch's global generator) in lerobot's layout, random weights."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    feats = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)) for c in ("front", "side", "wrist")}
+    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
+    cfg = DiffusionConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                          n_obs_steps=1, horizon=16, n_action_steps=10, drop_n_last_frames=6, resize_shape=(32, 32),
+                          down_dims=(16, 32), diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=8,
+                          pretrained_backbone_weights=None, use_group_norm=True, num_inference_steps=2, device="cpu")
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=LeRobotDatasetMetadata("dynagrasp/base-2", root=root).stats)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(out)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("vla", ["diffusion", "act"])
+def test_lerobot_caches_killed_at_two_points_equal_a_clean_run(tiny_root, tmp_path, monkeypatch, vla):
+    """Diffusion samples noise, ACT does not: killed after one shard, then after the next, and resumed, each store
+    equals a clean single run byte for byte (batch 24 does not divide the 64-row shards: batches stop at shards)."""
+    if vla == "diffusion":
+        ckpt = _tiny_diffusion(tiny_root / "base-2", tmp_path / "ckpt")
+    else:
+        ckpt = init_act_checkpoint(tiny_root / "base-2", tmp_path / "ckpt", dim_model=32, dim_feedforward=64,
+                                   n_heads=2, n_encoder_layers=1, n_decoder_layers=1, use_vae=False)
+
+    def cfg(out):
+        return CacheConfig(vla=vla, ckpt="coarse", root=tiny_root, tasks=["base-2"], out=out, policy_path=str(ckpt),
+                           batch_size=24, rows_per_shard=64)
+
+    real = ChunkStore.write_shard
+    for _ in range(2):  # killed after its first shard, resumed and killed after the next one
+        calls = []
+
+        def dies(self, s, chunks, calls=calls):
+            if calls:
+                raise KeyboardInterrupt
+            calls.append(s)
+            real(self, s, chunks)
+
+        monkeypatch.setattr(ChunkStore, "write_shard", dies)
+        with pytest.raises(KeyboardInterrupt):
+            run_cache(cfg(tmp_path / "killed"))
+        monkeypatch.setattr(ChunkStore, "write_shard", real)
+    assert ChunkStore.open(tmp_path / "killed" / f"{vla}-coarse.zarr").pending_shards()  # still something to do
+    resumed = run_cache(cfg(tmp_path / "killed"))
+    assert resumed.status == "resumed"
+    clean = run_cache(cfg(tmp_path / "clean"))
+    a, b = ChunkStore.open(resumed.store).read(slice(None)), ChunkStore.open(clean.store).read(slice(None))
+    assert np.isfinite(a).all()
+    np.testing.assert_array_equal(a, b)
