@@ -20,10 +20,20 @@ def collect(
     root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="one LeRobot dataset per task under it"),
     workers: int = typer.Option(1, "--workers", "-w", help="simulation processes (the writer is the main process)"),
     seed_start: int = typer.Option(0, "--seed-start", help="first collection seed (collection range 0..899,999)"),
-    source: str = typer.Option("scripted", "--source", help="scripted (the expert) or teleop (keyboard, viewer)"),
+    source: str = typer.Option("scripted", "--source",
+                               help="scripted (the expert), teleop (keyboard, viewer) or recovery (--dynawm drives, "
+                                    "then the expert takes over)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="delete the tasks' existing datasets and start over"),
     vcodec: str = typer.Option("h264", "--vcodec", help="h264 (fast) or av1 (smaller)"),
     commit_every: float = typer.Option(10.0, "--commit-every", help="seconds between durable commits (0: every episode)"),
+    dynawm: Path = typer.Option(None, "--dynawm", help="recovery: the DynaWM checkpoint or run that drives first"),
+    vla: str = typer.Option("reactive", "--vla", help="recovery: the base policy DynaWM regenerates"),
+    ckpt: str = typer.Option("coarse", "--ckpt", help="recovery: the base policy's checkpoint (fine or coarse)"),
+    policy_path: str = typer.Option(None, "--policy-path", help="recovery: lerobot checkpoint dir or hub id of the base"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), "--checkpoints", help="recovery: base checkpoint root"),
+    takeover: str = typer.Option("15:60", "--takeover",
+                                 help="recovery: LO:HI, the expert takes over at a step drawn per seed in [LO, HI]"),
+    latency_steps: int = typer.Option(0, "--latency-steps", help="recovery: K hold steps before each chunk"),
 ) -> None:
     """Collect successful episodes into LeRobot datasets (resumable: run it again to continue)."""
     from dynagrasp_data.collect.recorder import DatasetError, check_root
@@ -33,6 +43,11 @@ def collect(
     try:
         names = select_tasks(task)
         check_root(root)
+        recovery = None
+        if dynawm is not None and source != "recovery":
+            raise ValueError("--dynawm drives recovery episodes; pass --source recovery with it")
+        if source == "recovery" and dynawm is not None:
+            recovery = _recovery_spec(vla, ckpt, dynawm, takeover, latency_steps, policy_path, checkpoints)
         cfg = CollectConfig(
             tasks=names,
             episodes=episodes,
@@ -43,8 +58,9 @@ def collect(
             overwrite=overwrite,
             vcodec=vcodec,
             commit_every_s=commit_every,
+            recovery=recovery,
         )
-    except (UnknownNameError, DatasetError, ValueError) as e:
+    except (UnknownNameError, DatasetError, ValueError, FileNotFoundError) as e:
         raise bad_input(str(e)) from None
     try:
         report = collect(cfg, RichProgress(console))
@@ -77,6 +93,20 @@ def collect(
     if report.stopped:
         console.print("[yellow]stopped early[/yellow]: what was saved is committed; run the same command to continue")
         raise typer.Exit(code=130)
+
+
+def _recovery_spec(vla, ckpt, dynawm, takeover, latency_steps, policy_path, checkpoints):
+    from dynagrasp_data.eval.recovery import RecoverySpec
+
+    parts = takeover.split(":")
+    try:
+        lo, hi = (int(parts[0]), int(parts[-1])) if len(parts) in (1, 2) else (None, None)
+    except ValueError:
+        lo = hi = None
+    if lo is None:
+        raise ValueError(f"--takeover must be LO:HI (control steps, e.g. 15:60) or one step, got {takeover!r}")
+    return RecoverySpec.resolve(vla, ckpt, dynawm, (lo, hi), latency_steps=latency_steps, policy_path=policy_path,
+                                checkpoint_root=checkpoints)
 
 
 def info(

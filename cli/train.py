@@ -40,6 +40,8 @@ def train(
     grad_clip: float = typer.Option(1.0, "--grad-clip", help="global gradient L2-norm limit"),
     out: Path = typer.Option(None, "--out", help="run directory (default runs/<vla>-<ckpt>-<variant>)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out from its last checkpoint"),
+    init_from: str = typer.Option(None, "--init-from", help="fine-tune: start from this DynaWM checkpoint or run "
+                                  "(weights and normalisers; fresh optimizer and schedule)"),
     seed: int = typer.Option(0, "--seed", help="model initialisation, data order and flow noise"),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="episodes held out per dataset (0: none)"),
     val_every: int = typer.Option(1000, "--val-every", help="steps between validations"),
@@ -70,7 +72,7 @@ def train(
                           variant=variant, frame_stride=frame_stride, frames=frames,
                           frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay,
-                          warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, seed=seed,
+                          warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
                           keep_checkpoints=keep_checkpoints,
                           log_every=log_every, num_workers=num_workers, norm_eps=norm_eps, stop_after=stop_after,

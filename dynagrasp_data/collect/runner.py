@@ -61,7 +61,7 @@ SEED_RANGES = {
     "validation": [VALIDATION_SEEDS.start, VALIDATION_SEEDS.stop],
     "evaluation": [EVAL_SEEDS.start, EVAL_SEEDS.stop],
 }
-SOURCES = ("scripted", "teleop")
+SOURCES = ("scripted", "teleop", "recovery")
 #: A velocity change of the target larger than this fraction of its speed (floor 0.03 m/s) is an "event"
 #: (rebound off an obstacle, a hit by another object); events closer than REBOUND_GAP steps are one.
 REBOUND_FRACTION = 0.3
@@ -157,6 +157,10 @@ def run_episode(
         source=source,
         meta=events.meta(info["episode"]),
     )
+    if hasattr(policy, "episode_meta"):  # e.g. a recovery episode's takeover step (dynagrasp_data.eval.recovery)
+        ep.meta.update(policy.episode_meta())
+        if success and ep.meta.get("expert_from") is not None and ep.meta["expert_from"] >= n:
+            success = ep.success = False  # finished before the expert took over: no expert frame to learn from
     keep = success or keep_failed
     if keep:
         ep.state, ep.action = state[:n].copy(), action[:n].copy()
@@ -208,11 +212,12 @@ def spool_drop(ep: Episode) -> None:
     ep.spool = None
 
 
-def _worker_main(jobs, results, spool: str) -> None:
+def _worker_main(jobs, results, spool: str, policy_factory=None, source: str = "scripted") -> None:
     """A simulation process: ``(task, seed)`` jobs in, :class:`Episode` results out; ``None`` or EOF ends it.
 
     Frames go through files in ``spool`` (the pipe would move 100 MB per episode in 64 KB reads, each one
-    waiting for the writer process's busy GIL); the message itself is small.
+    waiting for the writer process's busy GIL); the message itself is small. ``policy_factory`` (picklable,
+    ``env -> policy``) builds each task's policy; None: the task family's scripted expert.
     """
     import faulthandler
 
@@ -238,9 +243,9 @@ def _worker_main(jobs, results, spool: str) -> None:
                     if len(cache) >= 2:
                         cache.pop(next(iter(cache)))[0].close()
                     env = make_env(task)
-                    cache[task] = (env, make_expert(env))
+                    cache[task] = (env, (policy_factory or make_expert)(env))
                 env, expert = cache[task]
-                msg = ("episode", run_episode(env, expert, seed, spool=Path(spool)))
+                msg = ("episode", run_episode(env, expert, seed, source=source, spool=Path(spool)))
             except Exception:
                 msg = ("error", task, seed, traceback.format_exc())
             try:
@@ -264,8 +269,10 @@ class WorkerPool:
     jobs are run again (same seed, same episode), up to ``max_restarts`` times in all.
     """
 
-    def __init__(self, n: int, spool: Path, per_worker: int = 2, max_restarts: int = 3):
+    def __init__(self, n: int, spool: Path, per_worker: int = 2, max_restarts: int = 3, policy_factory=None,
+                 source: str = "scripted"):
         self._ctx = mp.get_context("spawn")
+        self.policy_factory, self.source = policy_factory, source
         self.spool = spool
         self.per_worker, self.max_restarts, self.restarts = per_worker, max_restarts, 0
         self.procs: list[Any] = [None] * n
@@ -283,7 +290,7 @@ class WorkerPool:
     def _spawn(self, i: int) -> None:
         job_r, job_w = self._ctx.Pipe(duplex=False)
         res_r, res_w = self._ctx.Pipe(duplex=False)
-        p = self._ctx.Process(target=_worker_main, args=(job_r, res_w, str(self.spool)), daemon=True, name=f"sim-{i}")
+        p = self._ctx.Process(target=_worker_main, args=(job_r, res_w, str(self.spool), self.policy_factory, self.source), daemon=True, name=f"sim-{i}")
         p.start()
         job_r.close()
         res_w.close()
@@ -376,6 +383,8 @@ class CollectConfig:
     commit_every_s: float = 10.0
     #: Give up on a task after this many failed attempts in a row-independent total (None: 3 x episodes + 10).
     max_failures: int | None = None
+    #: source "recovery": who drives before the expert takes over (:class:`dynagrasp_data.eval.recovery.RecoverySpec`)
+    recovery: Any = None
 
     def __post_init__(self):
         from dynagrasp_data.sim.tasks import get_task
@@ -396,6 +405,9 @@ class CollectConfig:
             )
         if self.source not in SOURCES:
             raise ValueError(f"--source must be one of {SOURCES}, got {self.source!r}")
+        if (self.source == "recovery") != (self.recovery is not None):
+            raise ValueError("--source recovery needs --dynawm (the arm that drives before the expert takes over), "
+                             "and --dynawm needs --source recovery")
         if self.source == "teleop" and self.workers != 1:
             raise ValueError(f"teleop runs in one process; got workers={self.workers}")
         self.writer = WriterConfig(vcodec=self.vcodec, commit_every_s=self.commit_every_s)  # validates vcodec
@@ -575,7 +587,7 @@ def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, p
     if not todo:
         return
     spool = make_spool()
-    pool = WorkerPool(cfg.workers, spool)
+    pool = WorkerPool(cfg.workers, spool, policy_factory=cfg.recovery, source=cfg.source)
     try:
         w = 0  # index in todo of the task being written
         while w < len(todo) and not stop.requested:

@@ -100,6 +100,7 @@ class TrainingSources:
     split: dict[str, dict[str, list[int]]]
     train: np.ndarray
     val: np.ndarray
+    not_expert: int = 0  # rows dropped because their actions are not the expert's (recovery episodes before T)
 
     def describe(self) -> dict[str, Any]:
         """What a run records about its data."""
@@ -110,6 +111,7 @@ class TrainingSources:
             "split": self.split,
             "train_samples": len(self.train),
             "val_samples": len(self.val),
+            "not_expert_rows_dropped": self.not_expert,
         }
 
 
@@ -147,14 +149,36 @@ def open_sources(refs: list[DatasetRef], store_path: str | Path, vla: str, ckpt:
     index = store.index().astype(np.int64)  # (N, 3): dataset id, episode, frame
     table = np.concatenate([np.arange(len(index))[:, None], index], axis=1)  # (N, 4)
     parts: dict[str, list[np.ndarray]] = {"train": [], "val": []}
+    dropped = 0
     for ref, d in zip(refs, ids, strict=True):
         mine = table[table[:, 1] == d]
+        first = expert_from(ref)
+        if first is not None:
+            keep = mine[:, 3] >= first[mine[:, 2]]
+            dropped += int((~keep).sum())
+            mine = mine[keep]
         for part in parts:
             parts[part].append(mine[np.isin(mine[:, 2], split[ref.name][part])])
     train, val = (np.concatenate(parts[p]) if parts[p] else np.zeros((0, 4), np.int64) for p in ("train", "val"))
     if not len(train):
         raise ValueError("no training samples: the selected datasets are empty")
-    return TrainingSources(Path(store_path), refs, ids, store.provenance, split, train, val)
+    return TrainingSources(Path(store_path), refs, ids, store.provenance, split, train, val, dropped)
+
+
+def expert_from(ref: DatasetRef) -> np.ndarray | None:
+    """Per episode of ``ref``, the first frame whose action is the expert's (0 for a demonstration, ``T`` for a
+    recovery episode, :mod:`dynagrasp_data.eval.recovery`); None when every episode is a demonstration. A sample at
+    frame t trains on the actions t .. t+H-1, so rows before it are history only, never a target."""
+    from dynagrasp_data.collect.recorder import read_sidecar
+
+    side = read_sidecar(Path(ref.root)) or {}
+    firsts = [int(e.get("expert_from") or 0) for e in side.get("episodes", [])]
+    if not any(firsts):
+        return None
+    if len(firsts) != len(ref.episode_lengths):
+        raise StoreMismatchError(f"{ref.root}: the sidecar describes {len(firsts)} episodes, the dataset has "
+                                 f"{len(ref.episode_lengths)}")
+    return np.asarray(firsts, np.int64)
 
 
 # ---------------------------------------------------------------------------------------------- the dataset

@@ -88,11 +88,11 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
-RECIPE_ADDED = {"latency_steps": 0}
+RECIPE_ADDED = {"latency_steps": 0, "init_from": None}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
-          "norm_eps")
+          "norm_eps", "init_from")
 
 
 @dataclass
@@ -140,6 +140,10 @@ class TrainConfig:
     #: 1e-3 (1 mm or 1 mrad per 33 ms step) keeps them at unit scale and leaves every dimension that moves untouched.
     norm_eps: float = 1e-3
     out: Path | None = None  # None: runs/<vla>-<ckpt>-<variant>
+    #: start from this DynaWM checkpoint's weights and normalisers (a checkpoint dir or a run dir, as ``eval --dynawm``)
+    #: instead of a fresh initialisation; the optimizer and schedule start fresh (fine-tuning). The recipe records
+    #: the checkpoint's hash. None: from scratch.
+    init_from: str | None = None
     resume: bool = False
     stop_after: int | None = None  # end this invocation (with a checkpoint) after this step; resume later
     #: closed-loop validation every N steps (at a checkpoint, and at the end): both arms on the validation seeds
@@ -194,7 +198,18 @@ class TrainConfig:
             raise ValueError(f"stop_after must be in [1, steps={self.steps}], got {self.stop_after!r}")
 
     def recipe(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in RECIPE}
+        out = {k: getattr(self, k) for k in RECIPE}
+        if self.init_from is not None:
+            from dynagrasp_data.cache.policies import checkpoint_hash
+
+            out["init_from"] = checkpoint_hash(self.init_dir())
+        return out
+
+    def init_dir(self) -> Path:
+        """The DynaWM checkpoint directory ``init_from`` names (``MissingDynaWMError`` saying what is wrong)."""
+        from dynagrasp_data.eval.loop import find_dynawm_dir
+
+        return find_dynawm_dir(self.init_from)
 
     def model_config(self) -> DynaWMConfig:
         return make_config(self.size, self.variant, frame_stride=self.frame_stride, norm_eps=self.norm_eps)
@@ -353,6 +368,14 @@ class TrainJob:
             if model.config.to_dict() != cfg.model_config().to_dict():
                 raise ValueError(f"{resume_from}: the checkpoint's model config differs from size {cfg.size!r} / "
                                  f"variant {cfg.variant!r}")
+        elif cfg.init_from is not None:
+            torch.manual_seed(cfg.seed)
+            init = cfg.init_dir()
+            model = DynaWM.from_pretrained(init)
+            if model.config.to_dict() != cfg.model_config().to_dict():
+                raise ValueError(f"--init-from {init}: the checkpoint's model config differs from size {cfg.size!r} / "
+                                 f"variant {cfg.variant!r} / frame stride {cfg.frame_stride} / norm eps {cfg.norm_eps}")
+            self.stats_counts = {"init_from": str(init)}  # its normalisers are kept, fitted on its own data
         else:
             torch.manual_seed(cfg.seed)
             model = DynaWM(cfg.model_config())

@@ -116,6 +116,28 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, seeded):
     assert state["step"] == 4 and state["scheduler"]["last_epoch"] == 4 and state["optimizer"]["state"]
 
 
+def test_init_from_starts_at_the_checkpoint_and_is_recorded(tiny, seeded, tmp_path):
+    """Fine-tuning: step 0 is the checkpoint (weights and normalisers), the recipe records its hash, a resume must
+    name the same one, and a checkpoint of another size or variant is refused."""
+    from dynagrasp_data.cache.policies import checkpoint_hash
+
+    kw = dict(variant="full", steps=3, val_every=3)
+    job = TrainJob(config(tiny, tmp_path / "ft", init_from=str(seeded.run_dir), stop_after=1, **kw))
+    loaded = DynaWM.from_pretrained(seeded.checkpoint)
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in job.model.state_dict().items())
+    assert job.recipe["init_from"] == checkpoint_hash(seeded.checkpoint) and job.scheduler.last_epoch == 0
+    result = job.run()
+    assert result.step == 1 and any(not torch.equal(v, loaded.state_dict()[k])
+                                    for k, v in result.model.state_dict().items() if "norm" not in k)
+    norm = json.loads((result.checkpoint / "normalization.json").read_text())
+    assert norm["action"]["mean"] == loaded.action_norm.mean.tolist()  # kept, not refitted
+    with pytest.raises(ValueError, match="init_from: run has"):
+        TrainJob(config(tiny, tmp_path / "ft", resume=True, **kw))
+    assert TrainJob(config(tiny, tmp_path / "ft", resume=True, init_from=str(seeded.run_dir), **kw)).step == 1
+    with pytest.raises(ValueError, match="model config differs"):
+        TrainJob(config(tiny, tmp_path / "other", init_from=str(seeded.run_dir), steps=3))  # no-vision
+
+
 def test_resume_continues_the_step_count_lr_schedule_and_losses(tiny, tmp_path):
     kw = dict(steps=8, warmup_steps=3, val_every=4)
     straight = run_train(config(tiny, tmp_path / "straight", **kw))
