@@ -290,7 +290,8 @@ class WorkerPool:
     def _spawn(self, i: int) -> None:
         job_r, job_w = self._ctx.Pipe(duplex=False)
         res_r, res_w = self._ctx.Pipe(duplex=False)
-        p = self._ctx.Process(target=_worker_main, args=(job_r, res_w, str(self.spool), self.policy_factory, self.source), daemon=True, name=f"sim-{i}")
+        args = (job_r, res_w, str(self.spool), self.policy_factory, self.source)
+        p = self._ctx.Process(target=_worker_main, args=args, daemon=True, name=f"sim-{i}")
         p.start()
         job_r.close()
         res_w.close()

@@ -72,9 +72,9 @@ class RecoverySpec:
 
     def __call__(self, env):
         """The collection worker's policy factory: env -> :class:`TakeoverPolicy`."""
-        from dynagrasp_data.collect.experts import make_expert
-
         import torch
+
+        from dynagrasp_data.collect.experts import make_expert
 
         torch.set_num_threads(1)
         return TakeoverPolicy(env, self, self.base.build(self.device), Regenerator(self.dynawm, self.device),
