@@ -69,6 +69,8 @@ def cache_chunks(
     num_workers: int = typer.Option(0, "--num-workers", help="frame-decoding workers (raise on a GPU machine)"),
     checkpoints: Path = typer.Option(Path("checkpoints"), "--checkpoints", help="checkpoint root"),
     overwrite: bool = typer.Option(False, "--overwrite", help="rebuild a store made from something else"),
+    rows_per_shard: int = typer.Option(None, "--rows-per-shard", help="rows per shard, default 2048 (the unit of "
+                                       "resume and of the split between torchrun ranks)"),
 ) -> None:
     """Run a frozen base policy once over every frame; cache its H=10 chunks in a Zarr store."""
     from dynagrasp_data.cache.job import CacheConfig, run_cache
@@ -79,7 +81,8 @@ def cache_chunks(
     try:
         cfg = CacheConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, policy_path=policy_path,
                           checkpoint_root=checkpoints, batch_size=batch_size, num_workers=num_workers,
-                          overwrite=overwrite)
+                          overwrite=overwrite,
+                          **({"rows_per_shard": rows_per_shard} if rows_per_shard is not None else {}))
     except (UnknownNameError, ValueError) as e:
         raise bad_input(str(e)) from None
     columns = (TextColumn("[bold]cache {task.description}"), BarColumn(), MofNCompleteColumn(),

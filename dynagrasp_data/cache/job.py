@@ -27,7 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data.cache.policies import BASE_POLICIES, check_ckpt_kind, resolve_policy_path
-from dynagrasp_data.cache.store import HORIZON, ROWS_PER_SHARD, ChunkStore, DatasetRef, StoreMismatchError, provenance_diff
+from dynagrasp_data.cache.store import (
+    HORIZON,
+    ROWS_PER_CHUNK,
+    ROWS_PER_SHARD,
+    ChunkStore,
+    DatasetRef,
+    StoreMismatchError,
+    provenance_diff,
+)
 from dynagrasp_data.features import CAMERAS, OBS_IMAGES, OBS_STATE
 
 SIDECAR = "meta/dynagrasp.json"
@@ -58,6 +66,8 @@ class CacheConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.rows_per_shard < 1 or self.rows_per_shard % ROWS_PER_CHUNK:
+            raise ValueError(f"--rows-per-shard must be a positive multiple of {ROWS_PER_CHUNK}, got {self.rows_per_shard}")
 
     @property
     def store_path(self) -> Path:

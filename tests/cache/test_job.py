@@ -106,17 +106,32 @@ def test_coarse_noise_is_a_function_of_the_row_not_of_the_process(tiny_root, tmp
 
 
 @pytest.mark.slow
-def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path):
+@pytest.mark.parametrize("vla,ckpt", [("reactive", "fine"), ("reactive", "coarse"), ("diffusion", "coarse")])
+def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path, vla, ckpt):
+    """2 torchrun ranks write a store equal byte for byte to one process's: also where each row's chunk is random
+    (the reactive coarse noise, Diffusion's sampling noise), which is seeded per row / per batch, never per rank."""
     env = {**os.environ, "MUJOCO_GL": "egl"}
+    tasks = TASKS
+    extra, kw = [], {}
+    if vla == "diffusion":
+        path = str(_tiny_diffusion(tiny_root / "base-2", tmp_path / "ckpt"))
+        extra, kw = ["--policy-path", path, "--batch-size", "24"], {"policy_path": path, "batch_size": 24}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
-           "-m", "cli.main", "cache-chunks", "--vla", "reactive", "--ckpt", "fine", "--root", str(tiny_root),
-           "--task", ",".join(TASKS), "--out", str(tmp_path / "dist")]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+           "-m", "cli.main", "cache-chunks", "--vla", vla, "--ckpt", ckpt, "--root", str(tiny_root),
+           "--task", ",".join(tasks), "--out", str(tmp_path / "dist"), "--rows-per-shard", "128", *extra]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    dist = ChunkStore.open(tmp_path / "dist" / "reactive-fine.zarr")
-    one = ChunkStore.open(run_cache(CacheConfig(vla="reactive", ckpt="fine", root=tiny_root, tasks=TASKS,
-                                                out=tmp_path / "one")).store)
-    assert dist.complete
+    dist = ChunkStore.open(tmp_path / "dist" / f"{vla}-{ckpt}.zarr")
+    # torchrun gives each rank OMP_NUM_THREADS=1; a network's float sums are bitwise equal only at equal thread counts
+    # (at 2 threads Diffusion's chunks differ from the ranks' by <= 3e-7, the noise itself is the same)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = ChunkStore.open(run_cache(CacheConfig(vla=vla, ckpt=ckpt, root=tiny_root, tasks=tasks,
+                                                    out=tmp_path / "one", rows_per_shard=128, **kw)).store)
+    finally:
+        torch.set_num_threads(threads)
+    assert dist.complete and dist.num_shards >= 3
     np.testing.assert_array_equal(dist.read(slice(None)), one.read(slice(None)))
 
 

@@ -76,6 +76,7 @@ CASES = [
     ("finetune out is a file", ["finetune-base", "--vla", "act", *R, "--out", "{file}"], "file.txt"),
     ("cache unknown policy", ["cache-chunks", "--vla", "gpt5", *R], "gpt5"),
     ("cache unknown ckpt", ["cache-chunks", "--vla", "reactive", "--ckpt", "x", *R], "'x'"),
+    ("cache rows per shard not a multiple of 64", ["cache-chunks", "--vla", "reactive", *R, "--rows-per-shard", "100"], "--rows-per-shard"),
     ("cache missing root", ["cache-chunks", "--vla", "reactive", "--root", "{missing}", "--task", "base-2"],
      "missing"),
     ("cache unknown task", ["cache-chunks", "--vla", "reactive", "--root", "{root}", "--task", "nope-1"], "nope-1"),
