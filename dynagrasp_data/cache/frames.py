@@ -55,7 +55,14 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
-from dynagrasp_data.cache.store import DatasetRef, StoreMismatchError, StoreSchemaError, open_group, provenance_diff
+from dynagrasp_data.cache.store import (
+    DatasetRef,
+    StoreMismatchError,
+    StoreSchemaError,
+    open_group,
+    provenance_diff,
+    rebuild_command,
+)
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
 
 FORMAT = "dynagrasp-frames/1"
@@ -203,7 +210,8 @@ class FrameStore:
             problems.append("the store is incomplete; finish it with `dynagrasp cache-frames`")
         if problems:
             raise StoreMismatchError(f"frame cache {self.path} does not match the datasets:\n  " + "\n  ".join(problems)
-                                     + f"\nrebuild it: `dynagrasp cache-frames --size {size or self.size} --overwrite`")
+                                     + "\nrebuild it: "
+                                     + rebuild_command("cache-frames", f"--size {size or self.size}", refs, self.path))
 
     # ------------------------------------------------------------------ data
     def read(self, name: str, frames: np.ndarray | slice) -> np.ndarray:

@@ -104,6 +104,15 @@ def open_group(path: Path, mode: str, missing: str) -> zarr.Group:
         raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
 
 
+def rebuild_command(command: str, flags: str, refs: list[DatasetRef], out: str | Path) -> str:
+    """The command line that rebuilds a store for ``refs`` at ``out``, for error messages:
+    ``dynagrasp <command> <flags> --root R --task a,b --out OUT --overwrite``."""
+    roots = sorted({str(Path(r.root).parent) for r in refs})
+    where = f" --root {roots[0]}" if len(roots) == 1 else ""
+    tasks = f" --task {','.join(r.name for r in refs)}" if refs else ""
+    return f"`dynagrasp {command} {flags}{where}{tasks} --out {out} --overwrite`"
+
+
 class ChunkStore:
     def __init__(self, group: zarr.Group, path: Path):
         self.group, self.path = group, path

@@ -43,7 +43,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from dynagrasp_data.cache.store import HORIZON, ChunkStore, DatasetRef, StoreMismatchError, provenance_diff
+from dynagrasp_data.cache.store import (
+    HORIZON,
+    ChunkStore,
+    DatasetRef,
+    StoreMismatchError,
+    provenance_diff,
+    rebuild_command,
+)
 from dynagrasp_data.features import ACTION, CAMERAS, FPS, OBS_IMAGES, OBS_STATE, STATE_DIM
 from dynagrasp_data.model.config import HISTORY
 
@@ -132,7 +139,8 @@ def check_store(store: ChunkStore, refs: list[DatasetRef], vla: str, ckpt: str) 
     if problems:
         raise StoreMismatchError(f"chunk store {store.path} does not match the datasets and base policy to train on:\n  "
                                  + "\n  ".join(problems)
-                                 + f"\nrebuild it: `dynagrasp cache-chunks --vla {vla} --ckpt {ckpt} --overwrite`")
+                                 + "\nrebuild it: "
+                                 + rebuild_command("cache-chunks", f"--vla {vla} --ckpt {ckpt}", refs, store.path))
     return [stored.index(r.name) for r in refs]
 
 

@@ -64,8 +64,10 @@ def test_killed_run_resumes_to_the_same_store_and_mismatch_is_refused(tiny_root,
                                       FrameStore.open(clean.store).read(name, slice(None)))
     with pytest.raises(StoreMismatchError, match="datasets"):
         run_cache_frames(FramesConfig(size=32, root=tiny_root, tasks=["base-2"], out=r.store))
-    with pytest.raises(StoreMismatchError, match="size"):
+    with pytest.raises(StoreMismatchError, match="size") as e:
         FrameStore.open(r.store).check(dataset_refs(tiny_root, TASKS), size=64)
+    assert (f"`dynagrasp cache-frames --size 64 --root {tiny_root} --task {','.join(TASKS)} --out {r.store} --overwrite`"
+            in str(e.value))
 
 
 def test_cli(tiny_root, tmp_path):

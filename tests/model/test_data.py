@@ -217,8 +217,11 @@ def test_step_batch_sampler_resumes_and_splits_over_ranks():
 def test_refuses_a_store_that_does_not_match(tiny, tmp_path):
     root, store = tiny
     refs = dataset_refs(root, [TASK])
-    with pytest.raises(StoreMismatchError, match="policy name: store has 'reactive', expected 'act'"):
+    with pytest.raises(StoreMismatchError, match="policy name: store has 'reactive', expected 'act'") as e:
         open_sources(refs, store, "act", "coarse", 0.5)
+    # the hint is the whole command that rebuilds this store from these datasets
+    assert (f"`dynagrasp cache-chunks --vla act --ckpt coarse --root {root} --task {TASK} --out {store} --overwrite`"
+            in str(e.value))
     changed = [dataclasses.replace(refs[0], fingerprint="0" * 64)]
     with pytest.raises(StoreMismatchError, match=f"dataset {TASK} fingerprint"):
         open_sources(changed, store, "reactive", "coarse", 0.5)
