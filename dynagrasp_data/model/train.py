@@ -408,16 +408,17 @@ class TrainJob:
     def _check_run_dir(self) -> Path | None:
         """The checkpoint to resume from (None: a fresh run); refuses what must not be overwritten or continued."""
         run = self.run_dir / RUN_FILE
+        last = self.run_dir / CHECKPOINTS / "last"
+        has_checkpoint = (last / STATE_FILE).is_file()
         if not self.cfg.resume:
             if run.exists():
-                raise FileExistsError(f"{self.run_dir} holds a run already; pass --resume to continue it, or --out "
-                                      "to train elsewhere")
+                what = "pass --resume to continue it" if has_checkpoint else \
+                    "it ended before its first checkpoint: pass --resume to start it again from step 0"
+                raise FileExistsError(f"{self.run_dir} holds a run already; {what}, or --out to train elsewhere")
             return None
-        last = self.run_dir / CHECKPOINTS / "last"
-        if not run.is_file() or not (last / STATE_FILE).is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint to resume in {self.run_dir} (needs {RUN_FILE} and "
-                                    f"{CHECKPOINTS}/last/; a run that ended before its first checkpoint has nothing "
-                                    "to continue: delete the directory and start again)")
+        if not run.is_file():
+            raise FileNotFoundError(f"--resume: no run in {self.run_dir} (no {RUN_FILE}); drop --resume to start one "
+                                    "there")
         saved = json.loads(run.read_text())
         had = {**RECIPE_ADDED, **saved["recipe"]}
         diffs = [f"{k}: run has {had.get(k)!r}, now {v!r}" for k, v in self.recipe.items() if had.get(k) != v]
@@ -433,7 +434,9 @@ class TrainJob:
             diffs.append("the chunk store's base policy changed since the run started")
         if diffs:
             raise ValueError(f"--resume: {self.run_dir} was started with another recipe or data:\n  " + "\n  ".join(diffs))
-        return last.resolve()
+        # a run killed before its first checkpoint has nothing to continue: it starts again from step 0 (same recipe,
+        # same seed: the run an uninterrupted one would have been)
+        return last.resolve() if has_checkpoint else None
 
     def _start_files(self, resumed: bool) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)

@@ -158,8 +158,21 @@ def test_resume_continues_the_step_count_lr_schedule_and_losses(tiny, tmp_path):
         TrainJob(config(tiny, tmp_path / "split", resume=True, lr=1e-3, **kw))
     with pytest.raises(FileExistsError, match="--resume"):
         TrainJob(config(tiny, tmp_path / "split", **kw))
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+    with pytest.raises(FileNotFoundError, match="no run in .*drop --resume"):
         TrainJob(config(tiny, tmp_path / "nothing", resume=True, **kw))
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_again_with_resume(tiny, tmp_path):
+    kw = dict(steps=4, warmup_steps=1, val_every=4)
+    straight = run_train(config(tiny, tmp_path / "straight", **kw))
+    TrainJob(config(tiny, tmp_path / "early", **kw))  # run.json written, then killed: no step, no checkpoint
+    with pytest.raises(FileExistsError, match="before its first checkpoint: pass --resume to start it again"):
+        TrainJob(config(tiny, tmp_path / "early", **kw))
+    with pytest.raises(ValueError, match="lr: run has"):
+        TrainJob(config(tiny, tmp_path / "early", resume=True, lr=1e-3, **kw))
+    again = run_train(config(tiny, tmp_path / "early", resume=True, **kw))
+    assert again.status == "trained" and again.step == 4
+    assert without_timing(records(again.run_dir)) == without_timing(records(straight.run_dir))
 
 
 def test_cli_trains_and_refuses_bad_input(tiny, tmp_path):
