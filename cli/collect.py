@@ -43,6 +43,13 @@ def collect(
     try:
         names = select_tasks(task)
         check_root(root)
+        if source == "teleop":
+            from dynagrasp_data.collect.teleop import NoDisplayError, check_display
+
+            try:
+                check_display()
+            except NoDisplayError as e:
+                raise ValueError(str(e)) from None
         recovery = None
         if dynawm is not None and source != "recovery":
             raise ValueError("--dynawm drives recovery episodes; pass --source recovery with it")

@@ -127,6 +127,13 @@ def check_policy_path(policy_path: str | Path) -> Path | str:
     return text  # a hub id: loaded by lerobot (needs network access to the Hub)
 
 
+def short_hash(h: str, n: int = 12) -> str:
+    """A checkpoint hash as messages and reports show it: the first ``n`` hex digits of a sha256, a named hash
+    (``reactive-noise0.01``, ``expert``) whole, so two different ones never print alike."""
+    h = str(h)
+    return h[:n] if len(h) == 64 and all(c in "0123456789abcdef" for c in h) else h
+
+
 def checkpoint_hash(path: str | Path) -> str:
     """sha256 over a checkpoint directory's files (names and bytes, sorted), or of a hub id string."""
     p = Path(path)

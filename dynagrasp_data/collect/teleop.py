@@ -128,16 +128,26 @@ class ScriptedKeys:
         return list(keys)
 
 
+class NoDisplayError(RuntimeError):
+    """Keyboard teleop needs a display for MuJoCo's viewer."""
+
+
+def check_display() -> None:
+    """Raise :class:`NoDisplayError` where MuJoCo's viewer cannot open (Linux without DISPLAY / WAYLAND_DISPLAY: GLFW
+    would exit the process from C). ``dynagrasp collect --source teleop`` calls it before it creates any dataset."""
+    import os
+    import sys
+
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise NoDisplayError("--source teleop opens MuJoCo's viewer and needs a display (DISPLAY is not set); run it "
+                             "on a desktop session or with X forwarding (ssh -X)")
+
+
 class ViewerKeys:
     """Key presses from MuJoCo's passive viewer on ``env``; ``poll`` also syncs the view and paces to 30 Hz."""
 
     def __init__(self, env, fps: float = FPS):
-        import os
-        import sys
-
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            # MuJoCo's viewer would exit the process from C when GLFW finds no display.
-            raise RuntimeError("keyboard teleop opens MuJoCo's viewer and needs a display (DISPLAY is not set)")
+        check_display()
         import mujoco.viewer
 
         self.env, self.period = env, 1.0 / fps

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data import __version__
-from dynagrasp_data.cache.policies import check_ckpt_kind
+from dynagrasp_data.cache.policies import check_ckpt_kind, short_hash
 from dynagrasp_data.collect.runner import EVAL_SEEDS, SEED_RANGES, VALIDATION_SEEDS
 from dynagrasp_data.eval.bases import EVAL_BASES, BaseRef, resolve_base
 from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConfig, Regenerator, run_episode
@@ -195,7 +195,7 @@ def prepare_eval(cfg: EvalConfig) -> EvalPlan:
         t = dynawm.trained_on
         if (t["name"], t["ckpt"], t["hash"]) != (base.vla, base.ckpt, base.hash):
             raise ValueError(f"DynaWM at {dynawm.path} was trained on the chunks of {t['name']} {t['ckpt']} "
-                             f"(checkpoint {str(t['hash'])[:12]}), not of {base.vla} {base.ckpt} ({base.hash[:12]}); "
+                             f"(checkpoint {short_hash(t['hash'])}), not of {base.vla} {base.ckpt} ({short_hash(base.hash)}); "
                              "DynaWM's weights are per base policy (pass --allow-base-mismatch to evaluate it anyway)")
     loop = LoopConfig(n_action_steps=cfg.n_action_steps, latency_steps=cfg.latency_steps)
     return EvalPlan(base, dynawm, loop, cfg.arms, cfg.max_steps, cfg.torch_threads, cfg.out, cfg.device)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
+from dynagrasp_data.cache.policies import short_hash
 from dynagrasp_data.sim.tasks.spec import FAMILIES
 
 CKPT_LABEL = {"fine": "Fine-tuned", "coarse": "Coarse-tuned"}
@@ -331,7 +332,7 @@ def table_ablation(systems: list[System], setting: SettingKey) -> tuple[str, lis
         fr = family_rates(st)
         label = s.label
         if s.arm == "dynawm" and variants.count(s.variant) > 1:  # two checkpoints of one variant: name them
-            label += f" `{s.dynawm_name}` `{(s.dynawm_hash or '')[:8]}`"
+            label += f" `{s.dynawm_name}` `{short_hash(s.dynawm_hash or '', 8)}`"
         rows.append([label, fmt(macro(st)), *[fmt(fr.get(f)) for f in fams], str(len(st))])
         data.append({"system": s.label, "variant": s.variant, "dynawm_hash": s.dynawm_hash, "dynawm_name": s.dynawm_name,
                      "all": pct(macro(st)), "families": {f: pct(v) for f, v in fr.items()}, "tasks": len(st)})
@@ -497,7 +498,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
     md += ["## Ablations: frozen base and DynaWM variants, per setting", ""]
     for k in settings:
         t, d = table_ablation(systems, k)
-        h = k.policy_hash if len(k.policy_hash) < 24 else k.policy_hash[:12]
+        h = short_hash(k.policy_hash)
         md += [f"### {_setting_label(k, show_km)}, {k.ckpt} (`{h}`)", "", t, ""]
         data["ablations"].append({**_key_json(k), "rows": d})
     md += ["## Per task", ""]

@@ -124,5 +124,7 @@ def test_viewer_source_needs_a_display(tmp_path, monkeypatch):
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    r = CliRunner().invoke(app, ["collect", "--task", "base-2", "--root", str(tmp_path), "--source", "teleop"])
-    assert r.exit_code == 1 and "needs a display" in " ".join(r.output.split())
+    root = tmp_path / "root"
+    r = CliRunner().invoke(app, ["collect", "--task", "base-2", "--root", str(root), "--source", "teleop"])
+    assert r.exit_code == 2 and "needs a display" in " ".join(r.output.split())
+    assert not root.exists()  # refused before any dataset was created

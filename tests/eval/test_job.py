@@ -139,6 +139,12 @@ def test_dynawm_found_in_a_run_dir_and_checked_against_the_base(tmp_path, tiny_d
         prepare_eval(EvalConfig(vla="reactive", ckpt="fine", dynawm=run, out=tmp_path / "o"))
     plan = prepare_eval(EvalConfig(vla="reactive", ckpt="fine", dynawm=run, out=tmp_path / "o", allow_base_mismatch=True))
     assert plan.dynawm.trained_on["name"] == "act"
+    # named hashes are shown whole: reactive coarse vs fine no longer both read "reactive-noi"
+    prov["store_provenance"]["policy"] = {"name": "reactive", "ckpt": "coarse", "hash": "reactive-noise0.01"}
+    (run / "checkpoints" / "step-0000010" / "provenance.json").write_text(json.dumps(prov))
+    with pytest.raises(ValueError, match=r"reactive coarse \(checkpoint reactive-noise0.01\), not of reactive fine "
+                                         r"\(reactive-noise0\)"):
+        prepare_eval(EvalConfig(vla="reactive", ckpt="fine", dynawm=run, out=tmp_path / "o"))
 
 
 def test_no_vision_dynawm_does_not_render(tmp_path, monkeypatch):
