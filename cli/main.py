@@ -17,6 +17,7 @@ from cli import eval as eval_cmds  # noqa: E402
 from cli import sim as sim_cmds  # noqa: E402
 from cli import train as train_cmds  # noqa: E402
 from cli import verify as verify_cmds  # noqa: E402
+from cli.sim import guarded  # noqa: E402
 
 app = typer.Typer(
     add_completion=False,
@@ -24,18 +25,18 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="DynaGrasp-32 / DynaGrasp-1600 / DynaWM toolkit.",
 )
-app.command("tasks")(sim_cmds.tasks)
-app.command("render")(sim_cmds.render)
-app.command("collect")(collect_cmds.collect)
-app.command("info")(collect_cmds.info)
-app.command("verify")(verify_cmds.verify)
-app.command("finetune-base")(cache_cmds.finetune_base)
-app.command("cache-chunks")(cache_cmds.cache_chunks)
-app.command("cache-frames")(cache_cmds.cache_frames)
-app.command("eval")(eval_cmds.eval_cmd)
-app.command("report")(eval_cmds.report)
-app.command("train")(train_cmds.train)
-app.command("probe")(train_cmds.probe)
+app.command("tasks")(guarded(sim_cmds.tasks))
+app.command("render")(guarded(sim_cmds.render))
+app.command("collect")(guarded(collect_cmds.collect))
+app.command("info")(guarded(collect_cmds.info))
+app.command("verify")(guarded(verify_cmds.verify))
+app.command("finetune-base")(guarded(cache_cmds.finetune_base))
+app.command("cache-chunks")(guarded(cache_cmds.cache_chunks))
+app.command("cache-frames")(guarded(cache_cmds.cache_frames))
+app.command("eval")(guarded(eval_cmds.eval_cmd))
+app.command("report")(guarded(eval_cmds.report))
+app.command("train")(guarded(train_cmds.train))
+app.command("probe")(guarded(train_cmds.probe))
 
 
 if __name__ == "__main__":  # pragma: no cover

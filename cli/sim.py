@@ -20,6 +20,27 @@ def bad_input(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
+def guarded(command):
+    """A command with the CLI's one error path for a full disk: an ``OSError`` ENOSPC / EDQUOT anywhere becomes a
+    one-line message and exit 2 (every store, dataset and checkpoint is written atomically or journaled, so what
+    was written before stays whole and the same command continues)."""
+    import errno
+    import functools
+
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            where = f" writing {e.filename}" if e.filename else ""
+            raise bad_input(f"no space left on the device{where}: free some space or write elsewhere (--out / --root),"
+                            " then run the same command again (train: with --resume) to continue") from None
+
+    return run
+
+
 def check_out(path: Path, flag: str = "--out", is_dir: bool = True) -> None:
     """Raise bad input when ``path`` cannot be written: it (a directory output) or one of its parents is a file."""
     if is_dir and path.is_file():

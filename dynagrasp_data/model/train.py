@@ -442,8 +442,8 @@ class TrainJob:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         metrics = self.run_dir / METRICS_FILE
         if resumed:  # drop records written after the checkpoint we continue from (they will be written again)
-            keep = [ln for ln in metrics.read_text().splitlines() if ln and json.loads(ln)["step"] <= self.step] \
-                if metrics.exists() else []
+            keep = [ln for ln in metrics.read_text().splitlines() if (r := _record(ln)) and r["step"] <= self.step] \
+                if metrics.exists() else []  # (a line torn by a kill or a full disk is dropped)
             metrics.write_text("".join(ln + "\n" for ln in keep))
             return
         record = {
@@ -686,6 +686,13 @@ class TrainJob:
 def run_train(cfg: TrainConfig, on_event: Callable[[dict], None] | None = None) -> TrainResult:
     """Set up and run ``cfg`` (see :class:`TrainJob`)."""
     return TrainJob(cfg).run(on_event)
+
+
+def _record(line: str) -> dict | None:
+    try:
+        return json.loads(line) if line else None
+    except json.JSONDecodeError:
+        return None
 
 
 def _write_json(path: Path, obj: Any) -> None:

@@ -195,6 +195,40 @@ def test_cli_trains_and_refuses_bad_input(tiny, tmp_path):
     assert r.exit_code == 2 and "base-7" in r.output
 
 
+def test_a_full_disk_is_a_clear_error_and_the_run_resumes_to_the_same_result(tiny, tmp_path, monkeypatch):
+    """ENOSPC while writing the second checkpoint (and a metrics line torn by it): exit 2 with one line naming the
+    fix, no traceback; after space is freed, --resume ends where an uninterrupted run does."""
+    import errno
+
+    import dynagrasp_data.model.train as train_mod
+
+    root, store = tiny
+    args = ["train", "--vla", "reactive", "--root", str(root), "--cache", str(store), "--size", "debug",
+            "--variant", "no-vision", "--steps", "6", "--warmup-steps", "2", "--batch-size", "4", "--num-workers", "0",
+            "--val-fraction", "0.5", "--val-samples", "8", "--val-every", "1000", "--save-every", "2", "--log-every",
+            "1", "--out", str(tmp_path / "full")]
+    real, saves = torch.save, []
+
+    def full_disk(obj, path, *a, **k):
+        saves.append(path)
+        if len(saves) == 2:
+            with open(tmp_path / "full" / "metrics.jsonl", "a") as f:
+                f.write('{"event": "train", "st')  # the record being written when the disk filled
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(obj, path, *a, **k)
+
+    monkeypatch.setattr(train_mod.torch, "save", full_disk)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2, r.output
+    out = " ".join(r.output.split())
+    assert "no space left on the device writing" in out and "--resume" in out and "Traceback" not in out
+    monkeypatch.setattr(train_mod.torch, "save", real)
+    r = runner.invoke(app, [*args, "--resume"])
+    assert r.exit_code == 0, r.output
+    straight = run_train(config(tiny, tmp_path / "straight", steps=6, warmup_steps=2, save_every=2))
+    assert without_timing(records(tmp_path / "full")) == without_timing(records(straight.run_dir))
+
+
 def test_two_processes(tiny, tmp_path):
     root, store = tiny
     out = tmp_path / "ddp"
