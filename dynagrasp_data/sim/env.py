@@ -7,7 +7,12 @@ Observation (lerobot's gym convention, so ``lerobot.envs.utils.preprocess_observ
 
 Action: (7,) float, see :mod:`dynagrasp_data.sim.controller` for units and limits.
 Reward: 1.0 on the step the task succeeds, else 0.0. ``terminated`` on success, ``truncated`` at ``max_steps``.
-``info``: ``success``, ``instruction``, ``task``, ``family``, ``step``, the privileged ``objects`` states
+Observation bounds are the real ones: images 0..255, the state within the arm's and fingers' joint ranges
+(+- ``LIMIT_MARGIN``).
+``task_description`` is the episode's instruction (what ``lerobot-eval`` hands a policy as ``task``, and each
+dataset frame's ``task``); ``task`` the task's name.
+``info``: ``success`` and ``is_success`` (the same; the key ``lerobot-eval`` reads), ``instruction``, ``task``,
+``family``, ``step``, ``seed``, the privileged ``objects`` states
 (position, quaternion, linear and angular velocity, shape, colour, size, target flag), ``baskets``
 (position, colour), ``ee_pos``, the episode draw and the success rule's own fields.
 """
@@ -28,6 +33,9 @@ from dynagrasp_data.sim.success import SuccessTracker
 from dynagrasp_data.sim.tasks import TaskSpec, get_task
 
 SUBSTEPS = 17  # physics steps per control step (timestep = 1/510 s)
+#: The state's bounds are the joint ranges widened by this (rad or m): joint limits are soft constraints, and the
+#: fingers pass theirs by up to ~1e-5 m while gripping (measured on speed-2 expert episodes).
+LIMIT_MARGIN = 1e-3
 
 
 class DynaGraspEnv(gym.Env):
@@ -59,10 +67,15 @@ class DynaGraspEnv(gym.Env):
         self.instruction = self.spec_task.instruction
         self.steps = 0
         img = gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+        joints = [int(np.flatnonzero(self.model.jnt_qposadr == q)[0]) for q in (*self.ids.arm_qpos, *self.ids.finger_qpos)]
+        # (9, 2): the state's joint ranges (rad, m), widened by the few microns MuJoCo's soft limits let a joint pass
+        limits = self.model.jnt_range[joints] + np.array([-LIMIT_MARGIN, LIMIT_MARGIN])
+        assert limits.shape == (STATE_DIM, 2) and bool(self.model.jnt_limited[joints].all())
+        limits = limits.astype(np.float32)
         self.observation_space = gym.spaces.Dict(
             {
                 "pixels": gym.spaces.Dict({cam: img for cam in CAMERAS}),
-                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                "agent_pos": gym.spaces.Box(limits[:, 0], limits[:, 1], (STATE_DIM,), np.float32),
             }
         )
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
@@ -106,6 +119,15 @@ class DynaGraspEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    @property
+    def task_description(self) -> str:
+        """The episode's instruction (lerobot's name for the language a policy is given)."""
+        return self.instruction
+
+    @property
+    def task(self) -> str:
+        return self.spec_task.name
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -155,6 +177,7 @@ class DynaGraspEnv(gym.Env):
     def _info(self, status: dict) -> dict[str, Any]:
         return {
             **status,
+            "is_success": bool(status["success"]),
             "task": self.spec_task.name,
             "family": self.spec_task.family,
             "instruction": self.instruction,

@@ -9,11 +9,10 @@ import gymnasium as gym
 
 
 def register_envs() -> None:
-    from dynagrasp_data.sim.tasks import task_names
+    from dynagrasp_data.sim.tasks import get_task, task_names
 
     for name in task_names():
         env_id = f"dynagrasp/{name}"
         if env_id not in gym.registry:
-            gym.register(
-                id=env_id, entry_point="dynagrasp_data.sim.env:DynaGraspEnv", kwargs={"task": name}, disable_env_checker=True
-            )
+            gym.register(id=env_id, entry_point="dynagrasp_data.sim.env:DynaGraspEnv", kwargs={"task": name},
+                         max_episode_steps=get_task(name).max_steps, disable_env_checker=True)

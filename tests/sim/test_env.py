@@ -75,6 +75,33 @@ def test_gymnasium_make_by_id():
     env.close()
 
 
+@pytest.mark.parametrize("name", ["speed-2", "obstacle-2"])
+def test_lerobot_facing_api_success_step_limit_bounds_and_language(name):
+    """What lerobot-eval reads: ``info["is_success"]`` (== our ``success``), the registered ``max_episode_steps`` (the
+    task's limit), ``task_description`` (the instruction) and observations inside the declared bounds, over a whole
+    expert episode."""
+    from dynagrasp_data.collect.experts import make_expert
+    from dynagrasp_data.sim.tasks import get_task
+
+    env = gym.make(f"dynagrasp/{name}")
+    assert env.spec.max_episode_steps == get_task(name).max_steps == env.unwrapped.max_steps
+    space = env.observation_space
+    assert np.isfinite(space["agent_pos"].low).all() and np.isfinite(space["agent_pos"].high).all()
+    obs, info = env.reset(seed=5)
+    assert space.contains(obs) and info["is_success"] is False
+    assert env.unwrapped.task_description == info["instruction"] and env.unwrapped.task == name
+    expert = make_expert(env.unwrapped)
+    expert.reset()
+    while True:
+        obs, reward, terminated, truncated, info = env.step(expert.act())
+        assert space["agent_pos"].contains(obs["agent_pos"]), obs["agent_pos"]
+        assert info["is_success"] == info["success"] == terminated
+        if terminated or truncated:
+            break
+    assert info["is_success"] and reward == 1.0
+    env.close()
+
+
 def test_actions_move_the_end_effector_and_gripper(env_cache):
     env = env_cache("base-2", render_images=False)
     _, info = env.reset(seed=0)
