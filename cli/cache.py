@@ -37,6 +37,10 @@ def finetune_base(
     resize: int = typer.Option(None, "--resize", help="Diffusion: input resolution in px (e.g. 96; the policy resizes "
                                                        "its 256 px views, recorded in the checkpoint)"),
     down_dims: str = typer.Option(None, "--down-dims", help="Diffusion: U-Net widths, e.g. 128,256,512"),
+    eval_every: int = typer.Option(0, "--eval-every", help="lerobot-train evaluates the policy on the training tasks "
+                                   "every N steps (--env.type=dynagrasp; 0: never)"),
+    eval_episodes: int = typer.Option(2, "--eval-episodes", help="episodes per task of those evaluations"),
+    eval_max_steps: int = typer.Option(None, "--eval-max-steps", help="their episode length (default: the task's)"),
     overwrite: bool = typer.Option(False, "--overwrite"),
 ) -> None:
     """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
@@ -51,7 +55,8 @@ def finetune_base(
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
-                             num_workers=num_workers, resize=resize, down_dims=dims)
+                             num_workers=num_workers, resize=resize, down_dims=dims, eval_every=eval_every,
+                             eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None

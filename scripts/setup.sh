@@ -35,13 +35,15 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 
-# ---- the project (re-installed when pyproject.toml changes)
+# ---- the project and its LeRobot env plugin (re-installed when either pyproject.toml changes)
 stamp=.venv/.dynagrasp-installed
-want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+want=$(cat pyproject.toml plugins/lerobot_env_dynagrasp/pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing the project into .venv (first time: a few minutes, torch is large)"
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e ".[dev]"
+  # lerobot_env_dynagrasp: --env.type=dynagrasp for lerobot-eval / lerobot-train (found by lerobot itself)
+  .venv/bin/python -m pip install -q -e plugins/lerobot_env_dynagrasp
   echo "$want" > "$stamp"
 fi
 echo "setup: ready (.venv, MUJOCO_GL=egl)"

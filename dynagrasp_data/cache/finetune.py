@@ -77,6 +77,12 @@ class FinetuneConfig:
     save_every: int | None = None  # lerobot checkpoint interval in steps (None: only the last); a killed run resumes
     resize: int | None = None  # input resolution (px, square) the policy resizes its 256 px views to (COST_KNOBS)
     down_dims: tuple[int, ...] | None = None  # Diffusion's U-Net widths (COST_KNOBS)
+    #: closed-loop success during training, by lerobot-train itself on DynaGrasp-32 (``--env.type=dynagrasp`` of the
+    #: ``lerobot_env_dynagrasp`` plugin, the training tasks): every N steps, ``eval_episodes`` per task (seeds
+    #: lerobot's ``--seed`` + k), logged by lerobot-train ("Suite <family> aggregated"). 0: none.
+    eval_every: int = 0
+    eval_episodes: int = 2
+    eval_max_steps: int | None = None  # episode length of those evaluations (None: each task's own)
 
     def __post_init__(self) -> None:
         spec = BASE_POLICIES.get(self.vla)
@@ -93,6 +99,9 @@ class FinetuneConfig:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.eval_every < 0 or self.eval_episodes < 1 or (self.eval_max_steps is not None and self.eval_max_steps < 1):
+            raise ValueError(f"--eval-every must be >= 0, --eval-episodes and --eval-max-steps >= 1; got "
+                             f"{self.eval_every}, {self.eval_episodes}, {self.eval_max_steps}")
         from dynagrasp_data.devices import check_device
 
         check_device(self.device)
@@ -172,6 +181,11 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
         cmd.append(knobs["resize"].format(v=cfg.resize))
     if cfg.down_dims is not None:
         cmd.append(knobs["down_dims"].format(v=",".join(map(str, cfg.down_dims))))
+    if cfg.eval_every:
+        cmd += ["--env.type=dynagrasp", f"--env.task={','.join(cfg.tasks)}", f"--env_eval_freq={cfg.eval_every}",
+                f"--eval.n_episodes={cfg.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false"]
+        if cfg.eval_max_steps is not None:
+            cmd.append(f"--env.episode_length={cfg.eval_max_steps}")
     return cmd + list(cfg.extra_args)
 
 
