@@ -8,6 +8,8 @@ Prints four ratios, each the median over ``--rounds`` alternating rounds of the 
    deliver (``small``: 256 px clips from the videos; ``cpu``: clips at its 128 px from the frame cache), the same
    training step (``TrainJob.update``), variant ``residual``. Target >= 10.
 3. real / synthetic for ``cpu``: the frame-cache loader feeding the model vs synthetic batches. Target >= 0.9.
+   Measured with ``--workers`` loader workers and with ``--recipe-workers`` (1: what the CPU recipe trains with,
+   ``--num-workers 1``; on 2 cores a second worker competes with the training step for the cores).
 4. memory: peak RSS of a short ``dynagrasp train --size cpu`` run reading the frame cache, on a dataset and on one
    with twice the episodes. Target < 1.2 (the frame cache is read, not loaded).
 
@@ -53,15 +55,16 @@ def synthetic(b: int, px: int, seed: int = 0) -> list[dict]:
              VIDEO: torch.randint(0, 256, (b, 3, 5, 3, px, px), dtype=torch.uint8, generator=g)} for _ in range(2)]
 
 
-def job_for(root: Path, store: Path, size: str, args, tmp: Path, frames_path: Path | None):
+def job_for(root: Path, store: Path, size: str, args, tmp: Path, frames_path: Path | None, workers: int | None = None):
     """A training job reading ``frames_path``, or decoding the videos when it is None."""
     from dynagrasp_data.model.train import TrainConfig, TrainJob
 
     total = 20 * args.rounds * (args.steps + 1)
     return TrainJob(TrainConfig(vla="reactive", root=root, cache=store, size=size, variant="residual",
-                                steps=10 * total, batch_size=args.batch_size, num_workers=args.workers,
+                                steps=10 * total, batch_size=args.batch_size,
+                                num_workers=args.workers if workers is None else workers,
                                 frames=frames_path, frame_cache=frames_path is not None,
-                                out=tmp / f"run-{size}-{frames_path is not None}"))
+                                out=tmp / f"run-{size}-{frames_path is not None}-{workers}"))
 
 
 def timed(job, next_batch, steps: int, b: int, warm: int = 1) -> float:
@@ -115,6 +118,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4, help="per task in the single dataset (doubled: twice)")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--recipe-workers", type=int, default=1, help="loader workers of the recipe's real-batch arm")
     ap.add_argument("--steps", type=int, default=4, help="timed steps per block")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--loader-seconds", type=float, default=4.0, help="per loader block")
@@ -137,9 +141,11 @@ def main() -> None:
         small = job_for(*single, "small", args, tmp, None)
         cpu_video = job_for(*single, "cpu", args, tmp, None)
         cpu = job_for(*single, "cpu", args, tmp, f1)
+        cpu_recipe = job_for(*single, "cpu", args, tmp, f1, workers=args.recipe_workers)
         assert cpu_video.frames is None and cpu.frames == f1, "the video arm must decode the videos"
         s_small, s_cpu = synthetic(b, 256), synthetic(b, px)
-        rows = {k: [] for k in ("video loader", "frame-cache loader", "small synthetic", "cpu synthetic", "cpu real")}
+        rows = {k: [] for k in ("video loader", "frame-cache loader", "small synthetic", "cpu synthetic", "cpu real",
+                                "cpu real recipe")}
         for r in range(args.rounds):
             rows["video loader"].append(loader_alone(cpu_video, args.loader_seconds, args.workers))
             rows["frame-cache loader"].append(loader_alone(cpu, args.loader_seconds, args.workers))
@@ -148,6 +154,10 @@ def main() -> None:
             warm = 2 * args.workers
             it = iter(cpu.loader(cpu.step, cpu.step + 8 * args.steps + warm))
             rows["cpu real"].append(timed(cpu, it.__next__, args.steps * 8, b, warm=warm))
+            del it
+            warm = max(2, 2 * args.recipe_workers)
+            it = iter(cpu_recipe.loader(cpu_recipe.step, cpu_recipe.step + 8 * args.steps + warm))
+            rows["cpu real recipe"].append(timed(cpu_recipe, it.__next__, args.steps * 8, b, warm=warm))
             del it
             print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f}" for k, v in rows.items()) + " samples/s",
                   flush=True)
@@ -161,7 +171,9 @@ def main() -> None:
         print(f"training, synthetic batches: cpu {med['cpu synthetic']:.1f} vs small {med['small synthetic']:.2f} "
               f"samples/s: ratio {ratio('cpu synthetic', 'small synthetic'):.1f} (target >= 10)")
         print(f"cpu fed by the frame cache {med['cpu real']:.1f} vs synthetic {med['cpu synthetic']:.1f} samples/s: "
-              f"ratio {ratio('cpu real', 'cpu synthetic'):.3f} (target >= 0.9)", flush=True)
+              f"ratio {ratio('cpu real', 'cpu synthetic'):.3f} (target >= 0.9) with {args.workers} workers; "
+              f"{med['cpu real recipe']:.1f} samples/s, ratio {ratio('cpu real recipe', 'cpu synthetic'):.3f} with "
+              f"{args.recipe_workers} (the recipe's)", flush=True)
     ms_cpu, ms_small = chunk_ms("cpu"), chunk_ms("small")
     print(f"chunk latency, batch 1, one thread, 256 px input: cpu {ms_cpu:.1f} ms vs small {ms_small:.1f} ms "
           f"(target <= 40 ms)", flush=True)
