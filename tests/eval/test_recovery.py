@@ -29,8 +29,20 @@ def _roll(env, policy, seed):
 
 @pytest.fixture(scope="module")
 def tiny_full(tmp_path_factory):
-    """Untrained noise-start DynaWM: its arm is not the base's."""
-    return save_tiny_dynawm(tmp_path_factory.mktemp("rec") / "full", variant="full", seed=3)
+    """A noise-start DynaWM whose every layer is random (the zero-initialised output layers too), so its chunks depend
+    on the frame history, the state and the base chunk: its arm is not the base's, and a wrong input shows."""
+    import torch
+
+    from dynagrasp_data.model import DynaWM
+
+    path = save_tiny_dynawm(tmp_path_factory.mktemp("rec") / "full", variant="full", seed=3)
+    model = DynaWM.from_pretrained(path)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for w in model.parameters():
+            if not w.any():
+                w.copy_(0.05 * torch.randn(w.shape, generator=g))
+    return model.save_pretrained(path)
 
 
 @pytest.fixture(scope="module")
