@@ -1,8 +1,11 @@
 import pytest
 
 
-def save_tiny_dynawm(path, variant: str = "full", seed: int = 0):
-    """A randomly initialised ``debug``-size DynaWM with fitted normalisers, saved with ``save_pretrained``."""
+def save_tiny_dynawm(path, variant: str = "full", seed: int = 0, random_head: bool = False):
+    """A randomly initialised ``debug``-size DynaWM with fitted normalisers, saved with ``save_pretrained``.
+
+    At initialisation the output layers are zero, so the model ignores its inputs; ``random_head`` draws them too,
+    for tests that must notice a wrong input (frames, state, base chunk)."""
     import torch
 
     from dynagrasp_data.model import DynaWM, make_config
@@ -13,6 +16,11 @@ def save_tiny_dynawm(path, variant: str = "full", seed: int = 0):
     chunks = torch.randn(64, 10, 7, generator=g) * 0.01
     chunks[..., 6] = torch.rand(64, 10, generator=g)
     model.fit_normalizers(chunks, chunks + 0.002 * torch.randn(64, 10, 7, generator=g), torch.randn(64, 9, generator=g) * 0.3)
+    if random_head:
+        with torch.no_grad():
+            for w in model.parameters():
+                if not w.any():
+                    w.copy_(0.05 * torch.randn(w.shape, generator=g))
     return model.save_pretrained(path)
 
 

@@ -101,10 +101,12 @@ def test_frame_history_pads_with_the_first_frame():
     assert h.video()[0, 1, :, 2, 3, 3].tolist() == [2, 3, 4, 5, 6]
 
 
-def test_dynawm_regenerates_the_executed_chunk(env_cache, tiny_dynawm):
-    """The first executed actions are DynaWM's output for the base chunk, the padded first-frame clip and the state."""
+def test_dynawm_regenerates_the_executed_chunk(env_cache, tmp_path):
+    """The first executed actions are DynaWM's output for the base chunk, the padded first-frame clip and the state
+    (a DynaWM with random output layers, whose chunks depend on those inputs)."""
     from dynagrasp_data.model import DynaWM
 
+    tiny_dynawm = save_tiny_dynawm(tmp_path / "random-head", random_head=True)
     env = env_cache("base-2", render_images=True, max_steps=12)
     ref = DynaWMRef.resolve(tiny_dynawm, gripper="raw")
     r = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=5), Regenerator(ref))

@@ -31,18 +31,7 @@ def _roll(env, policy, seed):
 def tiny_full(tmp_path_factory):
     """A noise-start DynaWM whose every layer is random (the zero-initialised output layers too), so its chunks depend
     on the frame history, the state and the base chunk: its arm is not the base's, and a wrong input shows."""
-    import torch
-
-    from dynagrasp_data.model import DynaWM
-
-    path = save_tiny_dynawm(tmp_path_factory.mktemp("rec") / "full", variant="full", seed=3)
-    model = DynaWM.from_pretrained(path)
-    g = torch.Generator().manual_seed(3)
-    with torch.no_grad():
-        for w in model.parameters():
-            if not w.any():
-                w.copy_(0.05 * torch.randn(w.shape, generator=g))
-    return model.save_pretrained(path)
+    return save_tiny_dynawm(tmp_path_factory.mktemp("rec") / "full", variant="full", seed=3, random_head=True)
 
 
 @pytest.fixture(scope="module")
