@@ -56,7 +56,70 @@ def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | N
     if mismatch:
         raise ValueError(f"V-JEPA 2 checkpoint {cfg.pretrained!r} does not match the video config: "
                          + ", ".join(f"{k}: checkpoint {a!r} vs config {b!r}" for k, (a, b) in mismatch.items()))
+    for layer in model.encoder.layer:
+        TabledRope.install(layer.attention)
     return model.encoder, model.config
+
+
+class TabledRope:
+    """V-JEPA 2's 3-D rotary embedding with its tables computed once: the same numbers as transformers'
+    ``VJEPA2RopeAttention.apply_rotary_embeddings``, in 7 tensor ops instead of ~40 a call.
+
+    transformers rebuilds the position ids (frame, row, column of each token) and their sines and cosines at every
+    call, and rotates the three head-dimension segments one by one before concatenating them: ~40 small kernels per
+    query or key tensor, about a fifth of the ``cpu`` size's training step (profiled). Here the per-token cosines and
+    sines of the whole head dimension are tabled once per token count (1 and 0 on the dimensions past the three
+    segments, which transformers leaves unrotated), and the rotation is ``x * cos + swap(x) * sin`` with ``swap`` the
+    pairwise (-x2, x1) of transformers' ``rotate_queries_or_keys``, whose element-wise arithmetic this repeats in the
+    same order (the same values, not only close ones: tested). Installed on the attention modules of every backbone
+    the video encoder builds (``_build_backbone``); masked calls (the JEPA predictor's) go to transformers' own.
+    """
+
+    def __init__(self, attention: nn.Module):
+        self.attention = attention
+        self.original = attention.apply_rotary_embeddings  # the bound transformers method, for masked calls
+        self.tables: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    @classmethod
+    def install(cls, attention: nn.Module) -> None:
+        if attention.attention_head_size % 2:  # the pairwise swap needs an even head dimension
+            return
+        rope = cls(attention)
+        attention.get_position_ids = rope.position_ids
+        attention.apply_rotary_embeddings = rope
+
+    def position_ids(self, x: torch.Tensor, masks: torch.Tensor | None = None):
+        if masks is not None:
+            return type(self.attention).get_position_ids(self.attention, x, masks)
+        return ("tokens", x.size(1))  # resolved to a table in __call__
+
+    def table(self, n: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (n, dtype, device)
+        if key not in self.tables:
+            a = self.attention
+            ids = type(a).get_position_ids(a, torch.empty(1, n, 0, device=device))  # (frame, row, column) ids, (n,) each
+            cos = torch.ones(n, a.attention_head_size, dtype=dtype, device=device)  # (n, D)
+            sin = torch.zeros(n, a.attention_head_size, dtype=dtype, device=device)
+            s = 0
+            for pos, d in zip(ids, (a.d_dim, a.h_dim, a.w_dim), strict=True):
+                omega = torch.arange(d // 2, dtype=dtype, device=device)
+                omega /= d / 2.0
+                omega = 1.0 / 10000**omega  # (d/2,)
+                freq = pos.unsqueeze(-1) * omega  # (n, d/2)
+                cos[:, s:s + d] = freq.cos().repeat(1, 2)  # transformers' repeat: [f_0..f_{d/2-1}, f_0..f_{d/2-1}]
+                sin[:, s:s + d] = freq.sin().repeat(1, 2)
+                s += d
+            self.tables[key] = (cos, sin)
+        return self.tables[key]
+
+    def __call__(self, qk: torch.Tensor, pos_ids) -> torch.Tensor:
+        """qk (B, heads, n, D) -> rotated (B, heads, n, D)."""
+        if not (isinstance(pos_ids, tuple) and pos_ids[:1] == ("tokens",)):
+            return self.original(qk, pos_ids)
+        cos, sin = self.table(qk.shape[-2], qk.dtype, qk.device)  # (n, D) each
+        x1, x2 = qk.unflatten(-1, (-1, 2)).unbind(-1)  # (B, heads, n, D/2) each
+        swapped = torch.stack((-x2, x1), dim=-1).flatten(-2)  # (B, heads, n, D)
+        return qk * cos + swapped * sin
 
 
 def resize_uint8(frames: torch.Tensor, size: int) -> torch.Tensor:

@@ -98,3 +98,39 @@ def test_loads_a_local_pretrained_checkpoint(tmp_path):
         torch.testing.assert_close(enc.backbone.state_dict()[k], v, rtol=0, atol=0)
     with pytest.raises(ValueError, match="does not match"):
         VideoEncoder(dataclasses.replace(TINY, pretrained=str(tmp_path / "vjepa"), crop_size=32), WIDTH)
+
+
+@pytest.mark.parametrize("hidden,heads", [(24, 2), (64, 2)])  # head dims 12 (all rotated) and 32 (2 left unrotated)
+def test_tabled_rope_gives_transformers_numbers(hidden, heads):
+    """The tabled rotary embedding equals transformers' own, output and gradients, bit for bit; a masked call (the
+    JEPA predictor's) goes to transformers'."""
+    from transformers import VJEPA2Config, VJEPA2Model
+
+    from dynagrasp_data.model.video import TabledRope
+
+    torch.manual_seed(0)
+    cfg = VJEPA2Config(hidden_size=hidden, num_hidden_layers=2, num_attention_heads=heads, patch_size=8, crop_size=32,
+                       tubelet_size=2, frames_per_clip=6, pred_hidden_size=12, pred_num_attention_heads=2,
+                       pred_num_hidden_layers=1)
+    theirs, ours = VJEPA2Model(cfg).encoder, VJEPA2Model(cfg).encoder
+    ours.load_state_dict(theirs.state_dict())
+    for layer in ours.layer:
+        TabledRope.install(layer.attention)
+        assert isinstance(layer.attention.apply_rotary_embeddings, TabledRope)
+    x = torch.randn(3, 6, 3, 32, 32)
+    a, b = theirs(pixel_values_videos=x).last_hidden_state, ours(pixel_values_videos=x).last_hidden_state
+    assert torch.equal(a, b)
+    ga = torch.autograd.grad(a.square().sum(), list(theirs.parameters()))
+    gb = torch.autograd.grad(b.square().sum(), list(ours.parameters()))
+    assert all(torch.equal(p, q) for p, q in zip(ga, gb, strict=True))
+    att, ref = ours.layer[0].attention, theirs.layer[0].attention
+    qk, masks = torch.randn(3, heads, 5, hidden // heads), torch.tensor([[0, 3, 7, 20, 40]] * 3)
+    torch.testing.assert_close(att.apply_rotary_embeddings(qk, att.get_position_ids(qk, masks)),
+                               ref.apply_rotary_embeddings(qk, ref.get_position_ids(qk, masks)), rtol=0, atol=0)
+
+
+def test_the_encoder_uses_the_tabled_rope():
+    from dynagrasp_data.model.video import TabledRope
+
+    enc = make()
+    assert all(isinstance(layer.attention.apply_rotary_embeddings, TabledRope) for layer in enc.backbone.layer)
