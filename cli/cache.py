@@ -37,6 +37,9 @@ def finetune_base(
     resize: int = typer.Option(None, "--resize", help="Diffusion: input resolution in px (e.g. 96; the policy resizes "
                                                        "its 256 px views, recorded in the checkpoint)"),
     down_dims: str = typer.Option(None, "--down-dims", help="Diffusion: U-Net widths, e.g. 128,256,512"),
+    sampler: str = typer.Option(None, "--sampler", help="Diffusion: ddpm or ddim at inference (recorded in the "
+                                "checkpoint; ddim with --inference-steps 10 is ~6x cheaper a chunk than ddpm's 100)"),
+    inference_steps: int = typer.Option(None, "--inference-steps", help="Diffusion: denoising steps per chunk"),
     eval_every: int = typer.Option(0, "--eval-every", help="lerobot-train evaluates the policy on the training tasks "
                                    "every N steps (--env.type=dynagrasp; 0: never)"),
     eval_episodes: int = typer.Option(2, "--eval-episodes", help="episodes per task of those evaluations"),
@@ -55,7 +58,8 @@ def finetune_base(
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
-                             num_workers=num_workers, resize=resize, down_dims=dims, eval_every=eval_every,
+                             num_workers=num_workers, resize=resize, down_dims=dims, sampler=sampler,
+                             inference_steps=inference_steps, eval_every=eval_every,
                              eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:

@@ -53,9 +53,14 @@ POLICY_FLAGS: dict[str, list[str]] = {
 #: caching and evaluation feed every checkpoint the same 256 px frames and the policy sees what it was trained on.
 #: Measured with lerobot-train on obstacle-2, batch 16, 2 cores: Diffusion at 96 px with U-Net 128/256/512 ~1.3 s a
 #: step, at its defaults (U-Net 512/1024/2048) ~7 s.
+#: The sampler decides the cost of every chunk at caching and evaluation time: Diffusion trained with DDPM samples
+#: with 100 denoising steps by default (1.55 s a chunk in the closed loop here); DDIM with 10 steps, on the same
+#: trained weights (both schedulers noise the training samples alike), ~6x cheaper (docs/results.md, session 8).
 COST_KNOBS: dict[str, dict[str, str]] = {
-    "diffusion": {"resize": "--policy.resize_shape=[{v},{v}]", "down_dims": "--policy.down_dims=[{v}]"},
+    "diffusion": {"resize": "--policy.resize_shape=[{v},{v}]", "down_dims": "--policy.down_dims=[{v}]",
+                  "sampler": "--policy.noise_scheduler_type={v}", "inference_steps": "--policy.num_inference_steps={v}"},
 }
+SAMPLERS = ("DDPM", "DDIM")  # lerobot 0.6.1's Diffusion noise_scheduler_type values
 
 
 @dataclass
@@ -77,6 +82,8 @@ class FinetuneConfig:
     save_every: int | None = None  # lerobot checkpoint interval in steps (None: only the last); a killed run resumes
     resize: int | None = None  # input resolution (px, square) the policy resizes its 256 px views to (COST_KNOBS)
     down_dims: tuple[int, ...] | None = None  # Diffusion's U-Net widths (COST_KNOBS)
+    sampler: str | None = None  # Diffusion's noise scheduler at inference, DDPM or DDIM (COST_KNOBS; None: lerobot's)
+    inference_steps: int | None = None  # its denoising steps per chunk (None: lerobot's, all training timesteps)
     #: closed-loop success during training, by lerobot-train itself on DynaGrasp-32 (``--env.type=dynagrasp`` of the
     #: ``lerobot_env_dynagrasp`` plugin, the training tasks): every N steps, ``eval_episodes`` per task (seeds
     #: lerobot's ``--seed`` + k), logged by lerobot-train ("Suite <family> aggregated"). 0: none.
@@ -108,7 +115,7 @@ class FinetuneConfig:
         if self.policy_path is not None:
             check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
         knobs = COST_KNOBS.get(spec.lerobot_type or "", {})
-        for name in ("resize", "down_dims"):
+        for name in ("resize", "down_dims", "sampler", "inference_steps"):
             if getattr(self, name) is not None and name not in knobs:
                 have = [t for t, k in COST_KNOBS.items() if name in k]
                 raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
@@ -119,6 +126,13 @@ class FinetuneConfig:
             self.down_dims = tuple(int(d) for d in self.down_dims)
             if not self.down_dims or any(d <= 0 or d % 8 for d in self.down_dims):
                 raise ValueError(f"--down-dims must be positive multiples of 8 (GroupNorm groups), got {self.down_dims}")
+        if self.sampler is not None:
+            if self.sampler.upper() not in SAMPLERS:
+                raise ValueError(f"--sampler must be one of {', '.join(x.lower() for x in SAMPLERS)}, got {self.sampler!r}")
+            self.sampler = self.sampler.upper()
+        if self.inference_steps is not None and not 1 <= self.inference_steps <= 1000:
+            raise ValueError(f"--inference-steps must be in [1, 1000] (at most the training timesteps), "
+                             f"got {self.inference_steps}")
         self.root, self.out = Path(self.root), Path(self.out)
 
     @property
@@ -181,6 +195,9 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
         cmd.append(knobs["resize"].format(v=cfg.resize))
     if cfg.down_dims is not None:
         cmd.append(knobs["down_dims"].format(v=",".join(map(str, cfg.down_dims))))
+    for name in ("sampler", "inference_steps"):
+        if getattr(cfg, name) is not None:
+            cmd.append(knobs[name].format(v=getattr(cfg, name)))
     if cfg.eval_every:
         cmd += ["--env.type=dynagrasp", f"--env.task={','.join(cfg.tasks)}", f"--env_eval_freq={cfg.eval_every}",
                 f"--eval.n_episodes={cfg.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false"]

@@ -140,14 +140,15 @@ def test_finetune_diffusion_at_a_reduced_resolution_through_lerobot_train(tiny_r
     """Diffusion (lerobot's ``diffusion`` extra installed with the project) trains through lerobot-train with the
     CPU knobs; the resolution lands in the checkpoint, which loads frozen and gives 10 x 7 chunks."""
     cfg = FinetuneConfig(vla="diffusion", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, steps=2,
-                         batch_size=2, resize=32, down_dims=(16, 32),
-                         extra_args=["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8",
-                                     "--policy.num_inference_steps=2"])
+                         batch_size=2, resize=32, down_dims=(16, 32), sampler="ddim", inference_steps=2,
+                         extra_args=["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8"])
     assert "--policy.resize_shape=[32,32]" in lerobot_train_command(cfg, "r", tiny_root, 2, tmp_path / "run")
     model_dir = run_finetune(cfg)
     saved = json.loads((model_dir / "config.json").read_text())
     assert saved["type"] == "diffusion" and saved["resize_shape"] == [32, 32] and saved["down_dims"] == [16, 32]
+    assert saved["noise_scheduler_type"] == "DDIM" and saved["num_inference_steps"] == 2  # caching and eval sample so
     policy = FrozenLeRobotPolicy(model_dir)
+    assert type(policy.policy.diffusion.noise_scheduler).__name__ == "DDIMScheduler"
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2")
@@ -163,3 +164,9 @@ def test_cost_knobs_are_refused_where_lerobot_has_none():
         FinetuneConfig(vla="diffusion", ckpt="coarse", down_dims=(12,))
     with pytest.raises(ValueError, match=r"\[16, 256\]"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", resize=8)
+    with pytest.raises(ValueError, match="not an option of 'act'"):
+        FinetuneConfig(vla="act", ckpt="coarse", sampler="ddim")
+    with pytest.raises(ValueError, match="--sampler must be one of ddpm, ddim"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", sampler="euler")
+    with pytest.raises(ValueError, match="--inference-steps"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", inference_steps=0)
