@@ -33,10 +33,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     a = p.parse_args()
 
-    from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
-    from dynagrasp_data.cache.finetune import init_act_checkpoint
-    from dynagrasp_data.cache.job import CacheConfig, FrameSource, dataset_refs, run_cache
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
     from dynagrasp_data.cache.store import ChunkStore
+    from dynagrasp_data.datasets import dataset_refs
+    from dynagrasp_data.policies.lerobot import FrameSource, LeRobotPolicy
+    from dynagrasp_data.testing.checkpoints import init_act_checkpoint
 
     work = Path(tempfile.mkdtemp(prefix="bench_cache_"))
     root = a.root
@@ -53,21 +54,21 @@ def main() -> None:
         r = run_cache(cfg)
         cache_rates.append(r.frames_per_s)
     store = ChunkStore.open(r.store)
-    policy = FrozenLeRobotPolicy(ckpt)
+    policy = LeRobotPolicy(ckpt)
     src = FrameSource(dataset_refs(root, [a.task]), store.index())
     batches = [torch.utils.data.default_collate([src[i] for i in range(s, min(s + a.batch_size, len(src)))])
                for s in range(0, len(src), a.batch_size)]
     fwd_rates = []
     for _ in range(a.repeats):
         t = time.perf_counter()
-        n = sum(len(policy.chunk(b)) for b in batches)
+        n = sum(len(policy.chunk_batch(b)) for b in batches)
         fwd_rates.append(n / (time.perf_counter() - t))
     cache, fwd = statistics.median(cache_rates), statistics.median(fwd_rates)
     print(f"frames {store.num_rows}, batch {a.batch_size}, torch threads {torch.get_num_threads()}, repeats {a.repeats}")
     print(f"cache   {cache:8.2f} frames/s   (runs: {', '.join(f'{x:.2f}' for x in cache_rates)})")
     print(f"forward {fwd:8.2f} frames/s   (runs: {', '.join(f'{x:.2f}' for x in fwd_rates)})")
     print(f"ratio cache / forward: {cache / fwd:.3f}  (target >= 0.9 -> {'MET' if cache / fwd >= 0.9 else 'NOT MET'})")
-    np.testing.assert_allclose(store.read(slice(0, len(batches[0]["task"]))), policy.chunk(batches[0]), atol=1e-5)
+    np.testing.assert_allclose(store.read(slice(0, len(batches[0]["task"]))), policy.chunk_batch(batches[0]), atol=1e-5)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,8 @@ os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software rasterizer: one 
 
 import numpy as np  # noqa: E402
 
-from dynagrasp_data.collect.runner import CollectConfig, NullProgress, collect  # noqa: E402
+from dynagrasp_data.collect.progress import NullProgress  # noqa: E402
+from dynagrasp_data.collect.runner import CollectConfig, collect  # noqa: E402
 
 
 class Timing(NullProgress):
@@ -68,7 +69,7 @@ def raw_rate(task: str, steps: int) -> float:
 
 def expert_rate(task: str, episodes: int) -> float:
     from dynagrasp_data.collect.experts import make_expert
-    from dynagrasp_data.collect.runner import run_episode
+    from dynagrasp_data.collect.rollout import run_episode
     from dynagrasp_data.sim.env import make_env
 
     env = make_env(task)

@@ -42,11 +42,11 @@ def main() -> None:
 
     import torch
 
-    from dynagrasp_data.collect.runner import EVAL_SEEDS
-    from dynagrasp_data.eval.bases import ReactiveBase
     from dynagrasp_data.eval.loop import DynaWMRef, LoopConfig, Regenerator, run_episode
     from dynagrasp_data.features import FPS
     from dynagrasp_data.model import DynaWM, make_config
+    from dynagrasp_data.policies.reactive import ReactivePolicy
+    from dynagrasp_data.seeds import EVAL_SEEDS
     from dynagrasp_data.sim.env import make_env
 
     torch.set_num_threads(args.threads)
@@ -62,7 +62,7 @@ def main() -> None:
     loop = LoopConfig(n_action_steps=args.n_action_steps)
     tasks = args.tasks.split(",")
     envs = {t: make_env(t, render_images=False, max_steps=args.max_steps or None) for t in tasks}
-    base = ReactiveBase(0.01)
+    base = ReactivePolicy(0.01)
     arms = {"base": (False, None, None), "base+views": (True, None, None),
             "base+frames": (True, None, lambda obs, info: None), "base+dynawm": (True, regen, None)}
     eps: dict[str, list] = {a: [] for a in arms}  # per episode: (wall s, steps, chunks, base s, DynaWM s, success)

@@ -8,8 +8,9 @@ Prints four ratios, each the median over ``--rounds`` alternating rounds of the 
    deliver (``small``: 256 px clips from the videos; ``cpu``: clips at its 128 px from the frame cache), the same
    training step (``TrainJob.update``), variant ``residual``. Target >= 10.
 3. real / synthetic for ``cpu``: the frame-cache loader feeding the model vs synthetic batches. Target >= 0.9.
-   Measured with ``--workers`` loader workers and with ``--recipe-workers`` (1: what the CPU recipe trains with,
-   ``--num-workers 1``; on 2 cores a second worker competes with the training step for the cores).
+   Measured with ``--workers`` loader workers and with ``--recipe-workers`` (0: what the CPU recipe trains with,
+   ``--num-workers 0``: the frame cache is read in the training process, one ``preadv`` per frame, ~1 % of a step;
+   on 2 cores any loader process competes with the training step for the cores).
 4. memory: peak RSS of a short ``dynagrasp train --size cpu`` run reading the frame cache, on a dataset and on one
    with twice the episodes. Target < 1.2 (the frame cache is read, not loaded).
 
@@ -118,7 +119,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4, help="per task in the single dataset (doubled: twice)")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--recipe-workers", type=int, default=1, help="loader workers of the recipe's real-batch arm")
+    ap.add_argument("--recipe-workers", type=int, default=0, help="loader workers of the recipe's real-batch arm")
     ap.add_argument("--steps", type=int, default=4, help="timed steps per block")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--loader-seconds", type=float, default=4.0, help="per loader block")

@@ -6,7 +6,7 @@ The policy is the ``dynagrasp_replay`` oracle of a freshly collected dataset (``
   lerobot     lerobot's own rollout loop (``lerobot.scripts.lerobot_eval.eval_policy``: ``preprocess_observation``,
               the policy's pre/post-processors, ``select_action``) over a SyncVectorEnv of ``--batch`` copies of our
               env made by the plugin (``--env.type=dynagrasp``), renders every step
-  dynagrasp   ``dynagrasp eval``'s base arm (``run_episode`` with ``LeRobotBase``): one env, one chunk per replan,
+  dynagrasp   ``dynagrasp eval``'s base arm (``run_episode`` with ``LeRobotPolicy``): one env, one chunk per replan,
               renders only the observations a chunk is planned from
 
 Both execute M = 5 actions per chunk. The two alternate for ``--rounds`` rounds (load from other jobs hits both
@@ -44,8 +44,8 @@ def main() -> None:
     from lerobot_env_dynagrasp.replay import make_replay_checkpoint
 
     from dynagrasp_data.collect.runner import CollectConfig, collect
-    from dynagrasp_data.eval.bases import LeRobotBase
     from dynagrasp_data.eval.loop import LoopConfig, run_episode
+    from dynagrasp_data.policies.lerobot import LeRobotPolicy
     from dynagrasp_data.sim import make_env
 
     torch.set_num_threads(1)
@@ -57,7 +57,7 @@ def main() -> None:
     register_third_party_plugins()
     env_cfg = make_env_config("dynagrasp", task=args.task)
     (vec,) = (v for suite in env_cfg.create_envs(n_envs=args.batch).values() for v in suite.values())
-    base = LeRobotBase(ckpt)
+    base = LeRobotPolicy(ckpt)
     policy = base.policy.policy
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)

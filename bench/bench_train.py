@@ -49,7 +49,7 @@ def build(work: Path, episodes: int) -> tuple[Path, Path]:
 
 
 def frames(root: Path) -> int:
-    from dynagrasp_data.cache.job import dataset_refs
+    from dynagrasp_data.datasets import dataset_refs
 
     return sum(r.frames for r in dataset_refs(root, TASKS))
 

@@ -9,6 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from cli.sim import bad_input, check_out
+from dynagrasp_data.policies import policy_help
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
@@ -21,7 +22,7 @@ def _tasks(selector: str) -> list[str]:
 
 
 def finetune_base(
-    vla: str = typer.Option(..., "--vla", help="base policy: smolvla, xvla, pi0, pi05, act, diffusion"),
+    vla: str = typer.Option(..., "--vla", help=policy_help(weights=True)),
     ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
     root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root"),
     task: str = typer.Option("all", "--task", help="all, a family, a task, or a comma-separated list"),
@@ -68,7 +69,7 @@ def finetune_base(
 
 
 def cache_chunks(
-    vla: str = typer.Option(..., "--vla", help="base policy (see `dynagrasp_data.cache.policies`)"),
+    vla: str = typer.Option(..., "--vla", help=policy_help(cacheable=True)),
     ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
     policy_path: str = typer.Option(None, "--policy-path", help="checkpoint dir or hub id (default checkpoints/...)"),
     root: Path = typer.Option(Path("data/dynagrasp"), "--root"),
@@ -83,8 +84,8 @@ def cache_chunks(
 ) -> None:
     """Run a frozen base policy once over every frame; cache its H=10 chunks in a Zarr store."""
     from dynagrasp_data.cache.job import CacheConfig, run_cache
-    from dynagrasp_data.cache.policies import ChunkShapeError, MissingCheckpointError
     from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
 
     check_out(out)
     try:

@@ -36,8 +36,9 @@ def collect(
     latency_steps: int = typer.Option(0, "--latency-steps", help="recovery: K hold steps before each chunk"),
 ) -> None:
     """Collect successful episodes into LeRobot datasets (resumable: run it again to continue)."""
+    from dynagrasp_data.collect.progress import RichProgress
     from dynagrasp_data.collect.recorder import DatasetError, check_root
-    from dynagrasp_data.collect.runner import CollectConfig, RichProgress, collect
+    from dynagrasp_data.collect.runner import CollectConfig, collect
     from dynagrasp_data.sim.tasks import select_tasks
 
     try:

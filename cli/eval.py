@@ -11,6 +11,7 @@ from rich.live import Live
 from rich.table import Table
 
 from cli.sim import bad_input, check_out
+from dynagrasp_data.policies import policy_help
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
@@ -88,7 +89,7 @@ class LiveTable:
 
 
 def eval_cmd(
-    vla: str = typer.Option(..., "--vla", help="base policy: act, diffusion, smolvla, xvla, pi0, pi05, reactive, expert, random"),
+    vla: str = typer.Option(..., "--vla", help=policy_help()),
     ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
     policy_path: str = typer.Option(None, "--policy-path", help="lerobot checkpoint dir or hub id (default checkpoints/...)"),
     checkpoints: Path = typer.Option(Path("checkpoints"), "--checkpoints", help="checkpoint root"),
@@ -117,8 +118,8 @@ def eval_cmd(
                                              help="evaluate a DynaWM trained on another base policy's chunks"),
 ) -> None:
     """Closed-loop evaluation of a frozen base policy, with or without DynaWM regenerating its chunks (resumable)."""
-    from dynagrasp_data.cache.policies import ChunkShapeError, MissingCheckpointError
     from dynagrasp_data.eval.job import EvalConfig, ResultsMismatchError, prepare_eval, run_eval
+    from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
     from dynagrasp_data.sim.tasks import select_tasks
 
     if out is not None:

@@ -9,13 +9,15 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from cli.sim import bad_input, check_out
+from dynagrasp_data.policies import policy_help
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
 
 
 def train(
-    vla: str = typer.Option(..., "--vla", help="the base policy whose cached chunks DynaWM conditions on"),
+    vla: str = typer.Option(..., "--vla", help="the base policy whose cached chunks DynaWM conditions on; "
+                            + policy_help(cacheable=True)),
     ckpt: str = typer.Option("coarse", "--ckpt", help="fine or coarse"),
     root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root (one dataset per task)"),
     task: str = typer.Option("all", "--task", help="all (every dataset under --root), a family, a task, or a list"),
@@ -135,8 +137,8 @@ def probe(
     """Linear probe: do DynaWM's visual tokens carry the target's position and velocity (vs the state alone)?"""
     import json
 
-    from dynagrasp_data.cache.job import dataset_refs
     from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.datasets import dataset_refs
     from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
     from dynagrasp_data.model.probe import FEATURES, TARGETS, collect, run_probe
     from dynagrasp_data.model.train import resolve_tasks

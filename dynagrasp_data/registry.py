@@ -30,6 +30,12 @@ class Registry[T]:
         self._items[name] = item
         return item
 
+    def remove(self, name: str) -> T:
+        """Unregister ``name`` (a test's own entry, say); ``UnknownNameError`` if it is not registered."""
+        item = self.get(name)
+        del self._items[name]
+        return item
+
     def get(self, name: str) -> T:
         try:
             return self._items[name]

@@ -60,7 +60,7 @@ def _recollect(ds: Path) -> str:
 def check_dataset(ds: str | Path, decode: bool = False, open_videos: bool = True) -> list[Problem]:
     """A LeRobot v3 task dataset as ``dynagrasp collect`` writes it: ``meta/info.json`` (fps, counts), the episodes
     table, every data file's parquet footer and row count, every video file present and non-empty (``open_videos``:
-    its header read and its frame count checked, ~50 ms a file; ``decode``: the last frame of each episode decoded
+    its header read and its frame count checked; ``decode``: the last frame of each episode decoded
     too), and our sidecar's episode count. An empty dataset (no episode yet) is intact."""
     import pyarrow.parquet as pq
 

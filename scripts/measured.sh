@@ -63,7 +63,7 @@ fi
 $dg train --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --cache "$W/caches/$tag.zarr" --size "$SIZE" \
   --variant "$VARIANT" --frame-stride "$STRIDE" --steps "$STEPS" --batch-size "$BATCH" --lr "$LR" --warmup-steps 200 \
   --val-every 750 --val-samples 512 --save-every 750 --keep-checkpoints 6 --closed-loop-every 1500 \
-  --closed-loop-episodes 3 --num-workers 1 --out "$run" ${resume:+"$resume"}
+  --closed-loop-episodes 10 --num-workers 0 --out "$run" ${resume:+"$resume"}
 for K in $LATENCIES; do
   stage "eval $tag, both arms, $EPISODES episodes per task, latency $K"
   $dg eval --vla "$VLA" --ckpt "$CKPT" --checkpoints "$W/checkpoints" --dynawm "$run" --also-base --task "$TASKS" \

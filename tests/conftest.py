@@ -2,21 +2,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from dynagrasp_data.sim.env import DynaGraspEnv  # noqa: E402
-
-HOLD = np.zeros(7)
-
-
-def teleport(env: DynaGraspEnv, obj: int, xyz, vel=(0.0, 0.0, 0.0)) -> None:
-    """Put object ``obj`` at ``xyz`` (upright, at rest unless ``vel``) and recompute derived quantities."""
-    q, dof = env.ids.object_qpos[obj], env.ids.object_dof[obj]
-    env.data.qpos[q : q + 7] = (*xyz, 1.0, 0.0, 0.0, 0.0)
-    env.data.qvel[dof : dof + 6] = (*vel, 0.0, 0.0, 0.0)
-    mujoco.mj_forward(env.model, env.data)
 
 
 @pytest.fixture(scope="session")

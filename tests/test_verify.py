@@ -9,8 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.cache.job import CacheConfig, dataset_refs, run_cache
+from dynagrasp_data.cache.job import CacheConfig, run_cache
 from dynagrasp_data.cache.store import ChunkStore
+from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.verify import DamagedError, check_chunk_store, check_dataset, check_frame_store, check_path
 
 TASKS = ["base-2", "speed-1"]

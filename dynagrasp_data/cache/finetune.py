@@ -26,45 +26,23 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
-from dynagrasp_data.cache.job import dataset_refs
-from dynagrasp_data.cache.policies import (
-    BASE_POLICIES,
-    check_ckpt_kind,
-    check_policy_path,
-    checkpoint_dir,
-    checkpoint_hash,
-)
+from dynagrasp_data.datasets import dataset_refs, repo_id
 from dynagrasp_data.features import ACTION
+from dynagrasp_data.files import write_json
+from dynagrasp_data.policies import POLICIES, check_ckpt_kind, check_policy_path, checkpoint_dir, checkpoint_hash
 
-#: Chunk settings per policy type so that every chunk has at least H = 10 steps (the chunk store's horizon).
-POLICY_FLAGS: dict[str, list[str]] = {
-    "act": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
-    "diffusion": ["--policy.n_obs_steps=1", "--policy.horizon=16", "--policy.n_action_steps=10",
-                  "--policy.drop_n_last_frames=6"],
-    "smolvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
-    "pi0": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
-    "pi05": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
-    "xvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.action_mode=auto"],
-}
-
-#: The knobs that decide a from-scratch policy's CPU cost, per lerobot policy type: FinetuneConfig field -> the
-#: lerobot-train flag it becomes. They land in the checkpoint's config.json (the policy resizes its own inputs), so
-#: caching and evaluation feed every checkpoint the same 256 px frames and the policy sees what it was trained on.
-#: Measured with lerobot-train on obstacle-2, batch 16, 2 cores: Diffusion at 96 px with U-Net 128/256/512 ~1.3 s a
-#: step, at its defaults (U-Net 512/1024/2048) ~7 s.
-#: The sampler decides the cost of every chunk at caching and evaluation time: Diffusion trained with DDPM samples
-#: with 100 denoising steps by default (1.55 s a chunk in the closed loop here); DDIM with 10 steps, on the same
-#: trained weights (both schedulers noise the training samples alike), ~6x cheaper (docs/results.md, session 8).
-COST_KNOBS: dict[str, dict[str, str]] = {
-    "diffusion": {"resize": "--policy.resize_shape=[{v},{v}]", "down_dims": "--policy.down_dims=[{v}]",
-                  "sampler": "--policy.noise_scheduler_type={v}", "inference_steps": "--policy.num_inference_steps={v}"},
-}
 SAMPLERS = ("DDPM", "DDIM")  # lerobot 0.6.1's Diffusion noise_scheduler_type values
 
 
 @dataclass
 class FinetuneConfig:
+    """One ``dynagrasp finetune-base`` run. The CLI has one flag per field with the same default (``--task`` sets
+    ``tasks``, ``--imagenet-backbone`` ``imagenet_backbone``), except the fields in ``INTERNAL``, which only the
+    library sets (``extra_args``: lerobot-train flags appended as they are, for tests and scripts)."""
+
+    INTERNAL: ClassVar[tuple[str, ...]] = ("extra_args",)
     vla: str
     ckpt: str
     root: Path = Path("data/dynagrasp")
@@ -92,10 +70,11 @@ class FinetuneConfig:
     eval_max_steps: int | None = None  # episode length of those evaluations (None: each task's own)
 
     def __post_init__(self) -> None:
-        spec = BASE_POLICIES.get(self.vla)
+        spec = POLICIES.get(self.vla)
         check_ckpt_kind(self.ckpt)
-        if spec.kind != "lerobot":
-            raise ValueError(f"{self.vla!r} is a privileged diagnostic policy with no weights to fine-tune")
+        if not spec.weights:
+            raise ValueError(f"{self.vla!r} has no weights to fine-tune (policies that do: "
+                             f"{', '.join(n for n in POLICIES.names() if POLICIES.get(n).weights)})")
         if self.batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.steps is not None and self.steps <= 0:
@@ -114,10 +93,9 @@ class FinetuneConfig:
         check_device(self.device)
         if self.policy_path is not None:
             check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
-        knobs = COST_KNOBS.get(spec.lerobot_type or "", {})
         for name in ("resize", "down_dims", "sampler", "inference_steps"):
-            if getattr(self, name) is not None and name not in knobs:
-                have = [t for t, k in COST_KNOBS.items() if name in k]
+            if getattr(self, name) is not None and name not in spec.cost_knobs:
+                have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
                 raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
                                  f"policies that take it: {', '.join(have)}")
         if self.resize is not None and not 16 <= self.resize <= 256:
@@ -137,7 +115,7 @@ class FinetuneConfig:
 
     @property
     def budget_epochs(self) -> float:
-        spec = BASE_POLICIES.get(self.vla)
+        spec = POLICIES.get(self.vla)
         if self.epochs is not None:
             return self.epochs
         return spec.coarse_epochs if self.ckpt == "coarse" else spec.fine_epochs
@@ -151,7 +129,7 @@ def _content(ref) -> dict:
 def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
     """(repo_id, root) of one dataset holding ``tasks``: the task's own for one, an aggregate for several."""
     if len(tasks) == 1:
-        return f"dynagrasp/{tasks[0]}", root / tasks[0]
+        return repo_id(tasks[0]), root / tasks[0]
     from lerobot.datasets.aggregate import aggregate_datasets
 
     refs = dataset_refs(root, tasks)
@@ -165,15 +143,15 @@ def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
         tmp = target.with_name(f".{key}.tmp")
         if tmp.exists():
             shutil.rmtree(tmp)
-        aggregate_datasets([f"dynagrasp/{t}" for t in tasks], f"dynagrasp/merged-{key}",
+        aggregate_datasets([repo_id(t) for t in tasks], repo_id(f"merged-{key}"),
                            roots=[root / t for t in tasks], aggr_root=tmp)
         tmp.rename(target)
         (target / "meta" / "dynagrasp_merged.json").write_text(json.dumps({"tasks": tasks}, indent=2))
-    return f"dynagrasp/merged-{key}", target
+    return repo_id(f"merged-{key}"), target
 
 
 def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, steps: int, run_dir: Path) -> list[str]:
-    spec = BASE_POLICIES.get(cfg.vla)
+    spec = POLICIES.get(cfg.vla)
     cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
     if spec.base_checkpoint:
         cmd.append(f"--policy.path={spec.base_checkpoint}")
@@ -184,13 +162,13 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
         f"--batch_size={cfg.batch_size}", f"--output_dir={run_dir}", "--policy.push_to_hub=false",
         "--wandb.enable=false", f"--policy.device={cfg.device}", f"--save_freq={min(steps, cfg.save_every or steps)}",
         f"--log_freq={max(1, min(100, steps // 10))}", f"--num_workers={cfg.num_workers}",
-        *POLICY_FLAGS.get(spec.lerobot_type, []),
+        *spec.train_flags,
     ]
     if spec.lerobot_type in ("act", "diffusion") and not cfg.imagenet_backbone:
         cmd.append("--policy.pretrained_backbone_weights=null")
         if spec.lerobot_type == "diffusion":  # BatchNorm -> GroupNorm: lerobot's advice for a ResNet from scratch
             cmd.append("--policy.use_group_norm=true")
-    knobs = COST_KNOBS.get(spec.lerobot_type or "", {})
+    knobs = spec.cost_knobs
     if cfg.resize is not None:
         cmd.append(knobs["resize"].format(v=cfg.resize))
     if cfg.down_dims is not None:
@@ -230,7 +208,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
             (model_dir / "HUB_ID").write_text(cfg.policy_path)
             record = {"registered_from": cfg.policy_path, "hub": True}
         record.update({"vla": cfg.vla, "ckpt": cfg.ckpt, "hash": checkpoint_hash(model_dir)})
-        (dest / "training_record.json").write_text(json.dumps(record, indent=2))
+        write_json(dest / "training_record.json", record)
         return model_dir
 
     tasks = cfg.tasks or select_tasks("all")
@@ -245,7 +223,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     setting_file = dest / SETTING_FILE
     resume = _resume_checkpoint(run_dir, setting_file, cmd, setting, steps)
     # written before lerobot-train starts, so that a run killed at any point is checked against it when resumed
-    setting_file.write_text(json.dumps(setting, indent=2))
+    write_json(setting_file, setting)
     if resume is None:
         if run_dir.exists():  # a run killed before its first checkpoint: nothing in it to keep
             shutil.rmtree(run_dir)
@@ -284,7 +262,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         "last_loss": float(losses[-1]) if losses else None,
         "hash": checkpoint_hash(model_dir), "action_key": ACTION, "resumed_from_step": resumed_from,
     }
-    (dest / "training_record.json").write_text(json.dumps(record, indent=2))
+    write_json(dest / "training_record.json", record)
     return model_dir
 
 
@@ -347,29 +325,3 @@ def _offline_env() -> dict[str, str]:
     env.setdefault("WANDB_MODE", "disabled")
     return env
 
-
-def init_act_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
-    """Save an *untrained* ACT (random weights, ResNet-18 from scratch, lerobot's layout) to ``out``: a real lerobot
-    policy for smoke runs, benchmarks and tests with no training. ``stats``: a dataset directory (its normalisation
-    stats are used) or a stats dict. ``config`` overrides ACTConfig fields (e.g. ``dim_model=32`` for a tiny one)."""
-    import torch
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from dynagrasp_data.features import CAMERAS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_DIM
-
-    if not isinstance(stats, dict):
-        stats = LeRobotDatasetMetadata(f"dynagrasp/{Path(stats).name}", root=Path(stats)).stats
-    feats = {OBS_IMAGES[c]: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for c in CAMERAS}
-    feats[OBS_STATE] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
-    settings = {"chunk_size": 10, "n_action_steps": 10, "pretrained_backbone_weights": None, "device": "cpu", **config}
-    cfg = ACTConfig(input_features=feats, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))}, **settings)
-    torch.manual_seed(seed)
-    policy = ACTPolicy(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return Path(out)

@@ -1,10 +1,11 @@
 """The frame cache: every dataset frame's three views decoded once, resized to the model's input size, in Zarr v3.
 
 Training DynaWM from video decodes 15 frames (3 views x 5) per sample, again at every epoch; on a CPU that caps the
-loader at ~30 samples/s. ``dynagrasp cache-frames --size S`` decodes each dataset's videos once, sequentially (one
-decoder per video file, frames in order), resizes every frame to S x S with the video encoder's own resize
-(:func:`dynagrasp_data.model.video.resize_uint8`, so a cached frame is bit for bit what the encoder makes of the
-decoded one), and stores it; ``train`` then reads 5-frame windows with no decoding.
+loader far below what the ``cpu`` model trains at (docs/results.md, "The fast path"). ``dynagrasp cache-frames
+--size S`` decodes each dataset's videos once, sequentially (one decoder per video file, frames in order), resizes
+every frame to S x S with the video encoder's own resize (:func:`dynagrasp_data.model.video.resize_uint8`, so a
+cached frame is bit for bit what the encoder makes of the decoded one), and stores it; ``train`` then reads 5-frame
+windows with no decoding.
 
 Schema (checked by :meth:`FrameStore.open`; a mismatch raises :class:`StoreSchemaError` naming what is wrong)::
 
@@ -25,8 +26,8 @@ Layout (``compression``, attribute of the store, chosen at creation with ``cache
 - ``none`` (default): raw uint8 chunks of ``RAW_FRAMES_PER_CHUNK`` (256) frames, no codec but Zarr's ``bytes``, every
   chunk written (also all-zero ones). A raw chunk file is the C-order array itself, so ``train`` reads a frame with one
   ``pread`` of its ``K * 3 * S * S`` bytes at a computed offset (:class:`_RawFrames`): a batch of stride-3 windows
-  loads at ~4,600 samples/s in one process, against ~440 through Zarr's decoder pipeline (zstd below, same batches,
-  same machine), because Zarr's cost per chunk (~0.2-0.5 ms of Python and asyncio) dominates reads of 147 KB.
+  loads about ten times faster than through Zarr's decoder pipeline (zstd below, same batches; docs/results.md,
+  "The fast path, second round"), because Zarr's Python and asyncio cost per chunk dominates reads of 147 KB.
   Costs the disk: S * S * 9 bytes per frame (147 KB at 128 px, ~7 GB for Base + Speed).
 - ``zstd``: Zarr chunks of ``FRAMES_PER_CHUNK`` (4) frames, zstd, inside shards of ``FRAMES_PER_SHARD`` frames;
   about 5x smaller, read through Zarr (the windows of a batch in one call per dataset), ~10x slower to read.
@@ -63,6 +64,7 @@ from dynagrasp_data.cache.store import (
     provenance_diff,
     rebuild_command,
 )
+from dynagrasp_data.datasets import repo_id
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
 
 FORMAT = "dynagrasp-frames/1"
@@ -93,7 +95,7 @@ def resize_frames(frames: np.ndarray | Any, size: int) -> np.ndarray:
 class FrameStore:
     def __init__(self, group: zarr.Group, path: Path):
         self.group, self.path = group, path
-        self._arrays: dict[str, Any] = {}  # dataset name -> its frames array (a group lookup costs ~1 ms)
+        self._arrays: dict[str, Any] = {}  # dataset name -> its frames array (a group lookup is slow next to a frame read)
         self._raw: dict[str, _RawFrames] = {}  # dataset name -> its direct reader (raw layout, read-only stores)
 
     # ------------------------------------------------------------------ create / open
@@ -350,7 +352,7 @@ class EpisodeDecoder:
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
         self.root = Path(ref.root)
-        self.meta = LeRobotDatasetMetadata(f"dynagrasp/{ref.name}", root=self.root)
+        self.meta = LeRobotDatasetMetadata(repo_id(ref.name), root=self.root)
         if int(self.meta.fps) != FPS:
             raise StoreMismatchError(f"{self.root}: fps {self.meta.fps} in meta/info.json, expected {FPS}")
         self._decoders: dict[Path, Any] = {}
@@ -409,13 +411,16 @@ def _worker(args: tuple[str, DatasetRef]) -> tuple[str, int]:
 
 @dataclass
 class FramesConfig:
+    """One ``dynagrasp cache-frames`` run. The CLI has one flag per field with the same default (``--task`` sets
+    ``tasks``)."""
+
     size: int
     root: Path = Path("data/dynagrasp")
     tasks: list[str] = field(default_factory=list)
     out: Path = Path("caches")  # a directory (frames-<S>px.zarr inside) or a path ending in .zarr
     workers: int = 1
     overwrite: bool = False
-    compression: str = "none"  # COMPRESSIONS: "none" reads ~10x faster, "zstd" is ~5x smaller on disk
+    compression: str = "none"  # COMPRESSIONS: "none" reads faster, "zstd" is smaller on disk
 
     def __post_init__(self) -> None:
         self.root, self.out = Path(self.root), Path(self.out)
@@ -447,7 +452,7 @@ def _disk_bytes(path: Path) -> int:
 
 def run_cache_frames(cfg: FramesConfig, progress: Callable[[int, int], None] | None = None) -> FramesResult:
     """Fill (or bring up to date) the frame cache of ``cfg``; ``progress(done_frames, total_frames)``."""
-    from dynagrasp_data.cache.job import dataset_refs
+    from dynagrasp_data.datasets import dataset_refs
     from dynagrasp_data.sim.tasks import select_tasks
 
     t0 = time.perf_counter()

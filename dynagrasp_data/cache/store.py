@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,10 +38,11 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
-from dynagrasp_data.features import ACTION_DIM, ACTION_NAMES
+from dynagrasp_data.datasets import DatasetRef
+from dynagrasp_data.features import ACTION_DIM, ACTION_NAMES, HORIZON
+from dynagrasp_data.settings import setting_diff
 
 SCHEMA_VERSION = 1
-HORIZON = 10
 ROWS_PER_CHUNK = 64
 ROWS_PER_SHARD = 2048
 
@@ -55,39 +55,17 @@ class StoreMismatchError(ValueError):
     """A store's provenance differs from what the caller expects (other checkpoint or datasets)."""
 
 
-@dataclass(frozen=True)
-class DatasetRef:
-    """One source dataset as the store records it."""
-
-    name: str
-    root: str
-    fingerprint: str
-    episode_lengths: tuple[int, ...]
-
-    @property
-    def frames(self) -> int:
-        return int(sum(self.episode_lengths))
-
-    def to_json(self) -> dict[str, Any]:
-        return {"name": self.name, "root": self.root, "fingerprint": self.fingerprint,
-                "episodes": len(self.episode_lengths), "frames": self.frames}
-
-
 def provenance_diff(have: dict[str, Any], want: dict[str, Any]) -> list[str]:
     """Human-readable differences in the fields that decide whether a cache is still valid."""
-    out = []
-    hp, wp = have.get("policy", {}), want.get("policy", {})
-    for k in ("name", "ckpt", "type", "hash"):
-        if hp.get(k) != wp.get(k):
-            out.append(f"policy {k}: store has {hp.get(k)!r}, expected {wp.get(k)!r}")
+    out = setting_diff(have.get("policy", {}), want.get("policy", {}), ("name", "ckpt", "type", "hash"),
+                       have_name="store has", want_name="expected", prefix="policy ")
     hd = {d["name"]: d for d in have.get("datasets", [])}
     wd = {d["name"]: d for d in want.get("datasets", [])}
     if list(hd) != list(wd):
         out.append(f"datasets: store has {list(hd)}, expected {list(wd)}")
     for name in set(hd) & set(wd):
-        for k in ("fingerprint", "episodes", "frames"):
-            if hd[name].get(k) != wd[name].get(k):
-                out.append(f"dataset {name} {k}: store has {hd[name].get(k)!r}, expected {wd[name].get(k)!r}")
+        out += setting_diff(hd[name], wd[name], ("fingerprint", "episodes", "frames"), have_name="store has",
+                            want_name="expected", prefix=f"dataset {name} ")
     if have.get("horizon", HORIZON) != want.get("horizon", HORIZON):
         out.append(f"horizon: store has {have.get('horizon')}, expected {want.get('horizon')}")
     return out

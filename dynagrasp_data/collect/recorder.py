@@ -61,11 +61,12 @@ from typing import Any
 
 import numpy as np
 
+from dynagrasp_data.datasets import SIDECAR, repo_id
 from dynagrasp_data.features import ACTION, ACTION_NAMES, CAMERAS, FPS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_NAMES
+from dynagrasp_data.files import fsync_dir, write_json
+from dynagrasp_data.settings import setting_diff
 
 FORMAT_VERSION = 1
-REPO_PREFIX = "dynagrasp"
-SIDECAR = "meta/dynagrasp.json"
 JOURNAL = "meta/dynagrasp_journal"
 #: The files a resumed lerobot writer rewrites in place (everything else it only adds).
 REWRITTEN = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
@@ -74,10 +75,6 @@ VCODECS = ("h264", "av1")
 
 class DatasetError(ValueError):
     """A root or dataset that cannot be written as asked (bad path, other features, other codec, not ours)."""
-
-
-def repo_id_for(task: str) -> str:
-    return f"{REPO_PREFIX}/{task}"
 
 
 def dataset_features() -> dict[str, dict]:
@@ -104,12 +101,8 @@ def feature_mismatch(existing: dict[str, dict]) -> list[str]:
     out = [f"missing feature {k!r}" for k in want if k not in have]
     out += [f"unexpected feature {k!r}" for k in have if k not in want]
     for k in want.keys() & have.keys():
-        for attr in ("dtype", "shape", "names"):
-            a, b = want[k][attr], have[k].get(attr)
-            if attr == "shape":
-                a, b = tuple(a), tuple(b or ())
-            if a != b:
-                out.append(f"{k}: {attr} is {b!r}, expected {a!r}")
+        w, h = {**want[k], "shape": tuple(want[k]["shape"])}, {**have[k], "shape": tuple(have[k].get("shape") or ())}
+        out += setting_diff(h, w, ("dtype", "shape", "names"), have_name="is", want_name="expected", prefix=f"{k} ")
     return sorted(out)
 
 
@@ -151,11 +144,11 @@ class WriterConfig:
 
     ``commit_every_s``: a session is committed (finalized, sidecar written) once this many seconds have passed
     since it opened, after the episode in hand; 0 commits after every episode. It bounds what a SIGKILL can
-    cost (the uncommitted episodes are simulated again on resume); each commit costs ~0.2 s.
+    cost (the uncommitted episodes are simulated again on resume); each commit costs a fraction of a second.
     ``stats_stride``: lerobot's streaming encoder computes per-frame image statistics (for normalization) on
-    every pixel of a 256x256 frame (~5.5 ms per camera frame, 10x the encode itself); lerobot subsamples images
+    every pixel of a 256x256 frame (several times the cost of encoding it); lerobot subsamples images
     of 300 px and more for the same statistics, and we subsample ours on a ``stats_stride`` grid (16: 16x16
-    pixels per frame, 0.27 ms; over a task's ~8K frames that is ~2M pixels per camera, plenty for per-channel
+    pixels per frame; over a task's ~8K frames that is ~2M pixels per camera, plenty for per-channel
     mean/std/quantiles used to normalize). 1 keeps lerobot's full-frame computation.
     """
 
@@ -218,24 +211,6 @@ def _quiet_writer() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- files
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _listing(root: Path) -> dict[str, list[int]]:
     """Every file under ``root`` except our own, as ``relpath -> [size, mtime_ns]``."""
     out = {}
@@ -322,7 +297,7 @@ class TaskStore:
 
         tmp = root / f".{task}.creating-{uuid.uuid4().hex[:8]}"
         ds = LeRobotDataset.create(
-            repo_id_for(task),
+            repo_id(task),
             fps=FPS,
             features=dataset_features(),
             root=tmp,
@@ -334,16 +309,16 @@ class TaskStore:
             "format": FORMAT_VERSION,
             "task": task,
             "family": family,
-            "repo_id": repo_id_for(task),
+            "repo_id": repo_id(task),
             "vcodec": writer.vcodec,
             "seed_ranges": seed_ranges,
             "session": None,
             "episodes": [],
             "failed": [],
         }
-        _write_json_atomic(tmp / SIDECAR, sidecar)
+        write_json(tmp / SIDECAR, sidecar, indent=1)
         os.replace(tmp, root / task)
-        _fsync_dir(root)
+        fsync_dir(root)
 
     def _check_and_recover(self) -> None:
         path = self.path
@@ -486,7 +461,7 @@ class TaskStore:
             if self._pending_failed:  # failures alone: no lerobot files change, the sidecar is enough
                 self.sidecar["failed"] += self._pending_failed
                 self._pending_failed = []
-                _write_json_atomic(self.path / SIDECAR, self.sidecar)
+                write_json(self.path / SIDECAR, self.sidecar, indent=1)
             return
         self._ds.finalize()
         self._ds = None
@@ -497,7 +472,7 @@ class TaskStore:
         self.sidecar["episodes"] += self._pending
         self.sidecar["failed"] += self._pending_failed
         self.sidecar["session"] = self._session
-        _write_json_atomic(self.path / SIDECAR, self.sidecar)  # <- the commit point
+        write_json(self.path / SIDECAR, self.sidecar, indent=1)  # <- the commit point
         # Retire the journal atomically (a kill inside rmtree would leave a journal without journal.json):
         # the renamed directory matches JOURNAL.tmp*, which the next open deletes.
         retired = self.path / f"{JOURNAL}.tmp-done{os.getpid()}"
@@ -522,11 +497,11 @@ class TaskStore:
         for rel in REWRITTEN:
             if (self.path / rel).is_file():
                 shutil.copyfile(self.path / rel, tmp / "snapshot" / Path(rel).name)
-        _write_json_atomic(tmp / "journal.json", {"session": self._session, "files": _listing(self.path)})
+        write_json(tmp / "journal.json", {"session": self._session, "files": _listing(self.path)}, indent=1)
         os.replace(tmp, self.path / JOURNAL)
-        _fsync_dir(self.path / "meta")
+        fsync_dir(self.path / "meta")
         self._ds = LeRobotDataset.resume(
-            repo_id_for(self.task),
+            repo_id(self.task),
             root=self.path,
             streaming_encoding=True,
             rgb_encoder=self.writer.rgb_encoder(),
@@ -621,5 +596,4 @@ __all__ = [
     "dataset_features",
     "episode_summary",
     "load_training_set",
-    "repo_id_for",
 ]

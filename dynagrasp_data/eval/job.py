@@ -1,13 +1,13 @@
 """``dynagrasp eval``: tasks x episodes of one base policy, with or without DynaWM, in parallel and resumable.
 
 Episodes. Episode ``i`` of every task uses seed ``seed_start + i`` from the evaluation range ``EVAL_SEEDS``
-(disjoint from the collection and validation ranges, :mod:`dynagrasp_data.collect.runner`), and both arms (the
+(disjoint from the collection and validation ranges, :mod:`dynagrasp_data.seeds`), and both arms (the
 frozen base alone, ``base``, and base + DynaWM, ``dynawm``) use the same seeds, so they face the same draws.
 ``also_base`` runs both arms in one job; otherwise a job with ``dynawm`` runs the DynaWM arm and one without runs
 the base arm, and ``dynagrasp report`` pairs them.
 
 Determinism. An episode is a function of its seed: the env is reset from it, the base policy and DynaWM's flow noise
-are re-seeded from it (:mod:`dynagrasp_data.eval.bases`, :class:`~dynagrasp_data.eval.loop.Regenerator`), and every
+are re-seeded from it (:mod:`dynagrasp_data.policies`, :class:`~dynagrasp_data.eval.loop.Regenerator`), and every
 process runs torch on ``torch_threads`` threads (default 1; kernels may sum in another order on another thread
 count). So ``workers=N`` gives the records ``workers=1`` gives, timings aside; parallelism comes from ``workers``,
 spawned processes (each loads the base policy and DynaWM once, and keeps the environments of its last two tasks).
@@ -31,10 +31,9 @@ results directory this way; ``summary.json`` covers every record in it.
 
 from __future__ import annotations
 
+import contextlib
 import json
-import multiprocessing as mp
 import os
-import queue
 import shutil
 import signal
 import time
@@ -47,11 +46,12 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data import __version__
-from dynagrasp_data.cache.policies import check_ckpt_kind, short_hash
-from dynagrasp_data.collect.runner import EVAL_SEEDS, SEED_RANGES, VALIDATION_SEEDS
-from dynagrasp_data.eval.bases import EVAL_BASES, BaseRef, resolve_base
 from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConfig, Regenerator, run_episode
-from dynagrasp_data.features import CAMERAS, FPS
+from dynagrasp_data.files import write_json
+from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
+from dynagrasp_data.seeds import EVAL_SEEDS, SEED_RANGES, VALIDATION_SEEDS
+from dynagrasp_data.settings import setting_diff
+from dynagrasp_data.sim.media import RolloutVideo
 
 SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
 SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
@@ -67,7 +67,8 @@ class ResultsMismatchError(ValueError):
 
 @dataclass
 class EvalConfig:
-    """One ``dynagrasp eval`` run; the CLI maps its flags onto these fields one to one."""
+    """One ``dynagrasp eval`` run. The CLI has one flag per field with the same default (``--task`` sets ``tasks``,
+    ``--checkpoints`` ``checkpoint_root``)."""
 
     vla: str
     ckpt: str = "coarse"
@@ -99,7 +100,7 @@ class EvalConfig:
     def __post_init__(self) -> None:
         from dynagrasp_data.sim.tasks import get_task, task_names
 
-        EVAL_BASES.get(self.vla)  # UnknownNameError with suggestions
+        POLICIES.get(self.vla)  # UnknownNameError with suggestions
         check_ckpt_kind(self.ckpt)
         self.tasks = list(self.tasks) or task_names()
         for t in self.tasks:
@@ -160,7 +161,7 @@ class EvalConfig:
 class EvalPlan:
     """What every process needs: resolved checkpoints (paths and hashes) and the loop; picklable."""
 
-    base: BaseRef
+    base: PolicyRef
     dynawm: DynaWMRef | None
     loop: LoopConfig
     arms: tuple[str, ...]
@@ -187,7 +188,7 @@ class EvalPlan:
 def prepare_eval(cfg: EvalConfig) -> EvalPlan:
     """Resolve the base checkpoint and DynaWM (``MissingCheckpointError`` / ``MissingDynaWMError`` / ``ValueError``
     saying what is wrong) without loading weights."""
-    base = resolve_base(cfg.vla, cfg.ckpt, cfg.policy_path, cfg.checkpoint_root)
+    base = resolve_policy(cfg.vla, cfg.ckpt, cfg.policy_path, cfg.checkpoint_root)
     dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps, cfg.sampling, cfg.gripper) if cfg.dynawm is not None else None
     if dynawm is None and cfg.flow_steps is not None:
         raise ValueError("flow_steps is a DynaWM setting; pass --dynawm too")
@@ -199,73 +200,6 @@ def prepare_eval(cfg: EvalConfig) -> EvalPlan:
                              "DynaWM's weights are per base policy (pass --allow-base-mismatch to evaluate it anyway)")
     loop = LoopConfig(n_action_steps=cfg.n_action_steps, latency_steps=cfg.latency_steps)
     return EvalPlan(base, dynawm, loop, cfg.arms, cfg.max_steps, cfg.torch_threads, cfg.out, cfg.device)
-
-
-# ---------------------------------------------------------------------------------------------- videos
-def tile(obs: dict) -> np.ndarray:
-    return np.concatenate([obs["pixels"][c] for c in CAMERAS], axis=1)  # (256, 768, 3)
-
-
-def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.45) -> None:
-    import cv2
-
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
-
-
-class RolloutVideo:
-    """An H.264 MP4 written frame by frame (nothing buffered), finished with an end card marking the outcome."""
-
-    END_FRAMES = 20
-    BORDER = 8
-
-    def __init__(self, path: Path, title: str):
-        import av
-
-        self.final_stem = path.with_suffix("")
-        self.path = path.with_name(path.stem + "-running.mp4")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.title = title
-        self.container = av.open(str(self.path), "w", format="mp4")
-        self.stream = self.container.add_stream("libx264", rate=FPS)
-        self.stream.pix_fmt = "yuv420p"
-        self.stream.options = {"preset": "veryfast", "crf": "23"}
-        self.last: np.ndarray | None = None
-        self.n = 0
-
-    def _write(self, img: np.ndarray) -> None:
-        import av
-
-        if self.n == 0:
-            self.stream.height, self.stream.width = img.shape[:2]
-        for packet in self.stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-            self.container.mux(packet)
-        self.n += 1
-
-    def add(self, obs: dict, info: dict) -> None:
-        img = tile(obs).copy()
-        _text(img, f"{self.title}  step {info['step']}", (6, 16))
-        self.last = img
-        self._write(img)
-
-    def finish(self, success: bool) -> Path:
-        card = self.last.copy()
-        color = (0, 200, 0) if success else (220, 0, 0)
-        b = self.BORDER
-        card[:b], card[-b:], card[:, :b], card[:, -b:] = color, color, color, color
-        _text(card, "SUCCESS" if success else "FAILURE", (card.shape[1] // 2 - 60, card.shape[0] // 2), 1.0)
-        for _ in range(self.END_FRAMES):
-            self._write(card)
-        for packet in self.stream.encode():
-            self.container.mux(packet)
-        self.container.close()
-        final = self.final_stem.with_name(self.final_stem.name + ("-success.mp4" if success else "-failure.mp4"))
-        self.path.replace(final)
-        return final
-
-    def abort(self) -> None:
-        self.container.close()
-        self.path.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------------------------------------- episodes
@@ -335,12 +269,13 @@ class EpisodeRunner:
         self.envs.clear()
 
 
-def _worker_main(plan: EvalPlan, jobs, results, parent_pid: int) -> None:
-    """An episode process: :class:`Job` in, ``("ok", result)`` or ``("error", job, traceback)`` out; None ends it."""
+def eval_worker(jobs, results, plan: EvalPlan) -> None:
+    """An episode process of :class:`~dynagrasp_data.collect.workers.WorkerPool`: :class:`Job` in,
+    ``("done", job, result)`` or ``("error", job, traceback)`` out (job None: its start-up failed); None ends it."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software rasterizer on one core per worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's: it stops the workers
-    job = None
+    job = runner = None
     try:
         import torch
 
@@ -348,18 +283,21 @@ def _worker_main(plan: EvalPlan, jobs, results, parent_pid: int) -> None:
         runner = EpisodeRunner(plan)
         while True:
             try:
-                job = jobs.get(timeout=1.0)
-            except queue.Empty:
-                if os.getppid() != parent_pid:
-                    results.cancel_join_thread()  # nobody will read what is still buffered: do not wait for it
-                    return
-                continue
-            if job is None:  # returning flushes the results put so far (the queue's feeder thread is joined)
-                runner.close()
+                job = jobs.recv()
+            except EOFError:
+                return  # the parent is gone
+            if job is None:
                 return
-            results.put(("ok", runner.run(job)))
+            try:
+                results.send(("done", job, runner.run(job)))
+            except OSError:
+                return  # the parent is gone
     except Exception:
-        results.put(("error", job, traceback.format_exc()))
+        with contextlib.suppress(OSError):
+            results.send(("error", job, traceback.format_exc()))
+    finally:
+        if runner is not None:
+            runner.close()
 
 
 # ---------------------------------------------------------------------------------------------- progress
@@ -424,9 +362,9 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
     if cfg_file.is_file():
         old = json.loads(cfg_file.read_text())
         there, now = _identity(old["setting"]), _identity(plan.setting())
-        diff = [k for k in set(there) | set(now) if there.get(k) != now.get(k)]
+        diff = setting_diff(there, now)
         if diff:
-            what = ", ".join(f"{k}: {there.get(k)!r} there, {now.get(k)!r} now" for k in sorted(diff))
+            what = ", ".join(diff)
             raise ResultsMismatchError(f"{out} holds results of another setting ({what}); pass --overwrite or another --out")
         tasks = list(dict.fromkeys([*old["tasks"], *cfg.tasks]))
         episodes = max(old["episodes"], cfg.episodes)
@@ -438,7 +376,7 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
         "seed_ranges": SEED_RANGES, "workers": cfg.workers, "videos": cfg.videos, "code_version": __version__,
         "updated": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    cfg_file.write_text(json.dumps(meta, indent=2))
+    write_json(cfg_file, meta)
     return _read_records(out / "episodes.jsonl")
 
 
@@ -514,7 +452,7 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, progress: NullProgre
     tmp.replace(results_file)
     config = json.loads((cfg.out / "config.json").read_text())
     summary = _summary(plan, records, config)
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(cfg.out / "summary.json", summary)
     return EvalOutcome(cfg.out, records, summary, len(records) - len(done), time.perf_counter() - t0, stopped)
 
 
@@ -535,47 +473,27 @@ def _run_serial(plan: EvalPlan, jobs: list[Job], consume: Callable[[dict], None]
 
 
 def _run_parallel(plan: EvalPlan, jobs: list[Job], workers: int, consume: Callable[[dict], None]) -> None:
-    """``workers`` spawned processes take jobs in order from one queue; results are consumed as they come."""
-    ctx = mp.get_context("spawn")
-    job_q, result_q = ctx.Queue(), ctx.Queue()
-    procs = [ctx.Process(target=_worker_main, args=(plan, job_q, result_q, os.getpid()), daemon=True, name=f"eval-{i}")
-             for i in range(workers)]
-    for p in procs:
-        p.start()
-    for j in jobs:
-        job_q.put(j)
-    for _ in procs:
-        job_q.put(None)
-    remaining = len(jobs)
+    """``workers`` spawned processes (the collection's pool: a worker that dies is replaced and its episode rerun)
+    take the jobs in order, one at a time each; results are consumed as they come."""
+    from dynagrasp_data.collect.workers import WorkerPool
+
+    pending, remaining = list(jobs), len(jobs)
+    pool = WorkerPool(workers, eval_worker, (plan,), per_worker=1, name="eval")
     try:
         while remaining:
-            try:
-                msg = result_q.get(timeout=1.0)
-            except queue.Empty:
-                dead = [p for p in procs if not p.is_alive() and p.exitcode != 0]
-                if dead:
-                    raise RuntimeError(f"evaluation worker {dead[0].name} died (exit code {dead[0].exitcode})") from None
-                if any(p.is_alive() for p in procs):
-                    continue
-                try:  # every worker has ended: what they put is in the pipe (or something was lost)
-                    msg = result_q.get(timeout=5.0)
-                except queue.Empty:
-                    raise RuntimeError(f"the evaluation workers ended with {remaining} episodes unreported") from None
+            while pending and pool.free_slots > 0:
+                pool.submit(pending.pop(0))
+            msg = pool.get(timeout=1.0)
+            if msg is None:
+                continue
             if msg[0] == "error":
                 _, job, tb = msg
                 where = f"{job.arm} {job.task} seed {job.seed}" if job is not None else "start-up"
                 raise RuntimeError(f"an evaluation worker failed ({where}):\n{tb}")
-            consume(msg[1])
+            consume(msg[2])
             remaining -= 1
     finally:
-        for p in procs:
-            p.join(timeout=0 if remaining else 5.0)
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=5.0)
-        job_q.close()
-        job_q.cancel_join_thread()
-        result_q.close()
+        pool.close()
 
 
 def comparable(record: dict) -> dict:

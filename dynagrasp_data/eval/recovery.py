@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dynagrasp_data.eval.bases import BaseRef, resolve_base
 from dynagrasp_data.eval.loop import DynaWMRef, FrameHistory, LoopConfig, Regenerator, next_plan
+from dynagrasp_data.policies import PolicyRef, resolve_policy
 
 TAKEOVER_STREAM = 0x7A4E  # second word of the per-seed generator that draws T
 
@@ -33,7 +33,7 @@ TAKEOVER_STREAM = 0x7A4E  # second word of the per-seed generator that draws T
 class RecoverySpec:
     """What a simulation process needs to build the takeover policy (picklable, resolved in the main process)."""
 
-    base: BaseRef
+    base: PolicyRef
     dynawm: DynaWMRef
     takeover_min: int
     takeover_max: int
@@ -51,7 +51,7 @@ class RecoverySpec:
         if not 1 <= lo <= hi:
             raise ValueError(f"--takeover must be LO:HI with 1 <= LO <= HI control steps, got {lo}:{hi}")
         LoopConfig(n_action_steps=n_action_steps, latency_steps=latency_steps)  # validates both
-        base = resolve_base(vla, ckpt, policy_path, checkpoint_root)
+        base = resolve_policy(vla, ckpt, policy_path, checkpoint_root)
         ref = DynaWMRef.resolve(dynawm)
         t = ref.trained_on
         if t is not None and (t["name"], t["ckpt"], t["hash"]) != (base.vla, base.ckpt, base.hash):

@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
-from dynagrasp_data.cache.policies import short_hash
+from dynagrasp_data.files import write_json
+from dynagrasp_data.policies import short_hash
 from dynagrasp_data.sim.tasks.spec import FAMILIES
 
 CKPT_LABEL = {"fine": "Fine-tuned", "coarse": "Coarse-tuned"}
@@ -214,9 +215,9 @@ MAIN_VARIANTS = ("residual", "full")
 
 
 def _vla_order() -> list[str]:
-    from dynagrasp_data.eval.bases import EVAL_BASES
+    from dynagrasp_data.policies import POLICIES
 
-    return EVAL_BASES.names()
+    return POLICIES.names()
 
 
 @dataclass
@@ -528,7 +529,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
                     files.append(f)
                     md += [f"![]({f.name})", ""]
         (out / "report.md").write_text("\n".join(md))
-        (out / "report.json").write_text(json.dumps(data, indent=2))
+        write_json(out / "report.json", data)
         files[:0] = [out / "report.md", out / "report.json"]
     return Report("\n".join(md), data, files)
 

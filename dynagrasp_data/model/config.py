@@ -17,8 +17,8 @@ The paper fixes the Mamba state (128), z_a (256), the DiT (8 x 512 x 8), H = 10,
 encoder's depth and width, z_s and the state-MLP width are our choices (the paper does not give them).
 ``small`` is the CPU default: at 128 px each 16 px patch covers 32 x 32 px of the 256 px renders (an 8 x 8 grid per
 frame, 960 visual tokens over 3 views x 5 frames), tubelet 1 keeps all five frames as separate token slices, and one
-chunk (vision + 10 Euler steps, batch 1) takes about 0.4 of the chunk's own 333 ms on one CPU core
-(``bench/bench_model.py``); 64 px would leave a 4 x 4 grid, too coarse to localise a small moving object.
+chunk (vision + 10 Euler steps, batch 1) takes well under the chunk's own 333 ms on one CPU core
+(``bench/bench_model.py`` measures it); 64 px would leave a 4 x 4 grid, too coarse to localise a small moving object.
 ``cpu`` is the recipe that trains for many epochs on two cores (issue 14): the same structure (Mamba-3, V-JEPA 2,
 state MLP, adaLN + cross-attention DiT) at the same 128 px input as ``small``, with tubelet 2 (each token's patch
 embedding sees two consecutive frames, so a frame-to-frame change is one convolution away; 192 tokens per view),
@@ -32,11 +32,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from dynagrasp_data.features import ACTION_DIM, CAMERAS, STATE_DIM
+from dynagrasp_data.features import ACTION_DIM, CAMERAS, HISTORY, HORIZON, STATE_DIM
 from dynagrasp_data.registry import Registry, UnknownNameError
-
-HORIZON = 10  # H: actions per chunk (10 control steps at 30 Hz = 333 ms)
-HISTORY = 5  # L: frames per view in the video clip
 
 
 def _positive(owner: str, **values: float) -> None:

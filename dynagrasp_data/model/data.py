@@ -51,8 +51,8 @@ from dynagrasp_data.cache.store import (
     provenance_diff,
     rebuild_command,
 )
-from dynagrasp_data.features import ACTION, CAMERAS, FPS, OBS_IMAGES, OBS_STATE, STATE_DIM
-from dynagrasp_data.model.config import HISTORY
+from dynagrasp_data.datasets import repo_id
+from dynagrasp_data.features import ACTION, CAMERAS, FPS, HISTORY, OBS_IMAGES, OBS_STATE, STATE_DIM
 
 BASE_CHUNK = "base_chunk"
 VIDEO = "video"
@@ -197,7 +197,7 @@ class _DatasetHandle:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         self.name = ref.name
-        self.ds = LeRobotDataset(f"dynagrasp/{ref.name}", root=ref.root,
+        self.ds = LeRobotDataset(repo_id(ref.name), root=ref.root,
                                  delta_timestamps=image_delta_timestamps(stride=stride) if vision else None,
                                  return_uint8=True)
         # the low-dimensional columns (16 numbers a frame, ~18 MB for all of DynaGrasp-1600), read once per process:
@@ -248,7 +248,7 @@ class WindowDataset(torch.utils.data.Dataset):
             handles = {d: _DatasetHandle(ref, decode, stride) for d, ref in self.refs.items()}
             self._frames = FrameStore.open(self.frames) if self.frames is not None else None
             # the base chunks, read once per process like the low-dimensional columns (280 bytes a row, ~13 MB for
-            # Base + Speed): one Zarr selection per batch cost ~16 ms, more than the batch's frames
+            # Base + Speed): one Zarr selection per batch cost more than the batch's frames
             self._chunks = store.read(slice(None))  # (rows, H, 7) float32
             self._opened = (os.getpid(), store, handles)
         return self._opened[1], self._opened[2]

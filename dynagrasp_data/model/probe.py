@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from dynagrasp_data.cache.store import DatasetRef
+from dynagrasp_data.datasets import DatasetRef, repo_id
 
 TARGETS = ("x", "y", "vx", "vy")
 FEATURES = ("state", "video", "video+state")
@@ -42,10 +42,10 @@ def replay_targets(ref: DatasetRef, episodes: list[int], every: int) -> dict[int
     """episode -> (frames (m,), target x, y, vx, vy (m, 4)) every ``every`` frames, by replaying the recording."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from dynagrasp_data.cache.job import episode_seeds
+    from dynagrasp_data.datasets import episode_seeds
     from dynagrasp_data.sim.env import make_env
 
-    ds = LeRobotDataset(f"dynagrasp/{ref.name}", root=ref.root)
+    ds = LeRobotDataset(repo_id(ref.name), root=ref.root)
     seeds = episode_seeds(Path(ref.root))
     env = make_env(ref.name, render_images=False)
     target = env.spec_task.targets[0]
@@ -98,7 +98,7 @@ def collect(checkpoint: str | Path, refs: list[DatasetRef], frames: str | Path, 
     for d, ref in enumerate(refs):
         eps = list(range(len(ref.episode_lengths)))[:max_episodes]
         starts = np.concatenate([[0], np.cumsum(ref.episode_lengths)])
-        states = np.stack(LeRobotDataset(f"dynagrasp/{ref.name}", root=ref.root).hf_dataset
+        states = np.stack(LeRobotDataset(repo_id(ref.name), root=ref.root).hf_dataset
                           .with_format("numpy", columns=[OBS_STATE])[:][OBS_STATE]).astype(np.float64)
         for ep, (fr, tgt) in replay_targets(ref, eps, every).items():
             first = int(starts[ep])

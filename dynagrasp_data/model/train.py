@@ -61,14 +61,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import nn
 
-from dynagrasp_data.cache.policies import BASE_POLICIES, check_ckpt_kind
 from dynagrasp_data.features import ACTION, ACTION_NAMES, OBS_STATE, STATE_NAMES
+from dynagrasp_data.files import write_json
 from dynagrasp_data.model.config import SIZES, VARIANTS, DynaWMConfig, make_config
 from dynagrasp_data.model.data import (
     ACTION_IS_PAD,
@@ -80,8 +80,11 @@ from dynagrasp_data.model.data import (
     open_sources,
 )
 from dynagrasp_data.model.dynawm import DynaWM
+from dynagrasp_data.policies import cacheable_spec, check_ckpt_kind
+from dynagrasp_data.settings import setting_diff
 
 RUN_FORMAT = "dynawm-run/1"
+_JSON = {"indent": 1, "default": str, "durable": False}  # how the run's JSON files are written (write_json)
 RUN_FILE, METRICS_FILE, CHECKPOINTS = "run.json", "metrics.jsonl", "checkpoints"
 STATE_FILE, NORM_FILE, PROVENANCE_FILE = "training_state.pt", "normalization.json", "provenance.json"
 NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); actions: cached base chunks (all H "
@@ -97,7 +100,10 @@ RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_st
 
 @dataclass
 class TrainConfig:
-    """One ``dynagrasp train`` run; the CLI maps its flags onto these fields one to one."""
+    """One ``dynagrasp train`` run. The CLI has one flag per field with the same default (``--task`` sets ``tasks``;
+    ``tests/cli/test_flags.py`` keeps them in step), except the fields in ``INTERNAL``, which only the library sets."""
+
+    INTERNAL: ClassVar[tuple[str, ...]] = ("min_lr_ratio", "split_seed", "prefetch_factor", "stats_rows")
 
     vla: str
     ckpt: str = "coarse"
@@ -155,7 +161,7 @@ class TrainConfig:
     closed_loop_workers: int = 2  # episode processes (training waits meanwhile)
 
     def __post_init__(self) -> None:
-        BASE_POLICIES.get(self.vla)
+        cacheable_spec(self.vla)
         check_ckpt_kind(self.ckpt)
         SIZES.get(self.size)
         VARIANTS.get(self.variant)
@@ -200,7 +206,7 @@ class TrainConfig:
     def recipe(self) -> dict[str, Any]:
         out = {k: getattr(self, k) for k in RECIPE}
         if self.init_from is not None:
-            from dynagrasp_data.cache.policies import checkpoint_hash
+            from dynagrasp_data.policies import checkpoint_hash
 
             out["init_from"] = checkpoint_hash(self.init_dir())
         return out
@@ -257,7 +263,7 @@ def resolve_tasks(root: Path, selector: str = "all") -> list[str]:
 def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
     rest = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
-    # fused: one kernel for all parameters (4.8 -> 1.2 ms a step for size cpu on this CPU), same update rule
+    # fused: one kernel for all parameters (several times cheaper a step for size cpu; docs/results.md), same update rule
     return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}],
                              lr=cfg.lr, betas=(0.9, 0.95), fused=True)
 
@@ -317,7 +323,7 @@ class _Batches(torch.utils.data.Dataset):
 
     def __getitems__(self, indices: list[int]) -> dict[str, Any]:
         """The batch, its small arrays as numpy: a worker pickles those by value, while each tensor would travel
-        as its own shared-memory segment and file descriptor (~1 ms a batch each); the video (built in shared memory)
+        as its own shared-memory segment, file descriptor and socket round trip; the video (built in shared memory)
         stays a tensor."""
         return {k: v if v.nbytes > 1 << 16 else v.numpy() for k, v in self.data.batch(indices).items()}
 
@@ -339,7 +345,7 @@ class TrainJob:
     def __init__(self, cfg: TrainConfig):
         from accelerate import Accelerator
 
-        from dynagrasp_data.cache.job import dataset_refs
+        from dynagrasp_data.datasets import dataset_refs
 
         self.cfg = cfg
         cuda = torch.cuda.is_available()
@@ -421,7 +427,7 @@ class TrainJob:
                                     "there")
         saved = json.loads(run.read_text())
         had = {**RECIPE_ADDED, **saved["recipe"]}
-        diffs = [f"{k}: run has {had.get(k)!r}, now {v!r}" for k, v in self.recipe.items() if had.get(k) != v]
+        diffs = setting_diff(had, self.recipe, self.recipe, have_name="run has")
         if saved.get("world_size") != self.world:
             diffs.append(f"processes: run has {saved.get('world_size')}, now {self.world} (the data order depends on it)")
 
@@ -458,7 +464,7 @@ class TrainJob:
             "data": self.data_record,
             "frames": str(self.frames) if self.frames is not None else "decoded from the videos",
         }
-        _write_json(self.run_dir / RUN_FILE, record)
+        write_json(self.run_dir / RUN_FILE, record, **_JSON)
         metrics.write_text("")
 
     def _log(self, record: dict[str, Any], on_event: Callable[[dict], None] | None) -> None:
@@ -479,8 +485,8 @@ class TrainJob:
         norm = {"convention": NORMALIZATION, "fitted_on": self.stats_counts}
         for name, n, names in (("action", self.model.action_norm, ACTION_NAMES), ("state", self.model.state_norm, STATE_NAMES)):
             norm[name] = {"names": list(names), "mean": n.mean.tolist(), "std": n.std.tolist()}
-        _write_json(tmp / NORM_FILE, norm)
-        _write_json(tmp / PROVENANCE_FILE, {**self.data_record, "recipe": self.recipe, "step": self.step})
+        write_json(tmp / NORM_FILE, norm, **_JSON)
+        write_json(tmp / PROVENANCE_FILE, {**self.data_record, "recipe": self.recipe, "step": self.step}, **_JSON)
         torch.save({"step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                     "world_size": self.world, "stats_counts": self.stats_counts}, tmp / STATE_FILE)
         if final.exists():
@@ -693,12 +699,6 @@ def _record(line: str) -> dict | None:
         return json.loads(line) if line else None
     except json.JSONDecodeError:
         return None
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
 
 
 __all__ = ["TrainConfig", "TrainJob", "TrainResult", "lr_factor", "make_optimizer", "make_scheduler", "run_train"]

@@ -67,7 +67,7 @@ class TabledRope:
 
     transformers rebuilds the position ids (frame, row, column of each token) and their sines and cosines at every
     call, and rotates the three head-dimension segments one by one before concatenating them: ~40 small kernels per
-    query or key tensor, about a fifth of the ``cpu`` size's training step (profiled). Here the per-token cosines and
+    query or key tensor, a visible share of the ``cpu`` size's training step (docs/results.md). Here the per-token cosines and
     sines of the whole head dimension are tabled once per token count (1 and 0 on the dimensions past the three
     segments, which transformers leaves unrotated), and the rotation is ``x * cos + swap(x) * sin`` with ``swap`` the
     pairwise (-x2, x1) of transformers' ``rotate_queries_or_keys``, whose element-wise arithmetic this repeats in the
@@ -176,7 +176,7 @@ class VideoEncoder(nn.Module):
         head = out[:, :, :L]  # (b*K, 3, L, S, S)
         if video.dtype == torch.uint8:
             x = video.flatten(0, 2)  # (b*K*L, 3, H, W)
-            if (H, W) != (S, S):  # resized in uint8 (10x faster on a CPU than in float)
+            if (H, W) != (S, S):  # resized in uint8 (much faster on a CPU than in float)
                 x = resize_uint8(x, S)  # (b*K*L, 3, S, S)
             x = x.unflatten(0, (b * K, L)).transpose(1, 2)  # (b*K, 3, L, S, S)
             torch.addcmul(-mean / std, x, 1.0 / (255.0 * std), out=head)  # (x / 255 - mean) / std, one pass

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
 from dynagrasp_data.cache.finetune import FinetuneConfig, lerobot_train_command, merged_dataset, run_finetune
-from dynagrasp_data.cache.policies import checkpoint_hash, resolve_policy_path
+from dynagrasp_data.policies import checkpoint_hash, resolve_policy_path
+from dynagrasp_data.policies.lerobot import LeRobotPolicy
 
 
 def test_epoch_budgets_follow_the_paper():
@@ -39,7 +39,7 @@ def test_finetune_act_two_steps_through_lerobot_train(tiny_root, tmp_path):
     repo_id, merged_root = merged_dataset(moved, ["base-2", "speed-1"])
     assert f"--dataset.repo_id={repo_id}" in record["command"] and merged_root.parent == moved / "_merged"
     assert resolve_policy_path("act", "coarse", root=tmp_path) == model_dir
-    policy = FrozenLeRobotPolicy(model_dir)
+    policy = LeRobotPolicy(model_dir)
     assert policy.hash == record["hash"]
     with pytest.raises(FileExistsError):
         run_finetune(cfg)
@@ -66,7 +66,7 @@ def test_interrupted_finetune_resumes_from_its_last_checkpoint(tiny_root, tmp_pa
     assert record["resumed_from_step"] == 2 and record["steps"] == 3
     step = json.loads((dest / "run" / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
     assert step["step"] == 3 and (dest / "run" / "checkpoints" / "000003").is_dir()
-    assert FrozenLeRobotPolicy(model_dir).hash == record["hash"]
+    assert LeRobotPolicy(model_dir).hash == record["hash"]
     # killed after the final copy, before the record: the model is made again from the step-3 checkpoint
     (dest / "training_record.json").unlink()
     run_finetune(FinetuneConfig(**cfg, steps=3, save_every=1), log=lines.append)
@@ -147,13 +147,13 @@ def test_finetune_diffusion_at_a_reduced_resolution_through_lerobot_train(tiny_r
     saved = json.loads((model_dir / "config.json").read_text())
     assert saved["type"] == "diffusion" and saved["resize_shape"] == [32, 32] and saved["down_dims"] == [16, 32]
     assert saved["noise_scheduler_type"] == "DDIM" and saved["num_inference_steps"] == 2  # caching and eval sample so
-    policy = FrozenLeRobotPolicy(model_dir)
+    policy = LeRobotPolicy(model_dir)
     assert type(policy.policy.diffusion.noise_scheduler).__name__ == "DDIMScheduler"
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2")
     batch = torch.utils.data.default_collate([ds[0], ds[5]])
-    chunk = policy.chunk({**batch, "task": list(batch["task"])}, seed=0)
+    chunk = policy.chunk_batch({**batch, "task": list(batch["task"])}, seed=0)
     assert chunk.shape == (2, 10, 7) and np.isfinite(chunk).all()
 
 

@@ -5,8 +5,8 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from dynagrasp_data.cache.frames import FramesConfig, FrameStore, resize_frames, run_cache_frames
-from dynagrasp_data.cache.job import dataset_refs
 from dynagrasp_data.cache.store import StoreMismatchError
+from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import CAMERAS, OBS_IMAGES
 from dynagrasp_data.model.config import VideoEncoderConfig
 from dynagrasp_data.model.video import VideoEncoder

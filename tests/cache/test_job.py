@@ -9,12 +9,13 @@ import torch
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.cache import job as job_mod
-from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy, ReactivePolicy
-from dynagrasp_data.cache.finetune import init_act_checkpoint
-from dynagrasp_data.cache.job import CacheConfig, FrameSource, dataset_refs, episode_seeds, run_cache
+from dynagrasp_data.cache.job import CacheConfig, run_cache
 from dynagrasp_data.cache.store import ChunkStore, StoreMismatchError
+from dynagrasp_data.datasets import dataset_refs, episode_seeds
+from dynagrasp_data.policies.lerobot import FrameSource, LeRobotPolicy
+from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.sim.env import make_env
+from dynagrasp_data.testing.checkpoints import init_act_checkpoint
 
 TASKS = ["base-2", "speed-1"]
 
@@ -145,11 +146,11 @@ def test_act_cache_equals_direct_calls(tiny_root, tmp_path):
     store = ChunkStore.open(r.store)
     prov = store.provenance
     assert prov["policy"]["type"] == "act" and len(prov["policy"]["hash"]) == 64
-    policy = FrozenLeRobotPolicy(ckpt)
+    policy = LeRobotPolicy(ckpt)
     assert not any(p.requires_grad for p in policy.policy.parameters()) and not policy.policy.training
     rows = np.array([0, 7, 80, store.num_rows - 1])
     src = FrameSource(dataset_refs(tiny_root, ["base-2"]), store.index(rows))
-    direct = policy.chunk(torch.utils.data.default_collate([src[i] for i in range(len(rows))]))
+    direct = policy.chunk_batch(torch.utils.data.default_collate([src[i] for i in range(len(rows))]))
     np.testing.assert_allclose(store.read(rows), direct, atol=1e-5)
     assert run_cache(cfg).status == "up-to-date"
 
@@ -167,7 +168,9 @@ def test_cli_exit_codes(tiny_root, tmp_path):
                             "--task", "base-2", "--out", str(tmp_path)])
     assert r.exit_code == 0 and "written" in r.output
     assert json.loads(json.dumps(ChunkStore.open(tmp_path / "reactive-fine.zarr").provenance))["policy"]["name"] == "reactive"
-    assert job_mod.SIDECAR == "meta/dynagrasp.json"
+    r = runner.invoke(app, ["cache-chunks", "--vla", "expert", "--root", str(tiny_root), "--task", "base-2",
+                            "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "evaluation-only" in r.output
 
 
 def _tiny_diffusion(root, out):

@@ -57,8 +57,8 @@ def test_dataset_with_other_features_is_refused_untouched(tmp_path):
     assert snapshot(tmp_path / "base-2") == before
 
 
-def test_foreign_dataset_and_codec_change_are_refused(tiny_root, tmp_path):
-    shutil.copytree(tiny_root / "base-2", tmp_path / "base-2")
+def test_foreign_dataset_and_codec_change_are_refused(tiny_base_root, tmp_path):
+    shutil.copytree(tiny_base_root / "base-2", tmp_path / "base-2")
     before = snapshot(tmp_path / "base-2")
     r = runner.invoke(app, ["collect", "--task", "base-2", "--root", str(tmp_path), "--vcodec", "av1"])
     assert r.exit_code == 2 and "--vcodec h264" in out(r)
@@ -74,8 +74,8 @@ def test_foreign_dataset_and_codec_change_are_refused(tiny_root, tmp_path):
     assert (tmp_path / "speed-1" / "notes.txt").read_text() == "mine"
 
 
-def test_collect_resume_and_overwrite(tiny_root, tmp_path):
-    shutil.copytree(tiny_root / "base-2", tmp_path / "base-2")
+def test_collect_resume_and_overwrite(tiny_base_root, tmp_path):
+    shutil.copytree(tiny_base_root / "base-2", tmp_path / "base-2")
     # Asking for what is already there does nothing; asking for more continues the seed sequence.
     r = runner.invoke(app, ["collect", "--task", "base-2", "--root", str(tmp_path), "--episodes", "2"])
     assert r.exit_code == 0, r.output
@@ -90,18 +90,18 @@ def test_collect_resume_and_overwrite(tiny_root, tmp_path):
     assert read_info(tmp_path / "base-2")["total_episodes"] == 1
 
 
-def test_info_counts_and_paper_totals(tiny_root, tmp_path):
-    r = runner.invoke(app, ["info", "--root", str(tiny_root), "--json"])
+def test_info_counts_and_paper_totals(tiny_base_root, tmp_path):
+    r = runner.invoke(app, ["info", "--root", str(tiny_base_root), "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     rows = {t["task"]: t for t in s["tasks"]}
     assert set(rows) == {"base-1", "base-2"} and "paper" not in s
     for name, row in rows.items():
-        info = read_info(tiny_root / name)
+        info = read_info(tiny_base_root / name)
         assert row["episodes"] == 2 and row["frames"] == info["total_frames"] and row["images"] == 3 * info["total_frames"]
-        assert row["bytes"] == dir_size(tiny_root / name) and row["instructions"] == 1 and row["note"] == ""
+        assert row["bytes"] == dir_size(tiny_base_root / name) and row["instructions"] == 1 and row["note"] == ""
     assert s["families"]["base"]["episodes"] == 4 and s["total"]["images"] == 3 * s["total"]["frames"]
-    r = runner.invoke(app, ["info", "--root", str(tiny_root)])
+    r = runner.invoke(app, ["info", "--root", str(tiny_base_root)])
     assert r.exit_code == 0 and "per family" in out(r) and "base-2" in out(r)
     # All 32 tasks present (metadata only): the paper's totals appear beside ours.
     for name in task_names():

@@ -7,19 +7,19 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dynagrasp_data.collect.recorder import dataset_features, load_training_set
 from dynagrasp_data.features import ACTION, ACTION_NAMES, CAMERAS, OBS_IMAGES, OBS_STATE, STATE_NAMES
-from tests.collect.conftest import DELTA_ACT, DELTA_CAM, sidecar
+from tests.helpers import DELTA_ACT, DELTA_CAM, sidecar
 
 
 def windows():
     return {**{OBS_IMAGES[c]: DELTA_CAM for c in CAMERAS}, ACTION: DELTA_ACT}
 
 
-def test_loads_with_history_and_action_chunk(tiny_root):
-    ds = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2", delta_timestamps=windows())
+def test_loads_with_history_and_action_chunk(tiny_base_root):
+    ds = LeRobotDataset("dynagrasp/base-2", root=tiny_base_root / "base-2", delta_timestamps=windows())
     assert ds.num_episodes == 2 and ds.fps == 30
     assert ds.meta.features[OBS_STATE]["names"] == list(STATE_NAMES)
     assert ds.meta.features[ACTION]["names"] == list(ACTION_NAMES)
-    lengths = [e["length"] for e in sidecar(tiny_root / "base-2")["episodes"]]
+    lengths = [e["length"] for e in sidecar(tiny_base_root / "base-2")["episodes"]]
     assert len(ds) == sum(lengths)
 
     first = ds[0]  # frame 0 of episode 0: the 4 past frames are padding
@@ -40,11 +40,11 @@ def test_loads_with_history_and_action_chunk(tiny_root):
     assert (clip[-1] - clip[0]).abs().max() > 0.1
 
 
-def test_video_frames_match_what_the_env_rendered(tiny_root):
+def test_video_frames_match_what_the_env_rendered(tiny_base_root):
     from dynagrasp_data.sim.env import make_env
 
-    meta = sidecar(tiny_root / "base-2")["episodes"][1]
-    ds = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2")
+    meta = sidecar(tiny_base_root / "base-2")["episodes"][1]
+    ds = LeRobotDataset("dynagrasp/base-2", root=tiny_base_root / "base-2")
     env = make_env("base-2")
     obs, _ = env.reset(seed=meta["seed"])
     item = ds[meta["length"]]  # first frame of episode 1
@@ -56,8 +56,8 @@ def test_video_frames_match_what_the_env_rendered(tiny_root):
     env.close()
 
 
-def test_sidecar_records_seeds_speeds_and_events(tiny_root):
-    sc = sidecar(tiny_root / "base-2")
+def test_sidecar_records_seeds_speeds_and_events(tiny_base_root):
+    sc = sidecar(tiny_base_root / "base-2")
     assert sc["task"] == "base-2" and sc["family"] == "base" and sc["vcodec"] == "h264"
     assert sc["seed_ranges"]["collection"][1] <= sc["seed_ranges"]["validation"][0]
     assert sc["seed_ranges"]["validation"][1] <= sc["seed_ranges"]["evaluation"][0]
@@ -72,9 +72,9 @@ def test_sidecar_records_seeds_speeds_and_events(tiny_root):
         assert 0 < e["first_contact_step"] < e["length"]
 
 
-def test_several_tasks_as_one_training_set(tiny_root):
-    multi = load_training_set(tiny_root, "base", delta_timestamps=windows())
-    singles = [LeRobotDataset(f"dynagrasp/{t}", root=tiny_root / t) for t in ("base-1", "base-2")]
+def test_several_tasks_as_one_training_set(tiny_base_root):
+    multi = load_training_set(tiny_base_root, "base", delta_timestamps=windows())
+    singles = [LeRobotDataset(f"dynagrasp/{t}", root=tiny_base_root / t) for t in ("base-1", "base-2")]
     assert multi.repo_ids == ["base-1", "base-2"]
     assert len(multi) == sum(len(s) for s in singles) and multi.num_episodes == 4
     a, b = multi[0], multi[len(singles[0])]
@@ -82,19 +82,20 @@ def test_several_tasks_as_one_training_set(tiny_root):
     assert a[OBS_IMAGES["wrist"]].shape == (5, 3, 256, 256) and b[ACTION].shape == (10, 7)
     assert set(multi.stats) >= set(dataset_features())
     with pytest.raises(FileNotFoundError, match="speed-1"):
-        load_training_set(tiny_root, ["base-1", "speed-1"])
+        load_training_set(tiny_base_root, ["base-1", "speed-1"])
 
 
-def test_tasks_merge_into_one_dataset_for_lerobot_train(tiny_root, tmp_path):
+def test_tasks_merge_into_one_dataset_for_lerobot_train(tiny_base_root, tmp_path):
     """lerobot-train takes one dataset: lerobot's aggregation merges ours (several files per task) into one."""
     from lerobot.datasets.aggregate import aggregate_datasets
 
     tasks = ["base-1", "base-2"]
     aggregate_datasets(
-        [f"dynagrasp/{t}" for t in tasks], "dynagrasp/merged", roots=[tiny_root / t for t in tasks], aggr_root=tmp_path / "merged"
+        [f"dynagrasp/{t}" for t in tasks], "dynagrasp/merged", roots=[tiny_base_root / t for t in tasks],
+        aggr_root=tmp_path / "merged",
     )
     merged = LeRobotDataset("dynagrasp/merged", root=tmp_path / "merged", delta_timestamps=windows())
-    singles = [LeRobotDataset(f"dynagrasp/{t}", root=tiny_root / t) for t in tasks]
+    singles = [LeRobotDataset(f"dynagrasp/{t}", root=tiny_base_root / t) for t in tasks]
     assert merged.num_episodes == 4 and len(merged) == sum(len(s) for s in singles)
     item = merged[len(merged) - 1]
     assert item[OBS_IMAGES["front"]].shape == (5, 3, 256, 256) and item["action_is_pad"][1:].all()

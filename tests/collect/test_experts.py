@@ -5,7 +5,7 @@ import pytest
 
 from dynagrasp_data.collect.experts import EXPERTS, Predictor, make_expert
 from dynagrasp_data.sim.tasks import FAMILIES
-from tests.conftest import HOLD
+from tests.helpers import HOLD
 
 
 def _rollout(env, seed):

@@ -14,17 +14,11 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dynagrasp_data.collect.recorder import JOURNAL, TaskStore, read_info
-from dynagrasp_data.collect.runner import (
-    COLLECT_SEEDS,
-    EVAL_SEEDS,
-    VALIDATION_SEEDS,
-    CollectConfig,
-    WorkerPool,
-    collect,
-    make_spool,
-    run_episode,
-)
-from tests.collect.conftest import episode_arrays, sidecar
+from dynagrasp_data.collect.rollout import run_episode
+from dynagrasp_data.collect.runner import CollectConfig, collect
+from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool
+from dynagrasp_data.seeds import COLLECT_SEEDS, EVAL_SEEDS, VALIDATION_SEEDS
+from tests.helpers import episode_arrays, sidecar
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -66,10 +60,10 @@ def test_seed_ranges_are_disjoint_and_checked():
         CollectConfig(tasks=["base-2"], vcodec="vp9")
 
 
-def test_recorded_actions_replayed_open_loop_reproduce_the_episode(tiny_root):
+def test_recorded_actions_replayed_open_loop_reproduce_the_episode(tiny_base_root):
     from dynagrasp_data.sim.env import make_env
 
-    arrays = episode_arrays(tiny_root / "base-2")
+    arrays = episode_arrays(tiny_base_root / "base-2")
     env = make_env("base-2")
     for seed, actions, states in zip(arrays["seed"], arrays["action"], arrays["state"], strict=True):
         obs, info = env.reset(seed=seed)
@@ -82,17 +76,17 @@ def test_recorded_actions_replayed_open_loop_reproduce_the_episode(tiny_root):
     env.close()
 
 
-def test_two_workers_write_the_same_episodes_as_one(tiny_root, tmp_path):
-    # tiny_root was written by one worker; two workers share two tasks here (jobs of both are in flight).
+def test_two_workers_write_the_same_episodes_as_one(tiny_base_root, tmp_path):
+    # tiny_base_root was written by one worker; two workers share two tasks here (jobs of both are in flight).
     collect(CollectConfig(tasks=["base-1", "base-2"], episodes=2, root=tmp_path, workers=2))
     for task in ("base-1", "base-2"):
-        serial, parallel = episode_arrays(tiny_root / task), episode_arrays(tmp_path / task)
+        serial, parallel = episode_arrays(tiny_base_root / task), episode_arrays(tmp_path / task)
         assert parallel["seed"] == serial["seed"]
         for key in ("state", "action"):
             assert len(parallel[key]) == len(serial[key]) == 2
             for a, b in zip(parallel[key], serial[key], strict=True):
                 np.testing.assert_array_equal(a, b)
-        assert sidecar(tmp_path / task)["episodes"] == sidecar(tiny_root / task)["episodes"]
+        assert sidecar(tmp_path / task)["episodes"] == sidecar(tiny_base_root / task)["episodes"]
 
 
 def test_failed_attempts_are_recorded_not_written(tmp_path):
@@ -135,14 +129,14 @@ os._exit(9)  # die without finalize or commit
 """
 
 
-def test_interrupted_session_is_rolled_back(tiny_root, tmp_path):
+def test_interrupted_session_is_rolled_back(tiny_base_root, tmp_path):
     """A process that dies after lerobot saved an episode but before our commit leaves nothing behind."""
     import shutil
 
     from dynagrasp_data.collect.experts import make_expert
     from dynagrasp_data.sim.env import make_env
 
-    shutil.copytree(tiny_root / "base-2", tmp_path / "base-2")
+    shutil.copytree(tiny_base_root / "base-2", tmp_path / "base-2")
     env = make_env("base-2")
     ep = run_episode(env, make_expert(env), seed=2)
     (tmp_path / "ep.pkl").write_bytes(pickle.dumps(ep))
@@ -236,17 +230,17 @@ def test_sigkill_mid_run_then_resume(tmp_path):
 
 def test_a_dead_worker_is_replaced_and_its_job_rerun(tmp_path):
     spool = make_spool()
-    pool = WorkerPool(1, spool)
+    pool = WorkerPool(1, collect_worker, (str(spool),))
     try:
-        pool.submit("base-2", 0)
+        pool.submit(("base-2", 0))
         time.sleep(0.5)
         os.kill(pool.procs[0].pid, signal.SIGKILL)
         msg = None
         t = time.monotonic()
         while msg is None and time.monotonic() - t < 120:
             msg = pool.get(timeout=0.5)
-        assert msg[0] == "episode" and msg[1].seed == 0 and msg[1].success and pool.restarts == 1
-        assert all(Path(p).is_file() for p in msg[1].spool.values())
+        assert msg[0] == "done" and msg[2].seed == 0 and msg[2].success and pool.restarts == 1
+        assert all(Path(p).is_file() for p in msg[2].spool.values())
     finally:
         pool.close()
         import shutil
@@ -267,13 +261,13 @@ def test_one_collection_per_root(tmp_path):
     assert not (tmp_path / "base-2").exists()
 
 
-def test_a_failure_inside_the_writer_never_commits_a_half_episode(tiny_root, tmp_path, monkeypatch):
+def test_a_failure_inside_the_writer_never_commits_a_half_episode(tiny_base_root, tmp_path, monkeypatch):
     import shutil
 
     from dynagrasp_data.collect.experts import make_expert
     from dynagrasp_data.sim.env import make_env
 
-    shutil.copytree(tiny_root / "base-2", tmp_path / "base-2")
+    shutil.copytree(tiny_base_root / "base-2", tmp_path / "base-2")
     env = make_env("base-2")
     ep = run_episode(env, make_expert(env), seed=2)
     before = sidecar(tmp_path / "base-2")
@@ -354,7 +348,7 @@ def test_rich_progress_times_each_task_from_its_own_start(monkeypatch):
 
     from rich.console import Console
 
-    from dynagrasp_data.collect import runner
+    from dynagrasp_data.collect import progress as runner
 
     clock = [100.0]
     monkeypatch.setattr(runner.time, "monotonic", lambda: clock[0])

@@ -6,7 +6,7 @@ import pytest
 from dynagrasp_data.collect.recorder import feature_mismatch, read_info
 from dynagrasp_data.collect.runner import CollectConfig, collect
 from dynagrasp_data.collect.teleop import KeyboardTeleop, ScriptedKeys, TeleopDiscard, TeleopQuit, key_code
-from tests.collect.conftest import sidecar
+from tests.helpers import sidecar
 
 
 def test_key_mapping():
@@ -68,7 +68,7 @@ class KeyBot:
         return keys
 
 
-def test_teleop_with_scripted_keys_records_an_episode(tmp_path, tiny_root):
+def test_teleop_with_scripted_keys_records_an_episode(tmp_path, tiny_base_root):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "tele"
@@ -77,7 +77,7 @@ def test_teleop_with_scripted_keys_records_an_episode(tmp_path, tiny_root):
     sc = sidecar(root / "base-2")
     assert sc["episodes"][0]["source"] == "teleop" and sc["episodes"][0]["seed"] == 0
     # The same features as a scripted dataset, and it loads.
-    info, scripted = read_info(root / "base-2"), read_info(tiny_root / "base-2")
+    info, scripted = read_info(root / "base-2"), read_info(tiny_base_root / "base-2")
     assert feature_mismatch(info["features"]) == []
     assert {k: v["shape"] for k, v in info["features"].items()} == {k: v["shape"] for k, v in scripted["features"].items()}
     ds = LeRobotDataset("dynagrasp/base-2", root=root / "base-2")

@@ -8,7 +8,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from dynagrasp_data.features import ACTION
 
 
-def test_two_act_training_steps(tiny_root):
+def test_two_act_training_steps(tiny_base_root):
     cfg = ACTConfig(
         chunk_size=10,
         n_action_steps=10,
@@ -22,10 +22,10 @@ def test_two_act_training_steps(tiny_root):
         pretrained_backbone_weights=None,  # no download; a randomly initialised resnet18
         device="cpu",
     )
-    meta = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2").meta
+    meta = LeRobotDataset("dynagrasp/base-2", root=tiny_base_root / "base-2").meta
     ds = LeRobotDataset(
         "dynagrasp/base-2",
-        root=tiny_root / "base-2",
+        root=tiny_base_root / "base-2",
         delta_timestamps={ACTION: [k / meta.fps for k in range(cfg.chunk_size)]},
     )
     policy = make_policy(cfg, ds_meta=ds.meta)

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dynagrasp_data.collect.runner import EVAL_SEEDS
 from dynagrasp_data.eval.job import RECORD_FIELDS, EvalConfig, ResultsMismatchError, comparable, prepare_eval, run_eval
 from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
-from tests.eval.conftest import save_tiny_dynawm
+from dynagrasp_data.seeds import EVAL_SEEDS
+from tests.helpers import save_tiny_dynawm
 
 
 def records(out):

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from dynagrasp_data.collect.experts import make_expert
-from dynagrasp_data.eval.bases import ExpertBase, RandomBase, ReactiveBase, lerobot_batch
 from dynagrasp_data.eval.loop import (
     DynaWMRef,
     FrameHistory,
@@ -15,7 +14,11 @@ from dynagrasp_data.eval.loop import (
     hold,
     run_episode,
 )
-from tests.eval.conftest import save_tiny_act, save_tiny_dynawm
+from dynagrasp_data.policies.expert import ExpertPolicy
+from dynagrasp_data.policies.lerobot import lerobot_batch
+from dynagrasp_data.policies.reactive import ReactivePolicy
+from dynagrasp_data.policies.uniform import RandomPolicy
+from tests.helpers import save_tiny_act, save_tiny_dynawm
 
 SEED = 1_000_000
 
@@ -37,7 +40,7 @@ def expert_actions(env, seed):
 def test_expert_chunks_reproduce_the_expert_step_for_step(env_cache, m):
     env = env_cache("obstacle-2", render_images=False)
     direct, ok = expert_actions(env, SEED)
-    r = run_episode(env, ExpertBase(), SEED, LoopConfig(n_action_steps=m))
+    r = run_episode(env, ExpertPolicy(), SEED, LoopConfig(n_action_steps=m))
     assert ok and r.success
     np.testing.assert_array_equal(r.actions, direct)  # bit for bit: the look-ahead is undone exactly
     assert r.chunks == -(-len(direct) // m)
@@ -48,7 +51,7 @@ def test_expert_lookahead_leaves_the_env_untouched(env_cache):
     env.reset(seed=SEED)
     for _ in range(30):
         env.step(np.zeros(7))
-    base = ExpertBase()
+    base = ExpertPolicy()
     base.reset(env, SEED)
     before = (env.data.qpos.copy(), env.data.qvel.copy(), env.data.xpos.copy(), env.controller.target_pos.copy(), env.steps)
     chunk = base.chunk(env, None, None)
@@ -61,8 +64,8 @@ def test_expert_lookahead_leaves_the_env_untouched(env_cache):
 
 def test_random_base_fails_and_is_seeded(env_cache):
     env = env_cache("base-1", render_images=False)
-    r1 = run_episode(env, RandomBase(), SEED, LoopConfig())
-    r2 = run_episode(env, RandomBase(), SEED, LoopConfig())
+    r1 = run_episode(env, RandomPolicy(), SEED, LoopConfig())
+    r2 = run_episode(env, RandomPolicy(), SEED, LoopConfig())
     assert not r1.success and r1.steps == env.max_steps
     np.testing.assert_array_equal(r1.actions, r2.actions)
 
@@ -71,11 +74,11 @@ def test_latency_holds_then_executes_the_stale_chunk(env_cache):
     env = env_cache("speed-2", render_images=False, max_steps=40)
     k, m = 3, 5
     obs, info = env.reset(seed=SEED)
-    base = ReactiveBase(0.0)
+    base = ReactivePolicy(0.0)
     base.reset(env, SEED)
     first = base.chunk(env, obs, info)[0]  # what the policy plans from the first observation
-    late = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=m, latency_steps=k))
-    now = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=m, latency_steps=0))
+    late = run_episode(env, ReactivePolicy(0.0), SEED, LoopConfig(n_action_steps=m, latency_steps=k))
+    now = run_episode(env, ReactivePolicy(0.0), SEED, LoopConfig(n_action_steps=m, latency_steps=0))
     np.testing.assert_array_equal(late.actions[:k], np.stack([hold(0.0)] * k))
     np.testing.assert_array_equal(late.actions[k : k + m], first[:m])
     # the next cycle holds again, with the last gripper command of the chunk before
@@ -109,9 +112,9 @@ def test_dynawm_regenerates_the_executed_chunk(env_cache, tmp_path):
     tiny_dynawm = save_tiny_dynawm(tmp_path / "random-head", random_head=True)
     env = env_cache("base-2", render_images=True, max_steps=12)
     ref = DynaWMRef.resolve(tiny_dynawm, gripper="raw")
-    r = run_episode(env, ReactiveBase(0.0), SEED, LoopConfig(n_action_steps=5), Regenerator(ref))
+    r = run_episode(env, ReactivePolicy(0.0), SEED, LoopConfig(n_action_steps=5), Regenerator(ref))
     obs, info = env.reset(seed=SEED)
-    base = ReactiveBase(0.0)
+    base = ReactivePolicy(0.0)
     base.reset(env, SEED)
     chunk = base.chunk(env, obs, info)
     video = np.stack([np.stack([obs["pixels"][c]] * 5) for c in ("front", "side", "wrist")]).transpose(0, 1, 4, 2, 3)
@@ -149,8 +152,8 @@ def test_untrained_residual_dynawm_reproduces_its_base_episode_by_episode(env_ca
     assert ref.variant == "residual" and ref.gripper == "hysteresis"
     env = env_cache(task, render_images=True, max_steps=60)
     for seed in (SEED, SEED + 1):
-        base = run_episode(env, ReactiveBase(0.01), seed, LoopConfig())
-        dyn = run_episode(env, ReactiveBase(0.01), seed, LoopConfig(), Regenerator(ref))
+        base = run_episode(env, ReactivePolicy(0.01), seed, LoopConfig())
+        dyn = run_episode(env, ReactivePolicy(0.01), seed, LoopConfig(), Regenerator(ref))
         np.testing.assert_array_equal(dyn.actions, base.actions)
         assert (dyn.success, dyn.steps) == (base.success, base.steps) and dyn.dynawm_ms > 0
 
@@ -171,17 +174,17 @@ def test_noise_start_sampling_modes(tiny_dynawm, sampling):
 
 @pytest.mark.slow
 def test_lerobot_base_executes_the_policy_chunk_of_the_current_observation(env_cache, tmp_path):
-    from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
-    from dynagrasp_data.eval.bases import resolve_base
+    from dynagrasp_data.policies import resolve_policy
+    from dynagrasp_data.policies.lerobot import LeRobotPolicy
 
     ckpt = save_tiny_act(tmp_path / "act")
-    ref = resolve_base("act", "coarse", policy_path=ckpt)
+    ref = resolve_policy("act", "coarse", policy_path=ckpt)
     base = ref.build()
     assert base.hash == ref.hash and len(ref.hash) == 64 and base.needs_images
     env = env_cache("base-1", render_images=True, max_steps=12)
     r = run_episode(env, base, SEED, LoopConfig(n_action_steps=5))
     obs, info = env.reset(seed=SEED)
-    direct = FrozenLeRobotPolicy(ckpt).chunk(lerobot_batch(obs, info["instruction"]))
+    direct = LeRobotPolicy(ckpt).chunk_batch(lerobot_batch(obs, info["instruction"]))
     np.testing.assert_allclose(r.actions[:5], direct[0, :5], atol=1e-6)
     assert r.chunks == 3 and r.base_ms > 0
     np.testing.assert_array_equal(run_episode(env, base, SEED, LoopConfig(n_action_steps=5)).actions, r.actions)
@@ -207,9 +210,9 @@ class _Seeing:
 
 @pytest.mark.parametrize("latency", [0, 2])
 def test_base_arm_renders_only_where_it_plans_and_runs_the_same_episode(env_cache, tmp_path, latency, monkeypatch):
-    from dynagrasp_data.eval.bases import resolve_base
+    from dynagrasp_data.policies import resolve_policy
 
-    base = _Seeing(resolve_base("act", "coarse", policy_path=save_tiny_act(tmp_path / "act")).build())
+    base = _Seeing(resolve_policy("act", "coarse", policy_path=save_tiny_act(tmp_path / "act")).build())
     env = env_cache("speed-2", render_images=True, max_steps=23)
     cfg = LoopConfig(n_action_steps=4, latency_steps=latency)
     dense = run_episode(env, base, SEED, cfg, on_frame=lambda obs, info: None)  # a video reads every frame
@@ -258,7 +261,8 @@ def test_eval_inputs_on_a_replayed_demonstration_equal_the_training_sample(tmp_p
     """Diagnostic (a): replaying a recorded episode through the closed loop's own pieces (FrameHistory with the
     checkpoint's stride, the env's state, the live reactive base) gives DynaWM the training sample's inputs:
     state and base chunk exactly, pixels within the video codec's error."""
-    from dynagrasp_data.cache.job import CacheConfig, dataset_refs, episode_seeds, run_cache
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
+    from dynagrasp_data.datasets import dataset_refs, episode_seeds
     from dynagrasp_data.features import ACTION, OBS_STATE
     from dynagrasp_data.model.data import BASE_CHUNK, VIDEO, WindowDataset, open_sources
     from dynagrasp_data.sim.env import make_env
@@ -277,7 +281,7 @@ def test_eval_inputs_on_a_replayed_demonstration_equal_the_training_sample(tmp_p
     actions = h.low[ACTION][h.start[ep]:h.start[ep] + h.length[ep]]  # what the expert executed
     env = make_env(TASK)
     obs, info = env.reset(seed=episode_seeds(root / TASK)[ep])
-    base = ReactiveBase(0.0)
+    base = ReactivePolicy(0.0)
     base.reset(env, 0)
     history = FrameHistory(5, stride)
     history.reset(obs)

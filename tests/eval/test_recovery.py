@@ -6,16 +6,16 @@ import json
 import numpy as np
 import pytest
 
-from dynagrasp_data.eval.bases import resolve_base
 from dynagrasp_data.eval.loop import DynaWMRef, LoopConfig, Regenerator, run_episode
 from dynagrasp_data.eval.recovery import RecoverySpec, TakeoverPolicy
-from tests.eval.conftest import save_tiny_dynawm
+from dynagrasp_data.policies import resolve_policy
+from tests.helpers import save_tiny_dynawm
 
 SEED = 123
 
 
 def _roll(env, policy, seed):
-    """The collection loop's actions (collect.runner.run_episode without the recording)."""
+    """The collection loop's actions (collect.rollout.run_episode without the recording)."""
     obs, info = env.reset(seed=seed)
     policy.reset(obs, info)
     out = []
@@ -77,9 +77,9 @@ def test_after_the_takeover_the_expert_acts_and_t_is_a_function_of_the_seed(env_
 
 
 def test_recovery_collection_records_the_takeover_and_training_skips_the_arms_frames(tmp_path, tiny_residual):
-    from dynagrasp_data.cache.job import dataset_refs
     from dynagrasp_data.cache.store import ChunkStore
     from dynagrasp_data.collect.runner import CollectConfig, collect
+    from dynagrasp_data.datasets import dataset_refs
     from dynagrasp_data.model.data import expert_from, open_sources
 
     root = tmp_path / "ds"
@@ -116,5 +116,5 @@ def test_recovery_needs_a_dynawm_and_a_sane_takeover(tiny_full):
         CollectConfig(tasks=["base-2"], source="recovery")
     with pytest.raises(ValueError, match="--takeover"):
         RecoverySpec.resolve("reactive", "coarse", tiny_full, (30, 10))
-    assert resolve_base("reactive", "coarse").hash == RecoverySpec.resolve("reactive", "coarse", tiny_full, (5, 9)).base.hash
+    assert resolve_policy("reactive", "coarse").hash == RecoverySpec.resolve("reactive", "coarse", tiny_full, (5, 9)).base.hash
     assert DynaWMRef.resolve(tiny_full).hash == RecoverySpec.resolve("reactive", "coarse", tiny_full, (5, 9)).dynawm.hash

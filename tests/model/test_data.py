@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from dynagrasp_data.cache.job import dataset_refs
 from dynagrasp_data.cache.store import ChunkStore, StoreMismatchError
+from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import ACTION, CAMERAS, OBS_IMAGES, OBS_STATE
 from dynagrasp_data.model.data import (
     ACTION_IS_PAD,

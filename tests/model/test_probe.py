@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dynagrasp_data.model.probe import FEATURES, TARGETS, ProbeData, collect, ridge_r2, run_probe
-from tests.eval.conftest import save_tiny_dynawm
+from tests.helpers import save_tiny_dynawm
 from tests.model.test_data import TASK, build_tiny
 
 
@@ -31,7 +31,7 @@ def test_probe_splits_by_episode_and_reports_every_feature_set():
 
 def test_collect_replays_the_target_and_reads_the_frame_cache(tmp_path_factory):
     from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
-    from dynagrasp_data.cache.job import dataset_refs
+    from dynagrasp_data.datasets import dataset_refs
 
     root, _ = build_tiny(tmp_path_factory.getbasetemp() / "dynawm-tiny")
     frames = run_cache_frames(FramesConfig(size=16, root=root, tasks=[TASK], out=tmp_path_factory.mktemp("f16"))).store

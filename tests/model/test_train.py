@@ -12,8 +12,8 @@ import torch
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.cache.job import dataset_refs
 from dynagrasp_data.cache.store import ChunkStore
+from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import OBS_STATE
 from dynagrasp_data.model import DynaWM
 from dynagrasp_data.model.data import BASE_CHUNK, VIDEO, WindowDataset, open_sources
@@ -88,7 +88,13 @@ def seeded(tiny, tmp_path_factory):
 def test_seeded_runs_repeat_with_or_without_loader_workers(tiny, seeded, tmp_path):
     again = run_train(config(tiny, tmp_path / "again", variant="full", steps=4, val_every=4, num_workers=1))
     a, b = records(seeded.run_dir), records(again.run_dir)
-    assert len(a) == 4 and without_timing(a) == without_timing(b)  # identical losses, lr, grad norms
+    # identical losses and learning rates; the gradient norm to float32 rounding: the batch arrives in shared memory
+    # from a worker and in ordinary memory without one, and the CPU kernels' vectorised reductions may then sum in
+    # another order (seen under load: 1.5166003 vs 1.5166002 at step 4, with the same loss at every step)
+    assert len(a) == 4
+    assert [{k: v for k, v in r.items() if k != "grad_norm"} for r in without_timing(a)] == \
+        [{k: v for k, v in r.items() if k != "grad_norm"} for r in without_timing(b)]
+    assert [r["grad_norm"] for r in a] == pytest.approx([r["grad_norm"] for r in b], rel=1e-6)
     assert records(seeded.run_dir, "val") == records(again.run_dir, "val")
     other = run_train(config(tiny, tmp_path / "other", variant="full", steps=4, val_every=4, seed=1))
     assert [r["loss"] for r in records(other.run_dir)] != [r["loss"] for r in a]
@@ -119,7 +125,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, seeded):
 def test_init_from_starts_at_the_checkpoint_and_is_recorded(tiny, seeded, tmp_path):
     """Fine-tuning: step 0 is the checkpoint (weights and normalisers), the recipe records its hash, a resume must
     name the same one, and a checkpoint of another size or variant is refused."""
-    from dynagrasp_data.cache.policies import checkpoint_hash
+    from dynagrasp_data.policies import checkpoint_hash
 
     kw = dict(variant="full", steps=3, val_every=3)
     job = TrainJob(config(tiny, tmp_path / "ft", init_from=str(seeded.run_dir), stop_after=1, **kw))
@@ -260,8 +266,8 @@ def test_validation_reports_each_channel_and_the_residual_starts_at_the_base(tin
 
 @pytest.mark.slow
 def test_closed_loop_validation_runs_on_validation_seeds_and_picks_the_best(tiny, tmp_path):
-    from dynagrasp_data.collect.runner import VALIDATION_SEEDS
     from dynagrasp_data.eval.loop import find_dynawm_dir
+    from dynagrasp_data.seeds import VALIDATION_SEEDS
 
     out = tmp_path / "run"
     run_train(config(tiny, out, variant="residual", steps=4, save_every=2, closed_loop_every=2,

@@ -86,8 +86,8 @@ def test_lerobot_eval_and_dynagrasp_eval_run_the_same_episodes(tiny_root, tmp_pa
     per-episode successes: the recorded seeds succeed, the unrecorded one does not."""
     from lerobot_env_dynagrasp.replay import make_replay_checkpoint
 
-    from dynagrasp_data.eval.bases import LeRobotBase
     from dynagrasp_data.eval.loop import LoopConfig, run_episode
+    from dynagrasp_data.policies.lerobot import LeRobotPolicy
     from dynagrasp_data.sim import make_env
 
     seeds = [e["seed"] for e in json.loads((tiny_root / "base-2" / "meta" / "dynagrasp.json").read_text())["episodes"]]
@@ -97,7 +97,7 @@ def test_lerobot_eval_and_dynagrasp_eval_run_the_same_episodes(tiny_root, tmp_pa
     (task,) = info["per_task"]
     assert (task["task_group"], task["task_id"]) == ("base", 2)
     lerobot = task["metrics"]["successes"]
-    env, base = make_env("base-2"), LeRobotBase(ckpt)
+    env, base = make_env("base-2"), LeRobotPolicy(ckpt)
     ours = [run_episode(env, base, s, LoopConfig(n_action_steps=5)).success for s in (0, 1, 2)]
     assert lerobot == ours == [True, True, False]
     assert info["overall"]["n_episodes"] == 3 and info["overall"]["pc_success"] == pytest.approx(200 / 3)

@@ -5,7 +5,7 @@ import pytest
 from dynagrasp_data.features import CAMERAS, IMAGE_SIZE, STATE_DIM
 from dynagrasp_data.sim import make_env
 from dynagrasp_data.sim.tasks import task_names
-from tests.conftest import HOLD
+from tests.helpers import HOLD
 
 
 @pytest.mark.parametrize("name", task_names())

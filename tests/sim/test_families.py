@@ -9,7 +9,7 @@ from dynagrasp_data.sim import make_env
 from dynagrasp_data.sim.episode import draw_episode
 from dynagrasp_data.sim.tasks import get_task, select_tasks
 from dynagrasp_data.sim.tasks.spec import SceneSpec
-from tests.conftest import HOLD
+from tests.helpers import HOLD
 
 
 @pytest.mark.parametrize("name", select_tasks("speed"))

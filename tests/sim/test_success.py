@@ -5,7 +5,7 @@ import pytest
 
 from dynagrasp_data.sim.episode import rest_height
 from dynagrasp_data.sim.tasks import get_task, select_tasks, task_names
-from tests.conftest import HOLD, teleport
+from tests.helpers import HOLD, teleport
 
 PLACE_TASKS = [n for n in task_names() if get_task(n).success.kind == "place"]
 

@@ -17,6 +17,7 @@ def make_replay_checkpoint(dataset: str | Path, out: str | Path, thumbnail: int 
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
+    from dynagrasp_data.datasets import repo_id
     from dynagrasp_data.features import ACTION, OBS_IMAGES, OBS_STATE
     from lerobot_env_dynagrasp.configuration_dynagrasp_replay import DynagraspReplayConfig
     from lerobot_env_dynagrasp.modeling_dynagrasp_replay import DynagraspReplayPolicy, thumbnails
@@ -24,7 +25,7 @@ def make_replay_checkpoint(dataset: str | Path, out: str | Path, thumbnail: int 
     dataset, out = Path(dataset), Path(out)
     if not (dataset / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"{dataset} is not a LeRobot dataset (no meta/info.json)")
-    ds = LeRobotDataset(f"dynagrasp/{dataset.name}", root=dataset)
+    ds = LeRobotDataset(repo_id(dataset.name), root=dataset)
     table = ds.hf_dataset.with_format("numpy", columns=[ACTION, OBS_STATE, "episode_index"])[:]
     states, actions = (np.stack(table[k]).astype(np.float32) for k in (OBS_STATE, ACTION))
     episodes = np.asarray(table["episode_index"], np.int64)

@@ -1,9 +1,9 @@
-"""lerobot's real VLA policy classes behind :class:`FrozenLeRobotPolicy`, offline, with random weights.
+"""lerobot's real VLA policy classes behind :class:`LeRobotPolicy`, offline, with random weights.
 
 Each test builds a *tiny* configuration of the real lerobot 0.6.1 policy class (SmolVLA, pi0, pi0.5, X-VLA) for
 dynagrasp's features (cameras ``front``/``side``/``wrist`` as (3, 256, 256) floats in [0, 1], a 9-D state, a 7-D
 action, H = 10), makes lerobot's own pre/post-processors from dataset-like statistics, saves policy and
-processors in lerobot's checkpoint layout, loads that directory through ``FrozenLeRobotPolicy`` and calls
+processors in lerobot's checkpoint layout, loads that directory through ``LeRobotPolicy`` and calls
 ``chunk`` on a random batch of 2. Checked every time:
 
 * shape (2, 10, 7), float32, finite; the loaded policy is frozen (eval mode, no parameter requires grad);
@@ -13,21 +13,21 @@ processors in lerobot's checkpoint layout, loads that directory through ``Frozen
 * the post-processor un-normalises with the saved statistics (compared against the formula of the config's
   normalisation mode), and the instruction reaches the model (another task text gives another chunk);
 * determinism: all four are flow-matching samplers that draw their initial noise from torch's *global* RNG
-  (``FrozenLeRobotPolicy.chunk`` passes no noise), so seeding torch before ``chunk`` makes the chunk exactly
+  (``LeRobotPolicy.chunk`` passes no noise), so seeding torch before ``chunk`` makes the chunk exactly
   reproducible, and another seed gives another chunk. The cache job must therefore seed torch per batch.
 
 What lerobot reads besides the checkpoint, and how each test provides it offline (nothing is downloaded):
 
 * **SmolVLA** — ``vlm_model_name`` is a Hub id *or a path*, and with ``load_vlm_weights=False`` only the VLM's
   config + processor + tokenizer are read. The test writes a tiny SmolVLM2-style directory
-  (:func:`dynagrasp_data.cache.tiny_vlm.write_tiny_smolvlm`: 2-layer Llama text model of width 64, 1-layer
+  (:func:`dynagrasp_data.testing.tiny_vlm.write_tiny_smolvlm`: 2-layer Llama text model of width 64, 1-layer
   vision encoder on 32 px images, word-level tokenizer with SmolVLM's special tokens, ``SmolVLMProcessor``) and
   points ``vlm_model_name`` at it. Fully real code path, nothing patched. Needs ``num2words`` (transformers'
   ``SmolVLMProcessor`` refuses to start without it), a dependency of this project for that reason.
 * **pi0 / pi0.5** — two things cannot be configured:
   (1) the tokenizer name ``google/paligemma-3b-pt-224`` is hard-coded in lerobot's pi0/pi0.5 pre-processor
   (a gated Hub repository). The test serves a tiny stand-in tokenizer under that id from a *private* Hugging Face
-  cache in ``tmp_path`` in offline mode (:func:`~dynagrasp_data.cache.tiny_vlm.place_in_hub_cache`), so the
+  cache in ``tmp_path`` in offline mode (:func:`~dynagrasp_data.testing.tiny_vlm.place_in_hub_cache`), so the
   pre-processor runs unchanged, at creation and at load;
   (2) the model sizes: ``PI0Config``/``PI05Config`` accept only the variants ``gemma_300m`` / ``gemma_2b``, and
   ``PaliGemmaWithExpertModel`` hard-codes a SigLIP-so400m vision tower, a 257152-word vocabulary and a 2048-wide
@@ -57,9 +57,9 @@ import numpy as np
 import pytest
 import torch
 
-from dynagrasp_data.cache.adapters import FrozenLeRobotPolicy
-from dynagrasp_data.cache.policies import ChunkShapeError
-from dynagrasp_data.cache.tiny_vlm import place_in_hub_cache, write_tiny_smolvlm, write_tokenizer
+from dynagrasp_data.policies import ChunkShapeError
+from dynagrasp_data.policies.lerobot import LeRobotPolicy
+from dynagrasp_data.testing.tiny_vlm import place_in_hub_cache, write_tiny_smolvlm, write_tokenizer
 
 CAMS = ("front", "side", "wrist")
 B, H = 2, 10
@@ -120,8 +120,8 @@ def _tokenizer_name(pipeline) -> str:
     return step.tokenizer_name
 
 
-def _save_load_and_check(tmp_path, policy, stats, tokenizer_name: str) -> FrozenLeRobotPolicy:
-    """Save ``policy`` + processors from ``stats``, load through FrozenLeRobotPolicy, run the shared checks."""
+def _save_load_and_check(tmp_path, policy, stats, tokenizer_name: str) -> LeRobotPolicy:
+    """Save ``policy`` + processors from ``stats``, load through LeRobotPolicy, run the shared checks."""
     from lerobot.policies.factory import make_pre_post_processors
 
     pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
@@ -130,7 +130,7 @@ def _save_load_and_check(tmp_path, policy, stats, tokenizer_name: str) -> Frozen
         obj.save_pretrained(ckpt)
     assert json.loads((ckpt / "config.json").read_text())["type"] == policy.config.type
 
-    frozen = FrozenLeRobotPolicy(ckpt)
+    frozen = LeRobotPolicy(ckpt)
     assert frozen.type == policy.config.type and len(frozen.hash) == 64
     assert not frozen.policy.training and not any(p.requires_grad for p in frozen.policy.parameters())
     assert _tokenizer_name(frozen.pre) == tokenizer_name
@@ -140,12 +140,12 @@ def _save_load_and_check(tmp_path, policy, stats, tokenizer_name: str) -> Frozen
 
     batch = _batch()
     torch.manual_seed(123)
-    chunk = frozen.chunk(batch)
+    chunk = frozen.chunk_batch(batch)
     assert chunk.shape == (B, H, 7) and chunk.dtype == np.float32 and np.all(np.isfinite(chunk))
     torch.manual_seed(123)
-    np.testing.assert_array_equal(frozen.chunk(batch), chunk)  # same seed, same noise, same chunk
+    np.testing.assert_array_equal(frozen.chunk_batch(batch), chunk)  # same seed, same noise, same chunk
     torch.manual_seed(124)
-    assert not np.allclose(frozen.chunk(batch), chunk)  # the noise comes from torch's global RNG
+    assert not np.allclose(frozen.chunk_batch(batch), chunk)  # the noise comes from torch's global RNG
 
     # Same as the in-memory policy and processors: the round trip through the checkpoint directory is exact.
     policy.eval()
@@ -165,7 +165,7 @@ def _save_load_and_check(tmp_path, policy, stats, tokenizer_name: str) -> Frozen
 
     # The instruction reaches the model.
     torch.manual_seed(123)
-    assert not np.allclose(frozen.chunk(_batch(tasks=["push the green block left", "lift the yellow bottle"])), chunk)
+    assert not np.allclose(frozen.chunk_batch(_batch(tasks=["push the green block left", "lift the yellow bottle"])), chunk)
     return frozen
 
 
@@ -311,12 +311,12 @@ def test_xvla_default_20d_head_is_refused(tmp_path):
     pre, post = make_pre_post_processors(policy.config, dataset_stats=_stats())
     for obj in (policy, pre, post):
         obj.save_pretrained(tmp_path / "ckpt")
-    frozen = FrozenLeRobotPolicy(tmp_path / "ckpt")
+    frozen = LeRobotPolicy(tmp_path / "ckpt")
     with torch.inference_mode():
         raw = frozen.post(frozen.policy.predict_action_chunk(frozen.pre(_batch())))
     assert tuple(raw.shape) == (B, H, 20)  # a real forward of the 20-D head, after lerobot's post-processor
     with pytest.raises(ChunkShapeError, match="returned 20-D actions"):
-        frozen.chunk(_batch())
+        frozen.chunk_batch(_batch())
 
 
 @pytest.mark.parametrize("action_mode", ["auto", "franka_joint7"])
@@ -331,9 +331,9 @@ def test_every_registered_lerobot_policy_type_imports():
     ``diffusion`` extra, once missing): lerobot's factory imports each policy class."""
     from lerobot.policies.factory import get_policy_class
 
-    from dynagrasp_data.cache.policies import BASE_POLICIES
+    from dynagrasp_data.policies import POLICIES
 
-    types = [BASE_POLICIES.get(n).lerobot_type for n in BASE_POLICIES if BASE_POLICIES.get(n).kind == "lerobot"]
+    types = [POLICIES.get(n).lerobot_type for n in POLICIES.names() if POLICIES.get(n).weights]
     assert {"act", "diffusion", "smolvla", "pi0", "pi05", "xvla"} <= set(types)
     for t in types:
         assert get_policy_class(t).name == t  # ImportError here: a missing extra in pyproject.toml
@@ -347,9 +347,9 @@ def test_diffusion_through_frozen_policy(tmp_path):
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.factory import make_pre_post_processors
 
-    from dynagrasp_data.cache.finetune import POLICY_FLAGS
+    from dynagrasp_data.policies import POLICIES
 
-    flags = dict(f.removeprefix("--policy.").split("=") for f in POLICY_FLAGS["diffusion"])
+    flags = dict(f.removeprefix("--policy.").split("=") for f in POLICIES.get("diffusion").train_flags)
     cfg = DiffusionConfig(**_features(), n_obs_steps=int(flags["n_obs_steps"]), horizon=int(flags["horizon"]),
                           n_action_steps=int(flags["n_action_steps"]), drop_n_last_frames=int(flags["drop_n_last_frames"]),
                           resize_shape=(32, 32), crop_ratio=1.0, down_dims=(16, 32), diffusion_step_embed_dim=16,
@@ -366,10 +366,10 @@ def test_diffusion_through_frozen_policy(tmp_path):
     ckpt = tmp_path / "pretrained_model"
     for obj in (policy, pre, post):
         obj.save_pretrained(ckpt)
-    frozen = FrozenLeRobotPolicy(ckpt)
+    frozen = LeRobotPolicy(ckpt)
     assert frozen.type == "diffusion" and tuple(frozen.config.resize_shape) == (32, 32)
     assert not any(p.requires_grad for p in frozen.policy.parameters())
-    a, b, c = frozen.chunk(_batch(), seed=0), frozen.chunk(_batch(), seed=0), frozen.chunk(_batch(), seed=1)
+    a, b, c = frozen.chunk_batch(_batch(), seed=0), frozen.chunk_batch(_batch(), seed=0), frozen.chunk_batch(_batch(), seed=1)
     assert a.shape == (B, H, 7) and a.dtype == np.float32 and np.isfinite(a).all()
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from dynagrasp_data.cache.policies import (
-    BASE_POLICIES,
+from dynagrasp_data.policies import (
+    POLICIES,
     ChunkShapeError,
     MissingCheckpointError,
     check_chunk,
@@ -13,12 +13,30 @@ from dynagrasp_data.registry import UnknownNameError
 
 
 def test_registry_holds_the_papers_vlas_and_cpu_baselines():
-    assert set(BASE_POLICIES.names()) == {"smolvla", "xvla", "pi0", "pi05", "act", "diffusion", "reactive"}
-    assert BASE_POLICIES.get("smolvla").base_checkpoint == "lerobot/smolvla_base"
-    assert BASE_POLICIES.get("pi0").fine_epochs == pytest.approx(2.5)
-    assert BASE_POLICIES.get("act").coarse_epochs == pytest.approx(0.5)
+    assert POLICIES.names() == ["smolvla", "xvla", "pi0", "pi05", "act", "diffusion", "reactive", "expert", "random"]
+    assert POLICIES.get("smolvla").base_checkpoint == "lerobot/smolvla_base"
+    assert POLICIES.get("pi0").fine_epochs == pytest.approx(2.5)
+    assert POLICIES.get("act").coarse_epochs == pytest.approx(0.5)
+    assert [n for n in POLICIES.names() if not POLICIES.get(n).cacheable] == ["expert", "random"]
+    assert [n for n in POLICIES.names() if not POLICIES.get(n).weights] == ["reactive", "expert", "random"]
     with pytest.raises(UnknownNameError, match="did you mean 'smolvla'"):
-        BASE_POLICIES.get("smolvl")
+        POLICIES.get("smolvl")
+
+
+def test_resolved_policies_carry_their_identity_and_build_in_any_process():
+    import pickle
+
+    from dynagrasp_data.policies import resolve_policy
+
+    coarse, fine = resolve_policy("reactive", "coarse"), resolve_policy("reactive", "fine")
+    assert (coarse.hash, fine.hash) == ("reactive-noise0.01", "reactive-noise0")
+    rebuilt = pickle.loads(pickle.dumps(coarse)).build()  # what a spawned worker does
+    assert rebuilt.obs_noise == 0.01 and rebuilt.hash == coarse.hash
+    assert resolve_policy("expert", "fine").hash == "expert"
+    with pytest.raises(ValueError, match="evaluation-only.*reactive"):
+        resolve_policy("random", "coarse", cacheable=True)
+    with pytest.raises(ValueError, match="has no weights"):
+        resolve_policy("reactive", "coarse", policy_path="lerobot/smolvla_base")
 
 
 def test_missing_checkpoint_says_how_to_make_one(tmp_path):

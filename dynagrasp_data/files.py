@@ -1,0 +1,34 @@
+"""Writing files so that a kill never leaves half of one: the one atomic JSON writer of the package."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename inside ``path`` durable (the directory entry reaches the disk)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_json(path: str | Path, obj: Any, indent: int = 2, default: Any = None, durable: bool = True) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically: a temporary file beside it (named per process, so two writers
+    never share one), flushed, then renamed over ``path``; a reader sees the old file or the new one, never a torn
+    one. ``durable``: fsync the file and its directory too (commit points that must survive a power cut)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=indent, default=default)
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+    if durable:
+        fsync_dir(path.parent)
+    return path

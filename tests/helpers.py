@@ -1,0 +1,84 @@
+"""Helpers the tests share (the conftest files hold only fixtures): tiny checkpoints, dataset readers, env tricks."""
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from dynagrasp_data.datasets import repo_id  # noqa: E402
+from dynagrasp_data.datasets import sidecar as read_sidecar  # noqa: E402
+from dynagrasp_data.sim.env import DynaGraspEnv  # noqa: E402
+
+DELTA_CAM = [-k / 30 for k in range(4, -1, -1)]  # a 5-frame history ending now
+DELTA_ACT = [k / 30 for k in range(10)]  # a 10-step action chunk starting now
+HOLD = np.zeros(7)
+
+
+def teleport(env: DynaGraspEnv, obj: int, xyz, vel=(0.0, 0.0, 0.0)) -> None:
+    """Put object ``obj`` at ``xyz`` (upright, at rest unless ``vel``) and recompute derived quantities."""
+    q, dof = env.ids.object_qpos[obj], env.ids.object_dof[obj]
+    env.data.qpos[q : q + 7] = (*xyz, 1.0, 0.0, 0.0, 0.0)
+    env.data.qvel[dof : dof + 6] = (*vel, 0.0, 0.0, 0.0)
+    mujoco.mj_forward(env.model, env.data)
+
+
+def sidecar(ds_dir: Path) -> dict:
+    """A dataset's sidecar record (``meta/dynagrasp.json``)."""
+    return read_sidecar(ds_dir)
+
+
+def episode_arrays(ds_dir: Path) -> dict:
+    """``{"state": [per-episode (T, 9) arrays], "action": [...], "seed": [...]}`` read from the parquet data."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id(ds_dir.name), root=ds_dir)
+    hf = ds.hf_dataset.with_format("numpy")
+    ep_index = np.asarray(hf["episode_index"])
+    out = {"state": [], "action": [], "seed": [e["seed"] for e in sidecar(ds_dir)["episodes"]]}
+    for e in range(ds.num_episodes):
+        rows = np.flatnonzero(ep_index == e)
+        out["state"].append(np.stack(hf["observation.state"])[rows])
+        out["action"].append(np.stack(hf["action"])[rows])
+    return out
+
+
+def save_tiny_dynawm(path, variant: str = "full", seed: int = 0, random_head: bool = False):
+    """A randomly initialised ``debug``-size DynaWM with fitted normalisers, saved with ``save_pretrained``.
+
+    At initialisation the output layers are zero, so the model ignores its inputs; ``random_head`` draws them too,
+    for tests that must notice a wrong input (frames, state, base chunk)."""
+    import torch
+
+    from dynagrasp_data.model import DynaWM, make_config
+
+    torch.manual_seed(seed)
+    model = DynaWM(make_config("debug", variant))
+    g = torch.Generator().manual_seed(seed)
+    chunks = torch.randn(64, 10, 7, generator=g) * 0.01
+    chunks[..., 6] = torch.rand(64, 10, generator=g)
+    model.fit_normalizers(chunks, chunks + 0.002 * torch.randn(64, 10, 7, generator=g), torch.randn(64, 9, generator=g) * 0.3)
+    if random_head:
+        with torch.no_grad():
+            for w in model.parameters():
+                if not w.any():
+                    w.copy_(0.05 * torch.randn(w.shape, generator=g))
+    return model.save_pretrained(path)
+
+
+def save_tiny_act(out):
+    """A randomly initialised tiny ACT (ResNet-18 from scratch) with hand-made normalisation stats."""
+    import numpy as np
+
+    from dynagrasp_data.testing.checkpoints import init_act_checkpoint
+
+    image = {"mean": np.full((3, 1, 1), 0.5, np.float32), "std": np.full((3, 1, 1), 0.25, np.float32)}
+    stats = {f"observation.images.{c}": image for c in ("front", "side", "wrist")}
+    stats["observation.state"] = {"mean": np.zeros(9, np.float32), "std": np.ones(9, np.float32)}
+    stats["action"] = {"mean": np.zeros(7, np.float32), "std": np.full(7, 0.01, np.float32)}
+    init_act_checkpoint(stats, out, dim_model=32, dim_feedforward=64, n_heads=2, n_encoder_layers=1,
+                        n_decoder_layers=1, use_vae=False)
+    return out
