@@ -28,25 +28,28 @@ os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software rasterizer: one 
 
 import numpy as np  # noqa: E402
 
-from dynagrasp_data.collect.progress import NullProgress  # noqa: E402
 from dynagrasp_data.collect.runner import CollectConfig, collect  # noqa: E402
 
 
-class Timing(NullProgress):
-    """Timestamps of finished attempts, through the collection's progress hook."""
+class Timing:
+    """Timestamps of finished attempts, from the collection's progress events (``task`` events: ``steps`` grows when
+    an attempt comes back from a worker, ``attempts`` when the writer consumed it)."""
 
     def __init__(self):
         self.events: list[tuple[float, int]] = []  # (time, steps of the attempt that just finished simulating)
         self.written: list[tuple[float, int]] = []  # (time, frames written so far)
+        self._last = {"steps": 0, "attempts": 0}
 
-    def steps(self, plan, n: int) -> None:
-        self.events.append((time.monotonic(), n))
-
-    def update(self, plan) -> None:
-        self.written.append((time.monotonic(), plan.result.frames))
-
-    def stop(self) -> None:
-        self.t_end = time.monotonic()
+    def __call__(self, e: dict) -> None:
+        if e["event"] == "task":
+            now = time.monotonic()
+            if e["steps"] > self._last["steps"]:
+                self.events.append((now, e["steps"] - self._last["steps"]))
+            if e["attempts"] > self._last["attempts"]:
+                self.written.append((now, e["frames"]))
+            self._last = e
+        elif e["event"] == "stop":
+            self.t_end = time.monotonic()
 
 
 def raw_rate(task: str, steps: int) -> float:

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from cli.progress import RichBar
 from cli.sim import bad_input, check_out
 from dynagrasp_data.policies import policy_help
 from dynagrasp_data.registry import UnknownNameError
@@ -95,21 +95,9 @@ def cache_chunks(
                           **({"rows_per_shard": rows_per_shard} if rows_per_shard is not None else {}))
     except (UnknownNameError, ValueError) as e:
         raise bad_input(str(e)) from None
-    columns = (TextColumn("[bold]cache {task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("{task.fields[rate]:.1f} frames/s"), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=False) as bar:
-        job = bar.add_task(f"{vla}-{ckpt}", total=None, rate=0.0)
-        start = {}
-
-        def progress(done: int, total: int) -> None:
-            import time
-
-            start.setdefault("t", time.perf_counter())
-            dt = time.perf_counter() - start["t"]
-            bar.update(job, completed=done, total=total, rate=done / dt if dt > 0 else 0.0)
-
+    with RichBar(console, f"cache {vla}-{ckpt}", "frames") as bar:
         try:
-            result = run_cache(cfg, progress=progress)
+            result = run_cache(cfg, on_event=bar)
         except (MissingCheckpointError, StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError) as e:
             raise bad_input(str(e)) from None
         except ChunkShapeError as e:
@@ -143,11 +131,9 @@ def cache_frames(
                            compression=compression)
     except (UnknownNameError, ValueError) as e:
         raise bad_input(str(e)) from None
-    columns = (TextColumn("[bold]frames {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=False) as bar:
-        job = bar.add_task(f"{size}px", total=None)
+    with RichBar(console, f"frames {size}px", "frames") as bar:
         try:
-            result = run_cache_frames(cfg, progress=lambda done, total: bar.update(job, completed=done, total=total))
+            result = run_cache_frames(cfg, on_event=bar)
         except (StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError, ValueError) as e:
             raise bad_input(str(e)) from None
     if result.status == "up-to-date":

@@ -36,7 +36,7 @@ def collect(
     latency_steps: int = typer.Option(0, "--latency-steps", help="recovery: K hold steps before each chunk"),
 ) -> None:
     """Collect successful episodes into LeRobot datasets (resumable: run it again to continue)."""
-    from dynagrasp_data.collect.progress import RichProgress
+    from cli.progress import CollectBars
     from dynagrasp_data.collect.recorder import DatasetError, check_root
     from dynagrasp_data.collect.runner import CollectConfig, collect
     from dynagrasp_data.sim.tasks import select_tasks
@@ -71,7 +71,7 @@ def collect(
     except (UnknownNameError, DatasetError, ValueError, FileNotFoundError) as e:
         raise bad_input(str(e)) from None
     try:
-        report = collect(cfg, RichProgress(console))
+        report = collect(cfg, CollectBars(console))
     except DatasetError as e:
         raise bad_input(str(e)) from None
     except RuntimeError as e:  # a busy root, a worker that kept dying, an expert that cannot solve the task

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import typer
 from rich.console import Console
@@ -18,38 +19,41 @@ console = Console()
 
 
 class LiveTable:
-    """A rich live table of success per task (and arm) while the evaluation runs."""
+    """The display of ``run_eval``'s progress events: a rich live table of success per task (and arm)."""
 
     def __init__(self, console: Console):
         self.console = console
         self.live: Live | None = None
 
-    def start(self, cfg, done: list[dict]) -> None:
+    def __call__(self, event: dict) -> None:
+        kind = event["event"]
+        if kind == "start":
+            self._start(event)
+        elif kind == "episode":
+            r = event["record"]
+            c = self.count.setdefault((r["task"], r["arm"]), [0, 0])
+            c[0], c[1] = c[0] + bool(r["success"]), c[1] + 1
+            self.live.update(self._table())
+        elif kind == "stop" and self.live is not None:
+            self.live.update(self._table())
+            self.live.stop()
+            self.console.print()
+
+    def _start(self, event: dict) -> None:
         from dynagrasp_data.sim.tasks import get_task
 
-        self.cfg, self.arms = cfg, cfg.arms
-        self.family = {t: get_task(t).family for t in cfg.tasks}
-        self.count = {(t, a): [0, 0] for t in cfg.tasks for a in self.arms}  # successes, episodes
-        for r in done:
+        self.cfg, self.arms = SimpleNamespace(**event), event["arms"]
+        self.family = {t: get_task(t).family for t in event["tasks"]}
+        self.count = {(t, a): [0, 0] for t in event["tasks"] for a in self.arms}  # successes, episodes
+        for r in event["records"]:
             if (r["task"], r["arm"]) in self.count:
                 c = self.count[(r["task"], r["arm"])]
                 c[0], c[1] = c[0] + bool(r["success"]), c[1] + 1
         self.resumed = sum(c[1] for c in self.count.values())
-        self.total = len(cfg.tasks) * cfg.episodes * len(self.arms)
+        self.total = event["total"]
         self.t0 = time.monotonic()
         self.live = Live(self._table(), console=self.console, refresh_per_second=4, vertical_overflow="visible")
         self.live.start()
-
-    def episode(self, r: dict) -> None:
-        c = self.count.setdefault((r["task"], r["arm"]), [0, 0])
-        c[0], c[1] = c[0] + bool(r["success"]), c[1] + 1
-        self.live.update(self._table())
-
-    def stop(self) -> None:
-        if self.live is not None:
-            self.live.update(self._table())
-            self.live.stop()
-            self.console.print()
 
     def _table(self) -> Table:
         done = sum(c[1] for c in self.count.values())
@@ -135,7 +139,7 @@ def eval_cmd(
     except (UnknownNameError, MissingCheckpointError, FileNotFoundError, ValueError) as e:
         raise bad_input(str(e)) from None
     try:
-        outcome = run_eval(cfg, plan, progress=LiveTable(console))
+        outcome = run_eval(cfg, plan, on_event=LiveTable(console))
     except ResultsMismatchError as e:
         raise bad_input(str(e)) from None
     except ChunkShapeError as e:

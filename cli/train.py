@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from cli.progress import RichBar
 from cli.sim import bad_input, check_out
 from dynagrasp_data.policies import policy_help
 from dynagrasp_data.registry import UnknownNameError
@@ -88,27 +88,25 @@ def train(
         return
     console.print(f"video: {'frame cache ' + str(job.frames) if job.frames else 'decoded from the videos'}"
                   if job.vision else "video: none (variant without vision)")
-    columns = (TextColumn("[bold]train {task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("loss {task.fields[loss]}  lr {task.fields[lr]}  {task.fields[val]}"),
-               TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=False) as bar:
-        bar_id = bar.add_task(cfg.out.name, total=cfg.steps, completed=job.step, loss="-", lr="-", val="")
+    notes = {"train": "loss -", "val": ""}  # the bar's text: the last train and val records
+    with RichBar(console, f"train {cfg.out.name}", "steps", note=True) as bar:
 
         def on_event(rec: dict) -> None:
+            bar(rec)
             kind = rec["event"]
             if kind == "start":
                 bar.console.print(f"{rec['train_samples']} training / {rec['val_samples']} held-out samples, "
-                                  f"steps {rec['step']} -> {rec['end']} of {rec['steps']}, run {cfg.out}")
-            elif kind == "step":
-                bar.update(bar_id, completed=rec["step"])
+                                  f"steps {rec['done']} -> {rec['end']} of {rec['total']}, run {cfg.out}")
             elif kind == "train":
-                bar.update(bar_id, loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
+                notes["train"] = f"loss {rec['loss']:.4f}  lr {rec['lr']:.2e}"
+                bar.note("  ".join(notes.values()))
             elif kind == "closed_loop":
                 bar.console.print(f"step {rec['step']}: closed loop on the validation seeds (K = {rec['latency_steps']}, "
                                   f"{rec['episodes']} episodes): base + DynaWM {100 * rec['success_dynawm']:.1f} % vs "
                                   f"base {100 * rec['success_base']:.1f} % ({rec['seconds']:.0f} s)")
             elif kind == "val":
-                bar.update(bar_id, val=f"val {rec['val_loss']:.4f}  err {rec['err_dynawm']:.4f} (base {rec['err_base']:.4f})")
+                notes["val"] = f"val {rec['val_loss']:.4f}  err {rec['err_dynawm']:.4f} (base {rec['err_base']:.4f})"
+                bar.note("  ".join(notes.values()))
                 sw = rec["grip_switch_acc_dynawm"]
                 bar.console.print(f"step {rec['step']}: validation ({rec['on']} episodes, {rec['samples']} samples) "
                                   f"loss {rec['val_loss']:.4f}; DynaWM vs base chunk: position "

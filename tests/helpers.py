@@ -82,3 +82,19 @@ def save_tiny_act(out):
     init_act_checkpoint(stats, out, dim_model=32, dim_feedforward=64, n_heads=2, n_encoder_layers=1,
                         n_decoder_layers=1, use_vae=False)
     return out
+
+
+def check_progress(events: list[dict], job: str) -> dict:
+    """``events`` follow the progress protocol (:mod:`dynagrasp_data.progress`): one ``start`` of ``job`` first, one
+    ``stop`` last, ``done`` never falling and never above ``total``; returns the start event."""
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "start" and kinds.count("start") == 1, kinds[:3]
+    assert kinds[-1] == "stop" and kinds.count("stop") == 1, kinds[-3:]
+    start = events[0]
+    assert start["job"] == job
+    done = [e["done"] for e in events if e["event"] in ("start", "advance", "stop")]
+    total = [e["total"] for e in events if e["event"] in ("start", "advance", "stop")]
+    assert done == sorted(done), done
+    pairs = list(zip(done, total, strict=True))
+    assert all(0 <= d <= t for d, t in pairs), pairs
+    return start

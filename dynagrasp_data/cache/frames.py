@@ -66,6 +66,7 @@ from dynagrasp_data.cache.store import (
 )
 from dynagrasp_data.datasets import repo_id
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
+from dynagrasp_data.progress import OnEvent, Reporter
 
 FORMAT = "dynagrasp-frames/1"
 RESIZE = "dynagrasp_data.model.video.resize_uint8: torch bilinear antialias on uint8, channels-last, to S x S"
@@ -450,8 +451,9 @@ def _disk_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def run_cache_frames(cfg: FramesConfig, progress: Callable[[int, int], None] | None = None) -> FramesResult:
-    """Fill (or bring up to date) the frame cache of ``cfg``; ``progress(done_frames, total_frames)``."""
+def run_cache_frames(cfg: FramesConfig, on_event: OnEvent | None = None) -> FramesResult:
+    """Fill (or bring up to date) the frame cache of ``cfg``; ``on_event`` gets the job's progress
+    (:mod:`dynagrasp_data.progress`; units are frames)."""
     from dynagrasp_data.datasets import dataset_refs
     from dynagrasp_data.sim.tasks import select_tasks
 
@@ -482,21 +484,16 @@ def run_cache_frames(cfg: FramesConfig, progress: Callable[[int, int], None] | N
     total_all = sum(r.frames for r in refs)
     todo = [r for r in refs if store.pending(r.name)]
     total = sum(int(np.sum(np.asarray(r.episode_lengths)[store.pending(r.name)])) for r in todo)
-    done = 0
-
-    def tick(n: int) -> None:
-        nonlocal done
-        done += n
-        if progress:
-            progress(done, total)
-
-    if cfg.workers == 1 or len(todo) <= 1:
-        for r in todo:
-            _fill_dataset(path, r, tick)
-    else:
-        with mp.get_context("spawn").Pool(min(cfg.workers, len(todo))) as pool:
-            for _, n in pool.imap_unordered(_worker, [(str(path), r) for r in todo]):
-                tick(n)
+    report = Reporter("cache-frames", on_event, total_all, total_all - total, store=str(path), size=cfg.size)
+    with report:
+        if cfg.workers == 1 or len(todo) <= 1:
+            for r in todo:
+                _fill_dataset(path, r, lambda n: report.advance(by=n))
+        else:
+            with mp.get_context("spawn").Pool(min(cfg.workers, len(todo))) as pool:
+                for _, n in pool.imap_unordered(_worker, [(str(path), r) for r in todo]):
+                    report.advance(by=n)
+    done = report.done - (total_all - total)
     store = FrameStore.open(path, mode="r+")
     store.finalize()
     return FramesResult(path, status, total_all, done, time.perf_counter() - t0, _disk_bytes(path))

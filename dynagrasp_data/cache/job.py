@@ -32,6 +32,7 @@ from dynagrasp_data.cache.store import (
 from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import HORIZON
 from dynagrasp_data.policies import PolicyRef, cacheable_spec, check_ckpt_kind, resolve_policy
+from dynagrasp_data.progress import OnEvent, Reporter
 
 
 @dataclass
@@ -100,8 +101,9 @@ class CacheResult:
         return self.rows_written / self.seconds if self.seconds else 0.0
 
 
-def run_cache(cfg: CacheConfig, progress: Callable[[int, int], None] | None = None) -> CacheResult:
-    """Fill (or bring up to date) the chunk store of ``cfg``. ``progress(done_rows, total_rows)`` is called.
+def run_cache(cfg: CacheConfig, on_event: OnEvent | None = None) -> CacheResult:
+    """Fill (or bring up to date) the chunk store of ``cfg``; ``on_event`` gets the job's progress
+    (:mod:`dynagrasp_data.progress`: units are chunk rows; only rank 0 reports, counting its own shards).
 
     An existing store is checked first (:func:`dynagrasp_data.verify.check_chunk_store`): damaged shards (missing,
     unreadable, NaN) are marked unwritten and written again, so "up to date" means intact."""
@@ -144,20 +146,17 @@ def run_cache(cfg: CacheConfig, progress: Callable[[int, int], None] | None = No
     if store.complete:
         return CacheResult(path, "up-to-date", store.num_rows, 0, time.perf_counter() - t0)
     mine = [s for s in store.pending_shards() if s % world == rank]
-    total = sum(hi - lo for lo, hi in map(store.shard_rows, mine))
-    done = 0
-
-    def tick(n: int) -> None:
-        nonlocal done
-        done += n
-        if progress:
-            progress(done, total)
-
+    todo = sum(hi - lo for lo, hi in map(store.shard_rows, mine))
+    written_before = store.num_rows - sum(hi - lo for lo, hi in map(store.shard_rows, store.pending_shards()))
+    report = Reporter("cache-chunks", on_event if rank == 0 else None, written_before + todo, written_before,
+                      store=str(path), policy=f"{cfg.vla}-{cfg.ckpt}")
     t_work = time.perf_counter()
-    for shard, chunks in policy.cache_shards(refs, store, mine, batch_size=cfg.batch_size,
-                                             num_workers=cfg.num_workers, on_rows=tick):
-        store.write_shard(shard, chunks)
+    with report:
+        for shard, chunks in policy.cache_shards(refs, store, mine, batch_size=cfg.batch_size,
+                                                 num_workers=cfg.num_workers, on_rows=lambda n: report.advance(by=n)):
+            store.write_shard(shard, chunks)
     work_s = time.perf_counter() - t_work
+    done = report.done - written_before
     barrier()
     if rank == 0:
         store.finalize()

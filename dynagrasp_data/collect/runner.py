@@ -7,15 +7,15 @@ and keeps the first ``episodes`` that succeed, so the dataset is a pure function
 episodes)``: every failed attempt is recorded (seed, steps) and reported, and a resumed run continues after the
 last seed tried.
 
-Parallelism (:mod:`~dynagrasp_data.collect.workers`; one episode: :mod:`~dynagrasp_data.collect.rollout`; the
-display: :mod:`~dynagrasp_data.collect.progress`). ``workers`` *simulation* processes (spawned, each with
-``LP_NUM_THREADS=1`` so Mesa's software rasterizer uses one core) run whole episodes and hand the finished ones to
-the main process, the single lerobot writer. Frames travel through raw files in ``/dev/shm`` that the worker renders
-into and the writer maps (a pipe would move ~100 MB per episode in 64 KB reads, each waiting for the writer's busy
-GIL); the pipe carries only the small rest. Failed attempts send their seed and length and cost no writing. The
-writer consumes results strictly in seed order (later seeds wait) and jobs are handed out only while the successes
-in hand or in flight fall short of the target, so ``workers=N`` writes exactly the episodes ``workers=1`` writes, in
-the same order. A worker that dies is replaced and its jobs rerun (same seed, same episode).
+Parallelism (:mod:`~dynagrasp_data.collect.workers`; one episode: :mod:`~dynagrasp_data.collect.rollout`). ``workers``
+*simulation* processes (spawned, each with ``LP_NUM_THREADS=1`` so Mesa's software rasterizer uses one core) run whole
+episodes and hand the finished ones to the main process, the single lerobot writer. Frames travel through raw files in
+``/dev/shm`` that the worker renders into and the writer maps (a pipe would move ~100 MB per episode in 64 KB reads,
+each waiting for the writer's busy GIL); the pipe carries only the small rest. Failed attempts send their seed and
+length and cost no writing. The writer consumes results strictly in seed order (later seeds wait) and jobs are handed
+out only while the successes in hand or in flight fall short of the target, so ``workers=N`` writes exactly the
+episodes ``workers=1`` writes, in the same order. A worker that dies is replaced and its jobs rerun (same seed, same
+episode).
 
 Why this design (``bench/bench_collect.py`` measures it; the figures are in docs/results.md, "Collection
 throughput"): a control step costs about twice as much CPU in a worker (three renders, most of it; physics + IK; the
@@ -42,10 +42,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from dynagrasp_data.collect.progress import NullProgress
 from dynagrasp_data.collect.recorder import Episode, TaskStore, WriterConfig
 from dynagrasp_data.collect.rollout import run_episode
 from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool, spool_drop, spool_in
+from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import COLLECT_SEEDS, SEED_RANGES
 
 SOURCES = ("scripted", "teleop", "recovery")
@@ -151,6 +151,16 @@ class _Plan:
         waiting = sum(1 for e in self.results.values() if e.success)
         return self.target - len(self.store.episodes) - waiting - len(self.in_flight)
 
+    @property
+    def saved(self) -> int:
+        return min(self.target, len(self.store.episodes))
+
+    def event(self) -> dict:
+        """The fields of this task's ``task`` progress event."""
+        r = self.result
+        return {"task": self.store.task, "saved": self.saved, "target": self.target, "attempts": r.attempts,
+                "failures": r.failures, "steps": r.steps, "frames": r.frames}
+
     def take_seed(self) -> int:
         seed = self.next_seed
         if seed >= COLLECT_SEEDS.stop:
@@ -188,15 +198,19 @@ def open_stores(cfg: CollectConfig) -> list[TaskStore]:
     return [TaskStore.open(cfg.root, t, cfg.writer, seed_ranges=SEED_RANGES, overwrite=cfg.overwrite) for t in cfg.tasks]
 
 
-def collect(cfg: CollectConfig, progress=None, key_source=None) -> CollectReport:
-    """Run the collection ``cfg`` describes; returns what was done. ``progress``: a :class:`RichProgress` or None.
+def collect(cfg: CollectConfig, on_event: OnEvent | None = None, key_source=None) -> CollectReport:
+    """Run the collection ``cfg`` describes; returns what was done.
+
+    ``on_event`` gets the job's progress (:mod:`dynagrasp_data.progress`; units are saved episodes of all tasks):
+    ``start`` also carries ``tasks`` (one :meth:`_Plan.event` dict per task); ``{"event": "dispatched", "task": t}``
+    when an attempt of ``t`` goes to a worker; ``{"event": "task", ...}`` (the task's saved / target / attempts /
+    failures / steps / frames, this run's) when an attempt comes back and when it is written.
 
     ``key_source`` (teleop only): ``env -> key-event source``, called once per task with the env the loop
     drives; default :class:`~dynagrasp_data.collect.teleop.ViewerKeys` (MuJoCo's viewer on that env).
     """
-    progress = progress or NullProgress()
     with _root_lock(cfg.root):
-        return _collect(cfg, progress, key_source)
+        return _collect(cfg, on_event, key_source)
 
 
 class RootBusyError(RuntimeError):
@@ -223,12 +237,14 @@ def _root_lock(root: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def _collect(cfg: CollectConfig, progress, key_source) -> CollectReport:
+def _collect(cfg: CollectConfig, on_event: OnEvent | None, key_source) -> CollectReport:
     stores = open_stores(cfg)
     plans = [_Plan(s, cfg.episodes, cfg.seed_start) for s in stores]
     report = CollectReport(tasks=[p.result for p in plans])
     t0 = time.monotonic()
-    progress.start(plans)
+    progress = Reporter("collect", on_event, sum(p.target for p in plans), sum(p.saved for p in plans),
+                        tasks=[p.event() for p in plans], root=str(cfg.root), source=cfg.source)
+    progress.start()
     try:
         with _StopOnSignal() as stop:
             if cfg.source == "teleop":
@@ -248,7 +264,7 @@ def _collect(cfg: CollectConfig, progress, key_source) -> CollectReport:
     return report
 
 
-def _consume(plan: _Plan, ep: Episode, cfg: CollectConfig, progress) -> None:
+def _consume(plan: _Plan, ep: Episode, cfg: CollectConfig, progress: Reporter, plans: list[_Plan]) -> None:
     """Hand one result, in seed order, to the task's store."""
     r = plan.result
     r.attempts += 1
@@ -265,10 +281,11 @@ def _consume(plan: _Plan, ep: Episode, cfg: CollectConfig, progress) -> None:
             )
     if plan.store.due(time.monotonic()) or plan.done:
         plan.store.commit()
-    progress.update(plan)
+    progress.emit("task", **plan.event())
+    progress.advance(sum(p.saved for p in plans))
 
 
-def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, progress) -> None:
+def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, progress: Reporter) -> None:
     by_task = {p.store.task: p for p in plans}
     todo = [p for p in plans if not p.done]
     if not todo:
@@ -288,7 +305,7 @@ def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, p
                 if plan is None:
                     break
                 pool.submit((plan.store.task, plan.take_seed()))
-                progress.dispatched(plan)
+                progress.emit("dispatched", task=plan.store.task)
             msg = pool.get(timeout=0.5)
             if msg is None:
                 continue
@@ -299,7 +316,7 @@ def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, p
             plan = by_task[ep.task]
             plan.in_flight.discard(ep.seed)
             plan.result.steps += ep.steps
-            progress.steps(plan, ep.steps)
+            progress.emit("task", **plan.event())
             if plan.done:
                 spool_drop(ep)  # cannot happen with needed() as the dispatch rule; never write past the target
                 continue
@@ -310,7 +327,7 @@ def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, p
                     ep = cur.results.pop(cur.next_write)
                     spool_in(ep)
                     try:
-                        _consume(cur, ep, cfg, progress)
+                        _consume(cur, ep, cfg, progress, plans)
                     finally:
                         spool_drop(ep)
                     cur.next_write += 1
@@ -322,7 +339,8 @@ def _run_scripted(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, p
         shutil.rmtree(spool, ignore_errors=True)
 
 
-def _run_teleop(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, progress, key_source) -> None:
+def _run_teleop(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, progress: Reporter,
+                key_source) -> None:
     from dynagrasp_data.collect.teleop import KeyboardTeleop, TeleopDiscard, TeleopQuit, ViewerKeys
     from dynagrasp_data.sim.env import make_env
 
@@ -345,8 +363,7 @@ def _run_teleop(cfg: CollectConfig, plans: list[_Plan], stop: _StopOnSignal, pro
                 finally:
                     plan.in_flight.discard(seed)
                 plan.result.steps += ep.steps
-                progress.steps(plan, ep.steps)
-                _consume(plan, ep, cfg, progress)
+                _consume(plan, ep, cfg, progress, plans)
                 plan.next_write = plan.next_seed
         finally:
             if hasattr(source, "close"):

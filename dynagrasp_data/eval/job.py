@@ -49,6 +49,7 @@ from dynagrasp_data import __version__
 from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConfig, Regenerator, run_episode
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
+from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import EVAL_SEEDS, SEED_RANGES, VALIDATION_SEEDS
 from dynagrasp_data.settings import setting_diff
 from dynagrasp_data.sim.media import RolloutVideo
@@ -300,17 +301,6 @@ def eval_worker(jobs, results, plan: EvalPlan) -> None:
             runner.close()
 
 
-# ---------------------------------------------------------------------------------------------- progress
-class NullProgress:
-    """What ``run_eval`` reports as it goes; the CLI draws a rich live table from it."""
-
-    def start(self, cfg: EvalConfig, done: list[dict]) -> None: ...
-
-    def episode(self, record: dict) -> None: ...
-
-    def stop(self) -> None: ...
-
-
 # ---------------------------------------------------------------------------------------------- the job
 @dataclass
 class EvalOutcome:
@@ -413,28 +403,33 @@ def _summary(plan: EvalPlan, records: list[dict], config: dict) -> dict:
     return summary
 
 
-def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, progress: NullProgress | None = None,
-             on_record: Callable[[dict], None] | None = None) -> EvalOutcome:
-    """Run (or resume) the evaluation ``cfg`` describes; ``plan`` from :func:`prepare_eval` (made if None)."""
+def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | None = None) -> EvalOutcome:
+    """Run (or resume) the evaluation ``cfg`` describes; ``plan`` from :func:`prepare_eval` (made if None).
+
+    ``on_event`` gets the job's progress (:mod:`dynagrasp_data.progress`; units are episodes of all arms): ``start``
+    also carries ``tasks``, ``arms``, ``episodes`` (per task and arm), ``vla``, ``ckpt``, ``latency_steps``,
+    ``n_action_steps`` and ``records`` (the episodes a resumed run found); each finished episode is an
+    ``{"event": "episode", "record": {...}}`` (the line written to ``episodes.jsonl``) before its ``advance``."""
     t0 = time.perf_counter()
     plan = plan or prepare_eval(cfg)
-    progress = progress or NullProgress()
     done = _open_results(cfg, plan)
     have = {(r["arm"], r["task"], r["seed"]) for r in done}
     jobs = [j for j in jobs_for(cfg) if (j.arm, j.task, j.seed) not in have]
     results_file = cfg.out / "episodes.jsonl"
     records = list(done)
     stopped = False
-    progress.start(cfg, done)
-    with results_file.open("a") as fh:
+    n_all = len(jobs_for(cfg))
+    report = Reporter("eval", on_event, n_all, n_all - len(jobs), tasks=list(cfg.tasks), arms=list(cfg.arms),
+                      episodes=cfg.episodes, vla=cfg.vla, ckpt=cfg.ckpt, latency_steps=cfg.latency_steps,
+                      n_action_steps=cfg.n_action_steps, records=list(done))
+    with results_file.open("a") as fh, report:
 
         def consume(res: dict) -> None:
             fh.write(json.dumps(res["record"]) + "\n")
             fh.flush()
             records.append(res["record"])
-            progress.episode(res["record"])
-            if on_record is not None:
-                on_record(res["record"])
+            report.emit("episode", record=res["record"])
+            report.advance(by=1)
 
         try:
             if cfg.workers == 1 or len(jobs) <= 1:
@@ -443,8 +438,6 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, progress: NullProgre
                 _run_parallel(plan, jobs, min(cfg.workers, len(jobs)), consume)
         except KeyboardInterrupt:
             stopped = True
-        finally:
-            progress.stop()
     order = {(j.arm, j.task, j.seed): j.index for j in jobs_for(cfg)}
     records.sort(key=lambda r: (order.get((r["arm"], r["task"], r["seed"]), len(order)), r["task"], r["seed"], r["arm"]))
     tmp = results_file.with_suffix(".jsonl.tmp")
@@ -501,5 +494,5 @@ def comparable(record: dict) -> dict:
     return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
 
 
-__all__ = ["EvalConfig", "EvalOutcome", "EvalPlan", "Job", "NullProgress", "RECORD_FIELDS", "ResultsMismatchError",
+__all__ = ["EvalConfig", "EvalOutcome", "EvalPlan", "Job", "RECORD_FIELDS", "ResultsMismatchError",
            "comparable", "prepare_eval", "run_eval"]

@@ -57,7 +57,7 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -81,6 +81,7 @@ from dynagrasp_data.model.data import (
 )
 from dynagrasp_data.model.dynawm import DynaWM
 from dynagrasp_data.policies import cacheable_spec, check_ckpt_kind
+from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.settings import setting_diff
 
 RUN_FORMAT = "dynawm-run/1"
@@ -467,7 +468,7 @@ class TrainJob:
         write_json(self.run_dir / RUN_FILE, record, **_JSON)
         metrics.write_text("")
 
-    def _log(self, record: dict[str, Any], on_event: Callable[[dict], None] | None) -> None:
+    def _log(self, record: dict[str, Any], on_event: OnEvent | None) -> None:
         with open(self.run_dir / METRICS_FILE, "a") as f:
             f.write(json.dumps(record) + "\n")
         if on_event:
@@ -631,18 +632,24 @@ class TrainJob:
         self.step += 1
         return loss.detach(), grad_norm.detach(), lr
 
-    def run(self, on_event: Callable[[dict], None] | None = None) -> TrainResult:
-        """Train from the current step to ``steps`` (or ``stop_after``); ``on_event(record)`` on the main process
-        for every metrics record and, without writing it, ``{"event": "step", "step": s}`` after every step."""
-        cfg, acc = self.cfg, self.acc
+    def run(self, on_event: OnEvent | None = None) -> TrainResult:
+        """Train from the current step to ``steps`` (or ``stop_after``). ``on_event`` (main process only) gets the
+        job's progress (:mod:`dynagrasp_data.progress`; units are optimizer steps, ``total`` = ``steps``; ``start``
+        also carries ``end``, ``train_samples``, ``val_samples``) and every metrics record as it is written
+        (``train``, ``val``, ``closed_loop``), plus ``{"event": "checkpoint", "step", "path"}``."""
+        cfg = self.cfg
         end = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
         on_event = on_event if self.is_main else None
         last_ckpt = (self.run_dir / CHECKPOINTS / "last").resolve() if self.step else None
         if self.step >= end:
             return TrainResult(self.run_dir, last_ckpt, self.step, "up-to-date", model=self.model)
-        if on_event:
-            on_event({"event": "start", "step": self.step, "steps": cfg.steps, "end": end,
-                      "train_samples": len(self.sources.train), "val_samples": len(self.sources.val)})
+        report = Reporter("train", on_event, cfg.steps, self.step, end=end, train_samples=len(self.sources.train),
+                          val_samples=len(self.sources.val))
+        with report:
+            return self._run(end, last_ckpt, report, on_event)
+
+    def _run(self, end: int, last_ckpt: Path | None, report: Reporter, on_event: OnEvent | None) -> TrainResult:
+        cfg, acc = self.cfg, self.acc
         self.model.train()
         train_rec = val_rec = None
         loss_sum, n, t_log = torch.zeros((), device=acc.device), 0, time.perf_counter()
@@ -651,8 +658,7 @@ class TrainJob:
             loss, grad_norm, lr = self.update(batch)
             loss_sum += loss
             n += 1
-            if on_event:
-                on_event({"event": "step", "step": self.step})
+            report.advance(self.step)
             if self.step % cfg.log_every == 0 or self.step == end:
                 mean = (acc.reduce(loss_sum, "mean") if self.world > 1 else loss_sum).item() / n
                 if not math.isfinite(mean):
@@ -674,8 +680,7 @@ class TrainJob:
             if self.step % cfg.save_every == 0 or self.step == end or loop_due:
                 if self.is_main:
                     last_ckpt = self.save()
-                    if on_event:
-                        on_event({"event": "checkpoint", "step": self.step, "path": str(last_ckpt)})
+                    report.emit("checkpoint", step=self.step, path=str(last_ckpt))
                     if loop_due:
                         best = self._best_so_far()
                         rec = self.closed_loop(last_ckpt)
@@ -689,7 +694,7 @@ class TrainJob:
         return TrainResult(self.run_dir, last_ckpt, self.step, status, train_rec, val_rec, self.model)
 
 
-def run_train(cfg: TrainConfig, on_event: Callable[[dict], None] | None = None) -> TrainResult:
+def run_train(cfg: TrainConfig, on_event: OnEvent | None = None) -> TrainResult:
     """Set up and run ``cfg`` (see :class:`TrainJob`)."""
     return TrainJob(cfg).run(on_event)
 

@@ -125,6 +125,23 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
     """Compile the scene of ``task``. ``quality`` keeps full meshes, shadows and 4x multisampling."""
     spec = robot.panda_spec(quality=quality)
     spec.modelname = task.name
+    _set_options(spec, quality)
+    _add_table(spec, task)
+    _add_lights(spec, quality)
+    _add_cameras(spec)
+    _add_objects(spec, task)
+    _add_baskets(spec, task)
+    for i, ob in enumerate(task.obstacles):
+        _add_obstacle(spec, i, ob)
+    if task.scene.arena:
+        _add_arena(spec)
+    _add_distractors(spec, task)
+    model = spec.compile()
+    return model, _ids(model, task)
+
+
+def _set_options(spec: mujoco.MjSpec, quality: bool) -> None:
+    """Physics (17 steps per 30 Hz control step, elliptic cones) and rendering (offscreen size, headlight)."""
     spec.option.timestep = 1.0 / (30 * 17)  # 17 physics steps per 30 Hz control step
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0  # firm, non-slipping grasps
@@ -136,6 +153,10 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
     spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
 
+
+def _add_table(spec: mujoco.MjSpec, task: TaskSpec) -> None:
+    """The checker texture, the floor and table materials (their colours are redrawn per episode), the floor plane,
+    the frictionless table top and its legs."""
     spec.add_texture(
         name="checker",
         type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -154,7 +175,6 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
         repeat=(8, 8),
         specular=0.2,
     )
-
     world = spec.worldbody
     world.add_geom(
         name="floor",
@@ -187,7 +207,10 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
             conaffinity=0,
         )
 
-    key = world.add_light(
+
+def _add_lights(spec: mujoco.MjSpec, quality: bool) -> None:
+    """A directional key light (its intensity is redrawn per episode; shadows only in ``quality``) and a fill."""
+    key = spec.worldbody.add_light(
         name="key_light",
         pos=[0.9, -0.6, 2.2],
         dir=[-0.3, 0.3, -1.0],
@@ -196,7 +219,7 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
         castshadow=quality,
     )
     key.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
-    world.add_light(
+    spec.worldbody.add_light(
         name="fill_light",
         pos=[0.4, 0.8, 2.0],
         dir=[0.0, -0.3, -1.0],
@@ -205,8 +228,12 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
         castshadow=False,
     )
 
+
+def _add_cameras(spec: mujoco.MjSpec) -> None:
+    """The front and side cameras on the world, the wrist camera on the hand, in ``features.CAMERAS`` order."""
     for name, cam in (("front", FRONT_CAMERA), ("side", SIDE_CAMERA)):
-        world.add_camera(name=name, pos=list(cam["pos"]), quat=_lookat_quat(cam["pos"], cam["lookat"]), fovy=cam["fovy"])
+        spec.worldbody.add_camera(name=name, pos=list(cam["pos"]), quat=_lookat_quat(cam["pos"], cam["lookat"]),
+                                  fovy=cam["fovy"])
     # Wrist camera on the last link, behind the hand, looking along the gripper axis at the fingertips.
     w = WRIST_CAMERA
     spec.body(robot.HAND_BODY).add_camera(
@@ -215,8 +242,11 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
     if tuple(c.name for c in spec.cameras) != CAMERAS:
         raise RuntimeError(f"camera order {[c.name for c in spec.cameras]} differs from features.CAMERAS {CAMERAS}")
 
+
+def _add_objects(spec: mujoco.MjSpec, task: TaskSpec) -> None:
+    """One free body per target object (ball, cube or cylinder) at its range's midpoint; episodes move it."""
     for i, ob in enumerate(task.objects):
-        body = world.add_body(name=f"obj{i}", pos=[ob.start_x.mid, ob.start_y.mid, ob.size.mid])
+        body = spec.worldbody.add_body(name=f"obj{i}", pos=[ob.start_x.mid, ob.start_y.mid, ob.size.mid])
         body.add_freejoint(name=f"obj{i}_free")
         size = ob.size.mid
         if ob.shape == "ball":
@@ -236,9 +266,12 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
             priority=0,
         )
 
+
+def _add_baskets(spec: mujoco.MjSpec, task: TaskSpec) -> None:
+    """Each basket: a gripping floor and four walls, at its first slot (episodes move it among its slots)."""
     for i, b in enumerate(task.baskets):
         x, y = BASKET_SLOTS[b.slots[0]]
-        body = world.add_body(name=f"basket{i}", pos=[x, y, 0.0])
+        body = spec.worldbody.add_body(name=f"basket{i}", pos=[x, y, 0.0])
         wall_t, half = 0.006, b.inner / 2
         rgba = list(COLORS[b.color])
         body.add_geom(
@@ -266,39 +299,40 @@ def build_scene(task: TaskSpec, quality: bool = False) -> tuple[mujoco.MjModel, 
                 friction=list(GRIP_FRICTION),
             )
 
-    for i, ob in enumerate(task.obstacles):
-        _add_obstacle(spec, i, ob)
-    if task.scene.arena:
-        (x0, x1), (y0, y1), h, t = ARENA_X, ARENA_Y, ARENA_HEIGHT / 2, 0.008
-        walls = (
-            ((x0 + x1) / 2, y0 - t, (x1 - x0) / 2 + 2 * t, t),
-            ((x0 + x1) / 2, y1 + t, (x1 - x0) / 2 + 2 * t, t),
-            (x0 - t, 0.0, t, (y1 - y0) / 2),
-            (x1 + t, 0.0, t, (y1 - y0) / 2),
+
+def _add_arena(spec: mujoco.MjSpec) -> None:
+    """Four low, bouncy walls around the motion zone ``ARENA_X`` x ``ARENA_Y``."""
+    (x0, x1), (y0, y1), h, t = ARENA_X, ARENA_Y, ARENA_HEIGHT / 2, 0.008
+    walls = (
+        ((x0 + x1) / 2, y0 - t, (x1 - x0) / 2 + 2 * t, t),
+        ((x0 + x1) / 2, y1 + t, (x1 - x0) / 2 + 2 * t, t),
+        (x0 - t, 0.0, t, (y1 - y0) / 2),
+        (x1 + t, 0.0, t, (y1 - y0) / 2),
+    )
+    for k, (x, y, sx, sy) in enumerate(walls):
+        spec.worldbody.add_geom(
+            name=f"arena_wall{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[sx, sy, h],
+            pos=[x, y, h],
+            rgba=[0.75, 0.75, 0.78, 1],
+            solref=list(BOUNCE_SOLREF),
+            solmix=BOUNCE_SOLMIX,
+            friction=list(OBJECT_FRICTION),
         )
-        for k, (x, y, sx, sy) in enumerate(walls):
-            world.add_geom(
-                name=f"arena_wall{k}",
-                type=mujoco.mjtGeom.mjGEOM_BOX,
-                size=[sx, sy, h],
-                pos=[x, y, h],
-                rgba=[0.75, 0.75, 0.78, 1],
-                solref=list(BOUNCE_SOLREF),
-                solmix=BOUNCE_SOLMIX,
-                friction=list(OBJECT_FRICTION),
-            )
+
+
+def _add_distractors(spec: mujoco.MjSpec, task: TaskSpec) -> None:
+    """Static props at ``DISTRACTOR_SLOTS`` (episodes redraw their positions among the slots)."""
     for i, (shape, color) in enumerate(task.scene.distractors):
         x, y = DISTRACTOR_SLOTS[i]
-        body = world.add_body(name=f"distractor{i}", pos=[x, y, 0.03])
+        body = spec.worldbody.add_body(name=f"distractor{i}", pos=[x, y, 0.03])
         gtype = {
             "ball": mujoco.mjtGeom.mjGEOM_SPHERE,
             "cube": mujoco.mjtGeom.mjGEOM_BOX,
             "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
         }[shape]
         body.add_geom(name=f"distractor{i}_geom", type=gtype, size=[0.03, 0.03, 0.03], rgba=list(COLORS[color]))
-
-    model = spec.compile()
-    return model, _ids(model, task)
 
 
 def _ids(m: mujoco.MjModel, task: TaskSpec) -> SceneIds:

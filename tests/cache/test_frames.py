@@ -10,6 +10,7 @@ from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import CAMERAS, OBS_IMAGES
 from dynagrasp_data.model.config import VideoEncoderConfig
 from dynagrasp_data.model.video import VideoEncoder
+from tests.helpers import check_progress
 
 TASKS = ["base-2", "speed-1"]
 
@@ -56,9 +57,14 @@ def test_killed_run_resumes_to_the_same_store_and_mismatch_is_refused(tiny_root,
     monkeypatch.setattr(FrameStore, "write_episode", real)
     partial = FrameStore.open(tmp_path / "k" / "frames-32px.zarr")
     assert not partial.complete and partial.pending("base-2") == [1]
-    r = run_cache_frames(_cfg(tiny_root, tmp_path / "k"))
+    seen = []
+    r = run_cache_frames(_cfg(tiny_root, tmp_path / "k"), on_event=seen.append)
     assert r.status == "resumed" and r.frames_written == r.frames - len(calls[0][3])
-    clean = run_cache_frames(_cfg(tiny_root, tmp_path / "c", workers=2))
+    start = check_progress(seen, "cache-frames")
+    assert (start["done"], start["total"]) == (len(calls[0][3]), r.frames) and seen[-1]["done"] == r.frames
+    seen.clear()
+    clean = run_cache_frames(_cfg(tiny_root, tmp_path / "c", workers=2), on_event=seen.append)
+    assert check_progress(seen, "cache-frames")["done"] == 0 and seen[-1]["done"] == clean.frames
     for name in TASKS:
         np.testing.assert_array_equal(FrameStore.open(r.store).read(name, slice(None)),
                                       FrameStore.open(clean.store).read(name, slice(None)))

@@ -16,6 +16,7 @@ from dynagrasp_data.policies.lerobot import FrameSource, LeRobotPolicy
 from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.sim.env import make_env
 from dynagrasp_data.testing.checkpoints import init_act_checkpoint
+from tests.helpers import check_progress
 
 TASKS = ["base-2", "speed-1"]
 
@@ -74,8 +75,10 @@ def test_an_interrupted_run_resumes_at_the_first_unwritten_shard(tiny_root, tmp_
     store = ChunkStore.open(tmp_path / "reactive-fine.zarr")
     assert not store.complete and store.pending_shards() == list(range(2, store.num_shards))
     seen = []
-    r = run_cache(_cfg(tiny_root, tmp_path), progress=lambda done, total: seen.append(total))
-    assert r.status == "resumed" and r.rows_written == store.num_rows - 128 and seen[-1] == store.num_rows - 128
+    r = run_cache(_cfg(tiny_root, tmp_path), on_event=seen.append)
+    assert r.status == "resumed" and r.rows_written == store.num_rows - 128
+    start = check_progress(seen, "cache-chunks")  # the resumed rows count as done from the start
+    assert (start["done"], start["total"]) == (128, store.num_rows) and seen[-1]["done"] == store.num_rows
     reference = run_cache(_cfg(tiny_root, tmp_path / "ref"))
     np.testing.assert_array_equal(ChunkStore.open(r.store).read(slice(None)),
                                   ChunkStore.open(reference.store).read(slice(None)))

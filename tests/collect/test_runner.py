@@ -18,7 +18,7 @@ from dynagrasp_data.collect.rollout import run_episode
 from dynagrasp_data.collect.runner import CollectConfig, collect
 from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool
 from dynagrasp_data.seeds import COLLECT_SEEDS, EVAL_SEEDS, VALIDATION_SEEDS
-from tests.helpers import episode_arrays, sidecar
+from tests.helpers import check_progress, episode_arrays, sidecar
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -78,7 +78,13 @@ def test_recorded_actions_replayed_open_loop_reproduce_the_episode(tiny_base_roo
 
 def test_two_workers_write_the_same_episodes_as_one(tiny_base_root, tmp_path):
     # tiny_base_root was written by one worker; two workers share two tasks here (jobs of both are in flight).
-    collect(CollectConfig(tasks=["base-1", "base-2"], episodes=2, root=tmp_path, workers=2))
+    events = []
+    collect(CollectConfig(tasks=["base-1", "base-2"], episodes=2, root=tmp_path, workers=2), on_event=events.append)
+    start = check_progress(events, "collect")
+    assert [t["task"] for t in start["tasks"]] == ["base-1", "base-2"] and (start["done"], start["total"]) == (0, 4)
+    assert events[-1]["done"] == 4 and {e["task"] for e in events if e["event"] == "dispatched"} == {"base-1", "base-2"}
+    last = {e["task"]: e for e in events if e["event"] == "task"}
+    assert all(last[t]["saved"] == 2 and last[t]["attempts"] >= 2 and last[t]["steps"] > 0 for t in last)
     for task in ("base-1", "base-2"):
         serial, parallel = episode_arrays(tiny_base_root / task), episode_arrays(tmp_path / task)
         assert parallel["seed"] == serial["seed"]
@@ -340,40 +346,3 @@ def test_sigterm_stops_cleanly_and_commits(tmp_path):
     assert 1 <= n < 20 and not (ds_dir / JOURNAL).exists()  # what was saved got committed on the way out
     assert LeRobotDataset("dynagrasp/base-2", root=ds_dir).num_episodes == n
     assert_group_gone(p.pid)  # no worker left behind
-
-
-def test_rich_progress_times_each_task_from_its_own_start(monkeypatch):
-    """A task that starts late is timed from when its work started, not from the run's start."""
-    from types import SimpleNamespace
-
-    from rich.console import Console
-
-    from dynagrasp_data.collect import progress as runner
-
-    clock = [100.0]
-    monkeypatch.setattr(runner.time, "monotonic", lambda: clock[0])
-
-    def plan(task):
-        return SimpleNamespace(store=SimpleNamespace(task=task, episodes=[]), target=2,
-                               result=SimpleNamespace(steps=0, attempts=0, failures=0))
-
-    a, b = plan("a"), plan("b")
-    prog = runner.RichProgress(console=Console(file=open(os.devnull, "w")))
-    prog.start([a, b])
-    try:
-        assert prog.task_rate(b) == 0.0  # not started
-        for p in (a, b):  # task a runs 100 -> 110 s, then task b 110 -> 115 s, 100 steps each
-            prog.dispatched(p)
-            clock[0] += 5 if p is b else 10
-            p.result.steps, p.result.attempts = 100, 1
-            p.store.episodes.append(0)
-            prog.steps(p, 100)
-        assert prog.task_rate(a) == pytest.approx(100 / 15)  # a's clock still runs: 15 s since it began
-        assert prog.task_rate(b) == pytest.approx(100 / 5)  # b began when its first attempt was dispatched
-        assert prog.progress.tasks[prog._ids["b"]].started
-        b.store.episodes.append(1)
-        prog.update(b)  # b finished at 115 s: its rate no longer decays
-        clock[0] += 60
-        assert prog.task_rate(b) == pytest.approx(100 / 5)
-    finally:
-        prog.stop()

@@ -10,7 +10,7 @@ import pytest
 from dynagrasp_data.eval.job import RECORD_FIELDS, EvalConfig, ResultsMismatchError, comparable, prepare_eval, run_eval
 from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
 from dynagrasp_data.seeds import EVAL_SEEDS
-from tests.helpers import save_tiny_dynawm
+from tests.helpers import check_progress, save_tiny_dynawm
 
 
 def records(out):
@@ -88,8 +88,12 @@ def test_workers_two_equal_workers_one(tmp_path, tiny_dynawm):
 def test_resume_runs_only_what_is_missing_and_refuses_another_setting(tmp_path):
     kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
     assert run_eval(EvalConfig(**kw, episodes=2)).ran == 2
-    again = run_eval(EvalConfig(**kw, episodes=3))
+    events = []
+    again = run_eval(EvalConfig(**kw, episodes=3), on_event=events.append)
     assert again.ran == 1 and [r["seed"] for r in again.records] == [EVAL_SEEDS.start + i for i in range(3)]
+    start = check_progress(events, "eval")  # the resumed episodes are done from the start and handed to the display
+    assert (start["done"], start["total"], len(start["records"])) == (2, 3, 2) and events[-1]["done"] == 3
+    assert [e["record"]["seed"] for e in events if e["event"] == "episode"] == [EVAL_SEEDS.start + 2]
     assert run_eval(EvalConfig(**kw, episodes=3)).ran == 0
     with pytest.raises(ResultsMismatchError, match="latency_steps"):
         run_eval(EvalConfig(**kw, episodes=3, latency_steps=1))

@@ -18,6 +18,7 @@ from dynagrasp_data.features import OBS_STATE
 from dynagrasp_data.model import DynaWM
 from dynagrasp_data.model.data import BASE_CHUNK, VIDEO, WindowDataset, open_sources
 from dynagrasp_data.model.train import STATE_FILE, TrainConfig, TrainJob, lr_factor, run_train
+from tests.helpers import check_progress
 from tests.model.test_data import TASK, build_tiny
 
 runner = CliRunner()
@@ -132,7 +133,10 @@ def test_init_from_starts_at_the_checkpoint_and_is_recorded(tiny, seeded, tmp_pa
     loaded = DynaWM.from_pretrained(seeded.checkpoint)
     assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in job.model.state_dict().items())
     assert job.recipe["init_from"] == checkpoint_hash(seeded.checkpoint) and job.scheduler.last_epoch == 0
-    result = job.run()
+    events = []
+    result = job.run(on_event=events.append)
+    start = check_progress(events, "train")
+    assert (start["done"], start["total"], start["end"]) == (0, 3, 1) and events[-1]["done"] == 1
     assert result.step == 1 and any(not torch.equal(v, loaded.state_dict()[k])
                                     for k, v in result.model.state_dict().items() if "norm" not in k)
     norm = json.loads((result.checkpoint / "normalization.json").read_text())
