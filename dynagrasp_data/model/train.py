@@ -37,10 +37,12 @@ Run directory (``runs/<vla>-<ckpt>-<variant>``)::
                        and {"event": "val", step, on, val_loss, err_*, pos_mm_*, rot_mrad_*, grip_acc_*, grip_switch_acc_*}
                        (* = dynawm | base; see TrainJob.validate)
     checkpoints/step-NNNNNNN/
-        config.json, model.safetensors    DynaWM.save_pretrained (weights + normaliser buffers)
+        config.json, model.safetensors    DynaWM.save_pretrained (weights + normaliser buffers; with --ema, the
+                                          moving average of the weights)
         normalization.json                the normaliser statistics and the convention
         provenance.json                   the chunk store's provenance, the datasets, the split, the recipe
-        training_state.pt                 step, optimizer and LR-scheduler state (for --resume)
+        training_state.pt                 step, optimizer and LR-scheduler state (for --resume); with --ema, the
+                                          trained weights
     checkpoints/last -> step-NNNNNNN
 
 Determinism and resume: the model is initialised from ``seed``; the batches of step ``s`` are a function of
@@ -51,6 +53,7 @@ data order and the losses of a run that never stopped. Resuming refuses a change
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
 import json
 import math
@@ -92,11 +95,11 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
-RECIPE_ADDED = {"latency_steps": 0, "init_from": None}
+RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
-          "norm_eps", "init_from")
+          "norm_eps", "init_from", "ema")
 
 
 @dataclass
@@ -129,6 +132,10 @@ class TrainConfig:
     warmup_steps: int | None = None  # None: min(1000, steps // 20)
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0
+    #: decay of an exponential moving average of the weights, updated after every step (warmed up as
+    #: min(ema, (1 + n) / (10 + n)) at step n); checkpoints, validation and closed-loop validation use the average, the
+    #: training state keeps the trained weights. 0: none (checkpoints hold the trained weights).
+    ema: float = 0.0
     seed: int = 0
     split_seed: int = 0  # the held-out episodes depend on this, not on seed
     val_fraction: float = 0.1  # of each dataset's episodes, held out; 0: validate on the training episodes
@@ -185,6 +192,8 @@ class TrainConfig:
         for name in ("lr", "grad_clip", "norm_eps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.ema < 1:
+            raise ValueError(f"ema must be in [0, 1), got {self.ema!r}")
         if self.weight_decay < 0:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
         if not 0 <= self.warmup_steps < self.steps:
@@ -337,7 +346,7 @@ class TrainResult:
     status: str  # "trained" | "stopped" (stop_after) | "up-to-date" (a resumed run that was already complete)
     train: dict[str, Any] | None = None  # the last train record
     val: dict[str, Any] | None = None  # the last validation record
-    model: DynaWM | None = None
+    model: DynaWM | None = None  # what the checkpoints hold (the moving average of the weights with ema)
 
 
 class TrainJob:
@@ -392,11 +401,16 @@ class TrainJob:
             self.stats_counts = {"rows": len(base), "base_chunk_steps": int(base.shape[0] * base.shape[1]),
                                  "demonstrated_steps": len(actions), "states": len(states)}
         self.model = model.to(self.acc.device)
+        #: the weights checkpoints and validations use: the trained ones' moving average, or None (the trained ones).
+        #: A resumed run's checkpoint holds the average; its training state holds the trained weights.
+        self.ema = copy.deepcopy(self.model).requires_grad_(False).eval() if cfg.ema else None
         self.vision = model.variant.vision
         optimizer = make_optimizer(self.model, cfg)
         self.scheduler = make_scheduler(optimizer, cfg)
         if resume_from is not None:
             state = torch.load(resume_from / STATE_FILE, map_location="cpu", weights_only=True)
+            if self.ema is not None:
+                self.model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
             self.step = int(state["step"])
@@ -410,6 +424,11 @@ class TrainJob:
     @property
     def is_main(self) -> bool:
         return self.acc.is_main_process
+
+    @property
+    def served(self) -> DynaWM:
+        """The model a checkpoint holds: the moving average if there is one, else the trained weights."""
+        return self.ema if self.ema is not None else self.model
 
     # ------------------------------------------------------------------ run directory
     def _check_run_dir(self) -> Path | None:
@@ -482,14 +501,17 @@ class TrainJob:
         tmp = ckpts / f".{final.name}.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)
-        self.model.save_pretrained(tmp)
+        self.served.save_pretrained(tmp)
         norm = {"convention": NORMALIZATION, "fitted_on": self.stats_counts}
         for name, n, names in (("action", self.model.action_norm, ACTION_NAMES), ("state", self.model.state_norm, STATE_NAMES)):
             norm[name] = {"names": list(names), "mean": n.mean.tolist(), "std": n.std.tolist()}
         write_json(tmp / NORM_FILE, norm, **_JSON)
         write_json(tmp / PROVENANCE_FILE, {**self.data_record, "recipe": self.recipe, "step": self.step}, **_JSON)
-        torch.save({"step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                    "world_size": self.world, "stats_counts": self.stats_counts}, tmp / STATE_FILE)
+        state = {"step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                 "world_size": self.world, "stats_counts": self.stats_counts}
+        if self.ema is not None:
+            state["model"] = self.model.state_dict()  # the trained weights (the checkpoint holds their average)
+        torch.save(state, tmp / STATE_FILE)
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -558,7 +580,7 @@ class TrainJob:
                                            frames=self.frames, stride=self.model.config.video.frame_stride,
                                            latency=self.cfg.latency_steps)
         mine = np.arange(len(rows))[self.rank::self.world]
-        model, dev = self.model, self.acc.device
+        model, dev = self.served, self.acc.device
         model.eval()
         names = ["loss", "steps", "err_dynawm", "err_base", "pos_dynawm", "pos_base", "rot_dynawm", "rot_base",
                  "grip_dynawm", "grip_base", "switch_steps", "switch_dynawm", "switch_base"]
@@ -591,7 +613,7 @@ class TrainJob:
                 if part == "grip":
                     row.append(switch.sum().double())
             sums += torch.stack(row)
-        model.train()
+        self.model.train()
         sums = self.acc.reduce(sums, "sum") if self.world > 1 else sums
         s = dict(zip(names, sums.tolist(), strict=True))
         steps, sw = max(s["steps"], 1.0), max(s["switch_steps"], 1.0)
@@ -629,6 +651,10 @@ class TrainJob:
         self.optimizer.step()
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None:
+            d = min(self.cfg.ema, (1 + self.step) / (10 + self.step))
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.ema.parameters()), list(self.model.parameters()), 1 - d)
         self.step += 1
         return loss.detach(), grad_norm.detach(), lr
 
@@ -642,7 +668,7 @@ class TrainJob:
         on_event = on_event if self.is_main else None
         last_ckpt = (self.run_dir / CHECKPOINTS / "last").resolve() if self.step else None
         if self.step >= end:
-            return TrainResult(self.run_dir, last_ckpt, self.step, "up-to-date", model=self.model)
+            return TrainResult(self.run_dir, last_ckpt, self.step, "up-to-date", model=self.served)
         report = Reporter("train", on_event, cfg.steps, self.step, end=end, train_samples=len(self.sources.train),
                           val_samples=len(self.sources.val))
         with report:
@@ -691,7 +717,7 @@ class TrainJob:
                 t_log = time.perf_counter()
         acc.wait_for_everyone()
         status = "trained" if self.step >= cfg.steps else "stopped"
-        return TrainResult(self.run_dir, last_ckpt, self.step, status, train_rec, val_rec, self.model)
+        return TrainResult(self.run_dir, last_ckpt, self.step, status, train_rec, val_rec, self.served)
 
 
 def run_train(cfg: TrainConfig, on_event: OnEvent | None = None) -> TrainResult:

@@ -96,7 +96,10 @@ def test_seeded_runs_repeat_with_or_without_loader_workers(tiny, seeded, tmp_pat
     assert [{k: v for k, v in r.items() if k != "grad_norm"} for r in without_timing(a)] == \
         [{k: v for k, v in r.items() if k != "grad_norm"} for r in without_timing(b)]
     assert [r["grad_norm"] for r in a] == pytest.approx([r["grad_norm"] for r in b], rel=1e-6)
-    assert records(seeded.run_dir, "val") == records(again.run_dir, "val")
+    (va,), (vb,) = records(seeded.run_dir, "val"), records(again.run_dir, "val")  # the same weights to float32 rounding
+    assert va.keys() == vb.keys() and all(va[k] == (pytest.approx(vb[k], rel=1e-5) if isinstance(vb[k], float)
+                                                    else vb[k]) for k in va), \
+        {k: (va[k], vb[k]) for k in va if va[k] != vb[k]}
     other = run_train(config(tiny, tmp_path / "other", variant="full", steps=4, val_every=4, seed=1))
     assert [r["loss"] for r in records(other.run_dir)] != [r["loss"] for r in a]
 
@@ -284,3 +287,41 @@ def test_closed_loop_validation_runs_on_validation_seeds_and_picks_the_best(tiny
     best_step = max(loops, key=lambda r: (r["success_dynawm"], -r["step"]))["step"]
     best = (out / "checkpoints" / "best").resolve()
     assert best.name == f"step-{best_step:07d}" and find_dynawm_dir(out).resolve() == best
+
+
+def test_ema_checkpoints_hold_the_moving_average_and_a_resume_continues_it(tiny, tmp_path):
+    """With ``ema``, the checkpoint and the validation use the moving average of the trained weights (the recurrence
+    recomputed here from the weights after every step); the training state keeps the trained weights, so a run
+    stopped and resumed ends with the checkpoint of an uninterrupted one."""
+    kw = dict(steps=4, ema=0.9, save_every=2, val_every=4)
+    job = TrainJob(config(tiny, tmp_path / "ema", **kw))
+    trained = []  # the trained weights after each step
+    real = job.update
+
+    def update(batch):
+        out = real(batch)
+        trained.append({k: v.detach().clone() for k, v in job.model.named_parameters()})
+        return out
+
+    job.update = update
+    start = {k: v.detach().clone() for k, v in job.model.named_parameters()}
+    result = job.run()
+    avg = dict(start)
+    for n, weights in enumerate(trained):
+        d = min(0.9, (1 + n) / (10 + n))
+        avg = {k: d * avg[k] + (1 - d) * weights[k] for k in avg}
+    saved = DynaWM.from_pretrained(result.checkpoint).state_dict()
+    for k, v in avg.items():
+        torch.testing.assert_close(saved[k], v, rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(saved[k], trained[-1][k]) for k in avg)  # not the trained weights
+    state = torch.load(result.checkpoint / STATE_FILE, weights_only=True)
+    assert all(torch.equal(state["model"][k], trained[-1][k]) for k in avg)
+    (val,) = records(result.run_dir, "val")  # the validation scores the average, not the trained weights
+    assert val["val_loss"] == job.validate()["val_loss"]
+    run_train(config(tiny, tmp_path / "resumed", stop_after=2, **kw))
+    resumed = run_train(config(tiny, tmp_path / "resumed", resume=True, **kw))
+    again = DynaWM.from_pretrained(resumed.checkpoint).state_dict()
+    assert all(torch.equal(again[k], saved[k]) for k in saved)
+    assert [r["loss"] for r in records(resumed.run_dir)] == [r["loss"] for r in records(result.run_dir)]
+    with pytest.raises(ValueError, match="ema"):
+        config(tiny, tmp_path / "bad", ema=1.0)
