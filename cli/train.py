@@ -38,6 +38,8 @@ def train(
     batch_size: int = typer.Option(32, "--batch-size", help="samples per step and process"),
     lr: float = typer.Option(1e-4, "--lr", help="peak learning rate (AdamW)"),
     weight_decay: float = typer.Option(0.01, "--weight-decay"),
+    takeover_skip: int = typer.Option(0, "--takeover-skip", help="recovery episodes: the first K expert frames after "
+                                      "the takeover are history only, not targets"),
     ema: float = typer.Option(0.0, "--ema", help="decay of a moving average of the weights that checkpoints and "
                               "validations use (e.g. 0.999; 0: none)"),
     warmup_steps: int = typer.Option(None, "--warmup-steps", help="linear warm-up (default min(1000, steps / 20))"),
@@ -75,7 +77,7 @@ def train(
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
                           variant=variant, frame_stride=frame_stride, frames=frames,
                           frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
-                          lr=lr, weight_decay=weight_decay, ema=ema,
+                          lr=lr, weight_decay=weight_decay, ema=ema, takeover_skip=takeover_skip,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
                           keep_checkpoints=keep_checkpoints,

@@ -107,7 +107,7 @@ class TrainingSources:
     split: dict[str, dict[str, list[int]]]
     train: np.ndarray
     val: np.ndarray
-    not_expert: int = 0  # rows dropped because their actions are not the expert's (recovery episodes before T)
+    not_expert: int = 0  # rows dropped from recovery episodes: before T (not the expert's) and the takeover skip
 
     def describe(self) -> dict[str, Any]:
         """What a run records about its data."""
@@ -145,9 +145,11 @@ def check_store(store: ChunkStore, refs: list[DatasetRef], vla: str, ckpt: str) 
 
 
 def open_sources(refs: list[DatasetRef], store_path: str | Path, vla: str, ckpt: str, val_fraction: float,
-                 split_seed: int = 0) -> TrainingSources:
+                 split_seed: int = 0, takeover_skip: int = 0) -> TrainingSources:
     """Check the store against ``refs`` and for damage (:func:`dynagrasp_data.verify.check_chunk_store`), and build
-    the train / validation sample tables (split by episode)."""
+    the train / validation sample tables (split by episode). Rows of a recovery episode before its takeover ``T`` are
+    dropped (the arm's actions, not the expert's), and with ``takeover_skip`` k also rows ``T .. T + k - 1`` (the
+    expert's re-planning right after it takes over); they stay available as history."""
     from dynagrasp_data.verify import check_chunk_store, raise_if
 
     store = ChunkStore.open(store_path)
@@ -162,7 +164,8 @@ def open_sources(refs: list[DatasetRef], store_path: str | Path, vla: str, ckpt:
         mine = table[table[:, 1] == d]
         first = expert_from(ref)
         if first is not None:
-            keep = mine[:, 3] >= first[mine[:, 2]]
+            start = first + np.where(first > 0, takeover_skip, 0)  # demonstrations (T = 0) keep every row
+            keep = mine[:, 3] >= start[mine[:, 2]]
             dropped += int((~keep).sum())
             mine = mine[keep]
         for part in parts:

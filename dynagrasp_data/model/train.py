@@ -95,11 +95,11 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
-RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0}
+RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
-          "norm_eps", "init_from", "ema")
+          "norm_eps", "init_from", "ema", "takeover_skip")
 
 
 @dataclass
@@ -125,6 +125,9 @@ class TrainConfig:
     #: K of the closed loop this DynaWM is for: its targets are the demonstrated chunk K steps after the observation
     #: plus the held steps' motion (:meth:`~dynagrasp_data.model.data.WindowDataset._target`); 0: the paper's
     latency_steps: int = 0
+    #: recovery episodes (``collect --source recovery``): also drop the first k expert frames after the takeover from
+    #: the targets (the expert re-planning from the arm's state); 0: every expert frame is a target
+    takeover_skip: int = 0
     steps: int = 30_000
     batch_size: int = 32  # per process
     lr: float = 1e-4
@@ -179,6 +182,8 @@ class TrainConfig:
         self.out = Path(self.out) if self.out is not None else Path("runs") / f"{self.vla}-{self.ckpt}-{self.variant}"
         if self.latency_steps < 0:
             raise ValueError(f"latency_steps must be >= 0, got {self.latency_steps!r}")
+        if self.takeover_skip < 0:
+            raise ValueError(f"takeover_skip must be >= 0, got {self.takeover_skip!r}")
         if self.frame_stride is not None and self.frame_stride < 1:
             raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride!r}")
         if self.frame_stride is None:
@@ -365,7 +370,7 @@ class TrainJob:
         self.run_dir = cfg.out
         tasks = cfg.tasks or resolve_tasks(cfg.root)
         self.sources: TrainingSources = open_sources(dataset_refs(cfg.root, tasks), cfg.cache, cfg.vla, cfg.ckpt,
-                                                     cfg.val_fraction, cfg.split_seed)
+                                                     cfg.val_fraction, cfg.split_seed, cfg.takeover_skip)
         self.recipe = {**cfg.recipe(), "tasks": tasks}
         self.data_record = self.sources.describe()
         self.frames = cfg.frames_path() if VARIANTS.get(cfg.variant).vision else None

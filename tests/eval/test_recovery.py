@@ -107,6 +107,9 @@ def test_recovery_collection_records_the_takeover_and_training_skips_the_arms_fr
     for e in (1, 2):
         assert src.train[src.train[:, 2] == e][:, 3].min() == firsts[e]
     assert len(ChunkStore.open(tmp_path / "c.zarr").index()) == sum(lengths)  # cached for every frame
+    skip = open_sources(refs, tmp_path / "c.zarr", "reactive", "coarse", val_fraction=0.0, takeover_skip=5)
+    assert len(skip.train) == len(src.train) - 10 and skip.not_expert == src.not_expert + 10
+    assert [skip.train[skip.train[:, 2] == e][:, 3].min() for e in (0, 1, 2)] == [0, firsts[1] + 5, firsts[2] + 5]
 
 
 def test_recovery_needs_a_dynawm_and_a_sane_takeover(tiny_full):
