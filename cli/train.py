@@ -28,6 +28,8 @@ def train(
                                      "no-vision, direct-start, no-base-chunk"),
     frame_stride: int = typer.Option(None, "--frame-stride",
                                      help="control steps between history frames (default: the size's, 1 = the paper)"),
+    motion: str = typer.Option(None, "--motion", help="video input per frame: none (RGB, the paper) or diff (RGB and "
+                               "the difference from the oldest history frame; from-scratch encoders; default: the size's)"),
     frames: Path = typer.Option(None, "--frames", help="frame cache (default frames-<S>px.zarr beside --cache, if "
                                                        "there; else frames are decoded from the videos)"),
     latency_steps: int = typer.Option(0, "--latency-steps", help="K of the closed loop to train for: targets start K "
@@ -75,7 +77,7 @@ def train(
         check_out(out)
     try:
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
-                          variant=variant, frame_stride=frame_stride, frames=frames,
+                          variant=variant, frame_stride=frame_stride, motion=motion, frames=frames,
                           frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay, ema=ema, takeover_skip=takeover_skip,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,

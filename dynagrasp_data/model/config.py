@@ -35,6 +35,9 @@ from typing import Any, Literal
 from dynagrasp_data.features import ACTION_DIM, CAMERAS, HISTORY, HORIZON, STATE_DIM
 from dynagrasp_data.registry import Registry, UnknownNameError
 
+#: the video encoder's per-frame inputs (``VideoEncoderConfig.motion``)
+MOTIONS = ("none", "diff")
+
 
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
@@ -110,6 +113,10 @@ class VideoEncoderConfig:
     #: history is the last L frames (stride 1, 133 ms); over that window a 0.06-0.11 m/s ball moves 0.8-1.5 px at
     #: 128 px, so a larger stride (a deviation from the paper) widens the motion the encoder can see.
     frame_stride: int = 1
+    #: what each frame gives the encoder: ``none``, its RGB (the paper); ``diff``, its RGB and its difference from the
+    #: oldest frame of the history (6 channels; a deviation from the paper for from-scratch encoders): the target's
+    #: displacement over the window as a signed image, which an encoder that reads only RGB was measured to ignore
+    motion: str = "none"
     frozen: bool = False  # True: no gradients into the V-JEPA backbone, kept in eval mode
 
     def __post_init__(self) -> None:
@@ -119,9 +126,21 @@ class VideoEncoderConfig:
                   frame_stride=self.frame_stride)
         if self.crop_size % self.patch_size:
             raise ValueError(f"video.crop_size {self.crop_size} is not a multiple of patch_size {self.patch_size}")
+        if self.motion not in MOTIONS:
+            raise ValueError(f"video.motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if self.motion != "none" and self.pretrained is not None:
+            raise ValueError(f"video.motion {self.motion!r} needs a from-scratch encoder: the pretrained V-JEPA 2 "
+                             f"{self.pretrained!r} reads 3-channel RGB; use --motion none with it")
+        if self.motion == "diff" and self.num_frames < 2:
+            raise ValueError("video.motion 'diff' needs a history of at least 2 frames")
         if self.hidden_size % self.num_heads or self.hidden_size // self.num_heads < 6:
             raise ValueError(f"video: hidden_size {self.hidden_size} / num_heads {self.num_heads} must be a whole "
                              "head size >= 6 (V-JEPA's 3-D RoPE splits each head in three)")
+
+    @property
+    def in_channels(self) -> int:
+        """Channels per frame at the patch embedding: 3 (RGB), 6 with ``motion="diff"``."""
+        return 6 if self.motion == "diff" else 3
 
     @property
     def padded_frames(self) -> int:
@@ -263,10 +282,11 @@ SIZES.add("debug", DynaWMConfig(
 
 
 def make_config(size: str = "small", variant: str = "residual", frame_stride: int | None = None,
-                **overrides: Any) -> DynaWMConfig:
-    """The ``size`` config with ``variant``, the video history's ``frame_stride`` (None: the size's) and any
-    top-level field overrides (validated)."""
+                motion: str | None = None, **overrides: Any) -> DynaWMConfig:
+    """The ``size`` config with ``variant``, the video history's ``frame_stride`` and ``motion`` input (None: the
+    size's) and any top-level field overrides (validated)."""
     cfg = SIZES.get(size)
-    if frame_stride is not None:
-        overrides["video"] = dataclasses.replace(cfg.video, frame_stride=frame_stride)
+    video = {k: v for k, v in (("frame_stride", frame_stride), ("motion", motion)) if v is not None}
+    if video:
+        overrides["video"] = dataclasses.replace(cfg.video, **video)
     return dataclasses.replace(cfg, variant=VARIANTS.get(variant).name, **overrides)

@@ -95,9 +95,9 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
-RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0}
+RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0, "motion": "none"}
 #: Recipe fields a resumed run must share with the run it continues.
-RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "latency_steps", "steps", "batch_size", "lr",
+RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "motion", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
           "norm_eps", "init_from", "ema", "takeover_skip")
 
@@ -118,6 +118,9 @@ class TrainConfig:
     variant: str = "residual"
     #: control steps between the video history's frames (None: the size's, 1 for every size = the paper's)
     frame_stride: int | None = None
+    #: the video encoder's per-frame input: ``none`` (RGB, the paper) or ``diff`` (RGB and the difference from the
+    #: oldest history frame; from-scratch encoders); None: the size's
+    motion: str | None = None
     #: the frame cache (``dynagrasp cache-frames``); None: ``frames-<crop>px.zarr`` beside the chunk store when it
     #: exists, else frames are decoded from the videos
     frames: Path | None = None
@@ -188,6 +191,9 @@ class TrainConfig:
             raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride!r}")
         if self.frame_stride is None:
             self.frame_stride = SIZES.get(self.size).video.frame_stride
+        if self.motion is None:
+            self.motion = SIZES.get(self.size).video.motion
+        self.model_config()  # validates the combination (e.g. motion with a pretrained encoder)
         if self.warmup_steps is None:
             self.warmup_steps = min(1000, self.steps // 20)
         for name in ("steps", "batch_size", "val_every", "val_samples", "save_every", "keep_checkpoints", "log_every",
@@ -233,7 +239,8 @@ class TrainConfig:
         return find_dynawm_dir(self.init_from)
 
     def model_config(self) -> DynaWMConfig:
-        return make_config(self.size, self.variant, frame_stride=self.frame_stride, norm_eps=self.norm_eps)
+        return make_config(self.size, self.variant, frame_stride=self.frame_stride, motion=self.motion,
+                           norm_eps=self.norm_eps)
 
     def frames_path(self) -> Path | None:
         """The frame cache to read (see ``frames``), or None to decode the videos."""
@@ -395,7 +402,8 @@ class TrainJob:
             model = DynaWM.from_pretrained(init)
             if model.config.to_dict() != cfg.model_config().to_dict():
                 raise ValueError(f"--init-from {init}: the checkpoint's model config differs from size {cfg.size!r} / "
-                                 f"variant {cfg.variant!r} / frame stride {cfg.frame_stride} / norm eps {cfg.norm_eps}")
+                                 f"variant {cfg.variant!r} / frame stride {cfg.frame_stride} / motion {cfg.motion} / norm eps "
+                                 f"{cfg.norm_eps}")
             self.stats_counts = {"init_from": str(init)}  # its normalisers are kept, fitted on its own data
         else:
             torch.manual_seed(cfg.seed)

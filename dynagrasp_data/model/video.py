@@ -10,7 +10,10 @@ Preprocessing, in ``VideoEncoder.preprocess``:
      crop_size. Our renders are square, so this keeps the whole field of view (V-JEPA 2's own processor resizes the
      short side to crop * 256 / 224 and centre-crops, which would cut the image borders where a fast object enters);
   3. normalised with the ImageNet mean and std, as V-JEPA 2 was trained;
-  4. the clip is padded to a multiple of the tubelet by repeating its LAST frame: with tubelet 2 the 5-frame clip
+  4. with ``motion="diff"`` (from-scratch encoders only) each frame also carries its difference from the oldest
+     frame, in the same normalised units (channels 3-5; the oldest frame's is zero), so the target's displacement
+     over the window is a signed image at the patch embedding rather than a change the encoder must find;
+  5. the clip is padded to a multiple of the tubelet by repeating its LAST frame: with tubelet 2 the 5-frame clip
      becomes frames (1, 2, 3, 4, 5, 5), so the newest frame forms the last tubelet with itself instead of being
      dropped (V-JEPA's 3-D patch convolution silently drops a trailing incomplete tubelet).
 Tokens: the dense last hidden state of each view (T' x (S/p)^2 tokens), projected to the DiT width, plus a learned
@@ -34,7 +37,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 _NO_PREDICTOR = {"pred_hidden_size": 12, "pred_num_attention_heads": 2, "pred_num_hidden_layers": 1, "pred_num_mask_tokens": 1}
 # VJEPA2Config fields that the DynaWM config states for a pretrained checkpoint (checked on load)
 _ARCH_FIELDS = {"hidden_size": "hidden_size", "num_hidden_layers": "num_layers", "num_attention_heads": "num_heads",
-                "mlp_ratio": "mlp_ratio", "patch_size": "patch_size", "crop_size": "crop_size", "tubelet_size": "tubelet_size"}
+                "mlp_ratio": "mlp_ratio", "patch_size": "patch_size", "crop_size": "crop_size", "tubelet_size": "tubelet_size",
+                "in_chans": "in_channels"}
 
 
 def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | None) -> tuple[nn.Module, Any]:
@@ -49,7 +53,7 @@ def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | N
         model = VJEPA2Model(VJEPA2Config(
             hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
             mlp_ratio=cfg.mlp_ratio, patch_size=cfg.patch_size, crop_size=cfg.crop_size, tubelet_size=cfg.tubelet_size,
-            frames_per_clip=cfg.padded_frames, **_NO_PREDICTOR,
+            frames_per_clip=cfg.padded_frames, in_chans=cfg.in_channels, **_NO_PREDICTOR,
         ))
     mismatch = {ours: (getattr(model.config, theirs), getattr(cfg, ours)) for theirs, ours in _ARCH_FIELDS.items()
                 if getattr(model.config, theirs) != getattr(cfg, ours)}
@@ -158,7 +162,8 @@ class VideoEncoder(nn.Module):
         return self
 
     def preprocess(self, video: torch.Tensor) -> torch.Tensor:
-        """(b, K, L, 3, H, W) -> normalised, resized, tubelet-padded pixels (b * K, F, 3, S, S) for V-JEPA 2."""
+        """(b, K, L, 3, H, W) -> normalised, resized, tubelet-padded pixels (b * K, F, C, S, S) for V-JEPA 2 (C = 3,
+        or 6 with ``motion="diff"``: RGB then the difference from the oldest frame)."""
         cfg = self.cfg
         if video.ndim != 6 or video.shape[1] != cfg.num_views or video.shape[2] != cfg.num_frames or video.shape[3] != 3:
             raise ValueError(f"video must be (batch, {cfg.num_views} views, {cfg.num_frames} frames, 3, H, W), "
@@ -170,10 +175,10 @@ class VideoEncoder(nn.Module):
                              "V-JEPA would drop the trailing frames")
         dtype = self.proj.weight.dtype
         mean, std = self.mean.to(dtype).view(1, 3, 1, 1, 1), self.std.to(dtype).view(1, 3, 1, 1, 1)
-        # written in the (b*K, 3, F, S, S) layout V-JEPA 2's patch embedding (a Conv3d) permutes its input to, and
-        # returned as the (b*K, F, 3, S, S) view of it: the backbone's permute then costs no copy
-        out = torch.empty(b * K, 3, Fp, S, S, dtype=dtype, device=video.device)
-        head = out[:, :, :L]  # (b*K, 3, L, S, S)
+        # written in the (b*K, C, F, S, S) layout V-JEPA 2's patch embedding (a Conv3d) permutes its input to, and
+        # returned as the (b*K, F, C, S, S) view of it: the backbone's permute then costs no copy
+        out = torch.empty(b * K, cfg.in_channels, Fp, S, S, dtype=dtype, device=video.device)
+        head = out[:, :3, :L]  # (b*K, 3, L, S, S)
         if video.dtype == torch.uint8:
             x = video.flatten(0, 2)  # (b*K*L, 3, H, W)
             if (H, W) != (S, S):  # resized in uint8 (much faster on a CPU than in float)
@@ -191,9 +196,11 @@ class VideoEncoder(nn.Module):
             head.copy_(x.unflatten(0, (b * K, L)).transpose(1, 2)).sub_(mean).div_(std)
         else:
             raise ValueError(f"video must be uint8 or floating point, got {video.dtype}")
+        if cfg.motion == "diff":  # (x_l - x_0) / (255 std): the normalisation's offset cancels
+            torch.sub(head, head[:, :, :1], out=out[:, 3:, :L])
         if Fp > L:
             out[:, :, L:] = out[:, :, L - 1:L]  # repeat the last frame up to a whole number of tubelets
-        return out.transpose(1, 2)  # (b*K, F, 3, S, S)
+        return out.transpose(1, 2)  # (b*K, F, C, S, S)
 
     def forward(self, video: torch.Tensor) -> torch.Tensor:
         b = video.shape[0]

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from dynagrasp_data.model import VARIANTS, DynaWM, Normalizer, make_config
+from dynagrasp_data.model import VARIANTS, DynaWM, DynaWMConfig, Normalizer, make_config
 
 
 def batch(b: int = 8, seed: int = 0):
@@ -225,3 +225,21 @@ def test_normalizer():
     assert torch.isfinite(x).all()
     with pytest.raises(ValueError, match="last dim"):
         norm.normalize(torch.zeros(3, 9))
+
+
+def test_motion_diff_checkpoint_round_trip_and_old_configs_read_as_rgb(tmp_path):
+    import json
+
+    torch.manual_seed(0)
+    m = DynaWM(make_config("debug", "residual", motion="diff"))
+    base, video, state, action = batch(16)
+    m.fit_normalizers(base, action, state)
+    m.save_pretrained(tmp_path / "ckpt")
+    loaded = DynaWM.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.video.motion == "diff" and loaded.config == m.config
+    assert torch.equal(loaded.generate(base, video, state), m.generate(base, video, state))
+    meta = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert meta["config"]["video"]["motion"] == "diff" and meta["video_backbone_config"]["in_chans"] == 6
+    # a checkpoint written before the field existed has no "motion": it loads as an RGB model
+    del meta["config"]["video"]["motion"]
+    assert DynaWMConfig.from_dict(meta["config"]).video.motion == "none"

@@ -325,3 +325,13 @@ def test_ema_checkpoints_hold_the_moving_average_and_a_resume_continues_it(tiny,
     assert [r["loss"] for r in records(resumed.run_dir)] == [r["loss"] for r in records(result.run_dir)]
     with pytest.raises(ValueError, match="ema"):
         config(tiny, tmp_path / "bad", ema=1.0)
+
+
+def test_motion_is_in_the_recipe_and_the_checkpoint_and_a_resume_must_match(tiny, tmp_path):
+    kw = dict(variant="residual", steps=2, warmup_steps=1, val_every=1000, motion="diff")
+    done = run_train(config(tiny, tmp_path / "run", **kw))
+    run = json.loads((done.run_dir / "run.json").read_text())
+    assert run["recipe"]["motion"] == "diff" and DynaWM.from_pretrained(done.checkpoint).config.video.motion == "diff"
+    with pytest.raises(ValueError, match="motion: run has 'diff', now 'none'"):
+        TrainJob(config(tiny, tmp_path / "run", resume=True, **{**kw, "motion": "none"}))
+    assert config(tiny, tmp_path / "other").motion == "none"  # the size's default: RGB

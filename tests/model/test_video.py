@@ -134,3 +134,29 @@ def test_the_encoder_uses_the_tabled_rope():
 
     enc = make()
     assert all(isinstance(layer.attention.apply_rotary_embeddings, TabledRope) for layer in enc.backbone.layer)
+
+
+def test_motion_diff_adds_the_difference_from_the_oldest_frame():
+    cfg = dataclasses.replace(TINY, motion="diff")
+    assert cfg.in_channels == 6 and TINY.in_channels == 3
+    enc, rgb = make(cfg), make()
+    video = clip(size=16)
+    pixels, plain = enc.preprocess(video), rgb.preprocess(video)  # (b*K, F, C, S, S)
+    assert pixels.shape[2] == 6 and torch.equal(pixels[:, :, :3], plain)
+    torch.testing.assert_close(pixels[:, :5, 3:], plain[:, :5] - plain[:, :1], rtol=0, atol=1e-6)
+    assert torch.equal(pixels[:, 0, 3:], torch.zeros_like(pixels[:, 0, 3:]))
+    assert torch.equal(pixels[:, 5], pixels[:, 4])  # the tubelet pad repeats the last frame, difference included
+    assert enc.backbone.embeddings.patch_embeddings.proj.in_channels == 6
+    # a static history has zero difference channels: its tokens differ from those of the same newest frame in motion
+    static = video[:, :, -1:].expand_as(video).contiguous()
+    assert enc.preprocess(static)[:, :, 3:].abs().max() == 0
+    assert (enc(video) - enc(static)).abs().max() > 1e-4
+
+
+def test_motion_needs_a_from_scratch_encoder_and_known_names():
+    with pytest.raises(ValueError, match="from-scratch"):
+        dataclasses.replace(TINY, pretrained="facebook/vjepa2-vitl-fpc64-256", motion="diff")
+    with pytest.raises(ValueError, match="motion must be one of none, diff"):
+        dataclasses.replace(TINY, motion="flow")
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        dataclasses.replace(TINY, motion="diff", num_frames=1)
