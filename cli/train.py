@@ -120,7 +120,9 @@ def train(
                                   f"{rec['rot_mrad_dynawm']:.2f} vs {rec['rot_mrad_base']:.2f} mrad, gripper decision "
                                   f"{100 * rec['grip_acc_dynawm']:.1f} vs {100 * rec['grip_acc_base']:.1f} %"
                                   + (f" ({100 * sw:.1f} vs {100 * rec['grip_switch_acc_base']:.1f} % where it "
-                                     "switches)" if sw is not None else ""))
+                                     "switches)" if sw is not None else "")
+                                  + (f"; motion in the history moves the chunk {rec['motion_mm']:.3f} mm per step"
+                                     if rec.get("motion_mm") is not None else ""))
 
         result = job.run(on_event)
     if result.status == "up-to-date":

@@ -263,6 +263,11 @@ def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+def static_history(video: torch.Tensor) -> torch.Tensor:
+    """(b, K, L, 3, H, W) -> the same shape with every frame the newest: the history without its motion."""
+    return video[:, :, -1:].expand_as(video).contiguous()
+
+
 def noise_seed(seed: int, step: int, rank: int, stream: int = 0) -> int:
     """The seed of the flow noise of one step on one rank (stream 1: validation batch ``step``)."""
     return int(np.random.SeedSequence([seed, stream, step, rank]).generate_state(1, np.uint64)[0] >> 1)
@@ -585,7 +590,10 @@ class TrainJob:
         ``grip_acc_*`` the gripper as a decision (command >= 0.5 means closed) agreeing with the demonstration's;
         ``grip_switch_acc_*`` the same over the steps of chunks in which the demonstration opens or closes (where
         the decision and its timing matter). ``err_*`` (7-D L2, gripper beside metres) is kept for comparison with
-        older runs; it is dominated by the gripper and is not a model-selection metric."""
+        older runs; it is dominated by the gripper and is not a model-selection metric. ``motion_mm`` (variants with
+        vision): mean L2 in mm per step between the regenerated chunk and the one regenerated from a *static*
+        history (every frame the newest, :func:`static_history`): how much the chunk depends on the motion the
+        history shows; near 0, the model ignores the target's motion."""
         on, rows = self._val_rows()
         if self._val_data is None:
             self._val_data = WindowDataset(self.sources.store_path, dict(zip(self.sources.store_ids, self.sources.refs,
@@ -596,7 +604,7 @@ class TrainJob:
         model, dev = self.served, self.acc.device
         model.eval()
         names = ["loss", "steps", "err_dynawm", "err_base", "pos_dynawm", "pos_base", "rot_dynawm", "rot_base",
-                 "grip_dynawm", "grip_base", "switch_steps", "switch_dynawm", "switch_base"]
+                 "grip_dynawm", "grip_base", "switch_steps", "switch_dynawm", "switch_base", "motion"]
         sums = torch.zeros(len(names), dtype=torch.float64, device=dev)
         for k, lo in enumerate(range(0, len(mine), self.cfg.batch_size)):
             batch = self._val_data.batch(mine[lo:lo + self.cfg.batch_size].tolist())
@@ -605,7 +613,12 @@ class TrainJob:
             with self.acc.autocast():
                 loss = model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
                                   action_is_pad=batch[ACTION_IS_PAD], generator=g)
+                noise_state = g.get_state()
                 pred = model.generate(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], generator=g)
+                static = None
+                if VIDEO in batch:  # the same noise: only the history's motion differs
+                    g.set_state(noise_state)
+                    static = model.generate(batch[BASE_CHUNK], static_history(batch[VIDEO]), batch[OBS_STATE], generator=g)
             valid = ~batch[ACTION_IS_PAD]  # (b, H)
             act = batch[ACTION].double()  # (b, H, 7)
             demo_closed = act[..., 6] >= 0.5  # (b, H)
@@ -625,6 +638,9 @@ class TrainJob:
                         row.append(agree[valid if part == "grip" else switch].sum())
                 if part == "grip":
                     row.append(switch.sum().double())
+            moved = torch.zeros((), dtype=torch.float64, device=dev) if static is None else \
+                1e3 * (pred.double() - static.double())[..., :3].norm(dim=-1)[valid].sum()
+            row.append(moved)
             sums += torch.stack(row)
         self.model.train()
         sums = self.acc.reduce(sums, "sum") if self.world > 1 else sums
@@ -636,6 +652,7 @@ class TrainJob:
                     f"rot_mrad_{arm}": s[f"rot_{arm}"] / steps, f"grip_acc_{arm}": s[f"grip_{arm}"] / steps,
                     f"grip_switch_acc_{arm}": s[f"switch_{arm}"] / sw if s["switch_steps"] else None}
         out["switch_steps"] = int(s["switch_steps"])
+        out["motion_mm"] = s["motion"] / steps if self.vision else None
         return out
 
     # ------------------------------------------------------------------ training

@@ -206,6 +206,11 @@ def test_cli_trains_and_refuses_bad_input(tiny, tmp_path):
     assert r.exit_code == 2 and "policy name: store has 'reactive', expected 'act'" in r.output
     r = runner.invoke(app, [*args, "--task", "base-7", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "base-7" in r.output
+    r = runner.invoke(app, [*args, "--motion", "flow", "--out", str(tmp_path / "y")])
+    assert r.exit_code == 2 and "motion must be one of none, diff" in r.output
+    r = runner.invoke(app, [*args, "--variant", "residual", "--motion", "diff", "--out", str(tmp_path / "diff")])
+    assert r.exit_code == 0, r.output
+    assert "motion in the history moves the chunk" in r.output
 
 
 def test_a_full_disk_is_a_clear_error_and_the_run_resumes_to_the_same_result(tiny, tmp_path, monkeypatch):
@@ -335,3 +340,18 @@ def test_motion_is_in_the_recipe_and_the_checkpoint_and_a_resume_must_match(tiny
     with pytest.raises(ValueError, match="motion: run has 'diff', now 'none'"):
         TrainJob(config(tiny, tmp_path / "run", resume=True, **{**kw, "motion": "none"}))
     assert config(tiny, tmp_path / "other").motion == "none"  # the size's default: RGB
+
+
+def test_validation_measures_how_much_the_chunk_depends_on_the_historys_motion(tiny, tmp_path):
+    from dynagrasp_data.model.train import static_history
+
+    video = torch.arange(2 * 3 * 5, dtype=torch.uint8).view(2, 3, 5, 1, 1, 1).expand(2, 3, 5, 3, 2, 2)
+    still = static_history(video)
+    assert still.shape == video.shape and torch.equal(still[:, :, 0], video[:, :, -1]) and torch.equal(still[:, :, -1],
+                                                                                                        video[:, :, -1])
+    job = TrainJob(config(tiny, tmp_path / "run", variant="residual", steps=3, warmup_steps=1, lr=3e-2))
+    assert job.validate()["motion_mm"] == 0.0  # step 0 is the base chunk, whatever the video: no dependence
+    job.run()
+    vals = records(job.cfg.out, "val")
+    assert vals[-1]["step"] == 3 and vals[-1]["motion_mm"] > 0  # trained weights read the frames
+    assert TrainJob(config(tiny, tmp_path / "nv", steps=2, warmup_steps=1)).validate()["motion_mm"] is None  # no vision: nothing to vary
