@@ -35,6 +35,8 @@ def finetune_base(
     imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
     save_every: int = typer.Option(None, "--save-every", help="checkpoint every N steps; a killed run resumes from the last"),
     num_workers: int = typer.Option(0, "--num-workers", help="lerobot-train data-loading workers (raise on a GPU machine)"),
+    torch_threads: int = typer.Option(None, "--torch-threads", help="lerobot-train's torch threads (default: one per "
+                                      "core; 1 when other jobs share the cores)"),
     resize: int = typer.Option(None, "--resize", help="Diffusion: input resolution in px (e.g. 96; the policy resizes "
                                                        "its 256 px views, recorded in the checkpoint)"),
     down_dims: str = typer.Option(None, "--down-dims", help="Diffusion: U-Net widths, e.g. 128,256,512"),
@@ -59,7 +61,8 @@ def finetune_base(
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
-                             num_workers=num_workers, resize=resize, down_dims=dims, sampler=sampler,
+                             num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
+                             sampler=sampler,
                              inference_steps=inference_steps, eval_every=eval_every,
                              eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         path = run_finetune(cfg, log=console.print)

@@ -42,6 +42,8 @@ def train(
     weight_decay: float = typer.Option(0.01, "--weight-decay"),
     takeover_skip: int = typer.Option(0, "--takeover-skip", help="recovery episodes: the first K expert frames after "
                                       "the takeover are history only, not targets"),
+    torch_threads: int = typer.Option(None, "--torch-threads", help="torch threads (default: one per core; 1 when "
+                                      "other jobs share the cores, where a full thread pool runs several times slower)"),
     ema: float = typer.Option(0.0, "--ema", help="decay of a moving average of the weights that checkpoints and "
                               "validations use (e.g. 0.999; 0: none)"),
     warmup_steps: int = typer.Option(None, "--warmup-steps", help="linear warm-up (default min(1000, steps / 20))"),
@@ -83,7 +85,7 @@ def train(
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
                           keep_checkpoints=keep_checkpoints,
-                          log_every=log_every, num_workers=num_workers, norm_eps=norm_eps, stop_after=stop_after,
+                          log_every=log_every, num_workers=num_workers, torch_threads=torch_threads, norm_eps=norm_eps, stop_after=stop_after,
                           closed_loop_every=closed_loop_every, closed_loop_episodes=closed_loop_episodes,
                           closed_loop_latency=closed_loop_latency, closed_loop_workers=closed_loop_workers)
         job = TrainJob(cfg)

@@ -53,6 +53,9 @@ class FinetuneConfig:
     epochs: float | None = None  # overrides the registry's budget
     device: str = "cpu"
     num_workers: int = 0
+    #: torch threads of lerobot-train (its OMP/MKL thread count; None: torch's, one per core). 1 where other jobs
+    #: share the cores (an oversubscribed thread pool spin-waits; ``bench/bench_threads.py``).
+    torch_threads: int | None = None
     policy_path: str | None = None  # register this checkpoint instead of training
     imagenet_backbone: bool = False  # ACT/Diffusion: start the ResNet from ImageNet weights (needs a download)
     extra_args: list[str] = field(default_factory=list)
@@ -85,6 +88,8 @@ class FinetuneConfig:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
         if self.eval_every < 0 or self.eval_episodes < 1 or (self.eval_max_steps is not None and self.eval_max_steps < 1):
             raise ValueError(f"--eval-every must be >= 0, --eval-episodes and --eval-max-steps >= 1; got "
                              f"{self.eval_every}, {self.eval_episodes}, {self.eval_max_steps}")
@@ -240,7 +245,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     log_path = dest / "train.log"
     if resumed_from != steps:  # a run killed after its last checkpoint only needs the copy below
         with log_path.open("a" if resume is not None else "w") as fh:
-            proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env())
+            proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env(cfg.torch_threads))
         if proc.returncode != 0:
             tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
             raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
@@ -318,10 +323,13 @@ def _resume_checkpoint(run_dir: Path, setting_file: Path, cmd: list[str], settin
     return step, ckpt
 
 
-def _offline_env() -> dict[str, str]:
+def _offline_env(torch_threads: int | None = None) -> dict[str, str]:
+    """lerobot-train's environment: ours, W&B off, and ``torch_threads`` as its OpenMP/MKL thread count."""
     import os
 
     env = dict(os.environ)
     env.setdefault("WANDB_MODE", "disabled")
+    if torch_threads is not None:
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(torch_threads)
     return env
 

@@ -152,6 +152,10 @@ class TrainConfig:
     log_every: int = 10
     #: DataLoader worker processes (spawned) decoding video; 0 decodes in the training process.
     num_workers: int = 2
+    #: torch threads of the training process (None: torch's, one per core). 1 where other jobs share the cores: an
+    #: oversubscribed thread pool spin-waits for descheduled threads (measured here: ~6x fewer samples/s, see
+    #: ``bench/bench_threads.py``). Float sums may run in another order on another count; not part of the recipe.
+    torch_threads: int | None = None
     prefetch_factor: int = 2  # batches in flight per worker
     stats_rows: int = 20_000
     #: Floor of the normalisers' std (overrides the size's ``norm_eps``, saved in the model config). Some action
@@ -215,6 +219,8 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers!r}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads!r}")
         if self.closed_loop_latency is None:
             self.closed_loop_latency = self.latency_steps
         if self.closed_loop_every < 0 or self.closed_loop_episodes < 1 or self.closed_loop_latency < 0 \
@@ -375,6 +381,8 @@ class TrainJob:
         from dynagrasp_data.datasets import dataset_refs
 
         self.cfg = cfg
+        if cfg.torch_threads is not None:
+            torch.set_num_threads(cfg.torch_threads)
         cuda = torch.cuda.is_available()
         self.precision = "bf16" if cuda and torch.cuda.is_bf16_supported() else "no"
         self.acc = Accelerator(cpu=not cuda, mixed_precision=self.precision)
@@ -495,6 +503,7 @@ class TrainJob:
             "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "recipe": self.recipe,
             "world_size": self.world,
+            "torch_threads": torch.get_num_threads(),
             "global_batch": self.cfg.batch_size * self.world,
             "mixed_precision": self.precision,
             "model": self.model.config.to_dict(),

@@ -1,4 +1,5 @@
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -86,12 +87,13 @@ class _FakeLerobotTrain:
     (-9: killed by SIGKILL, as when a session or an OOM killer stops a multi-hour fine-tune)."""
 
     def __init__(self, step: int, rc: int):
-        self.step, self.rc, self.commands = step, rc, []
+        self.step, self.rc, self.commands, self.envs = step, rc, [], []
 
     def __call__(self, cmd, stdout, stderr, env):
         import subprocess
 
         self.commands.append(cmd)
+        self.envs.append(env)
         run_dir = next(a.split("=", 1)[1] for a in cmd if a.startswith("--output_dir="))
         ckpt = Path(run_dir) / "checkpoints" / f"{self.step:06d}"
         (ckpt / "training_state").mkdir(parents=True)
@@ -120,13 +122,16 @@ def test_a_killed_finetune_is_checked_against_its_setting_and_resumed(tiny_root,
     with pytest.raises(FileExistsError, match="another setting.*batch_size"):
         run_finetune(FinetuneConfig(**{**cfg, "batch_size": 4}))
     assert (dest / "run" / "checkpoints" / "000001").is_dir()
-    # the same setting with more data-loading workers resumes from step 1 through lerobot's own --resume
+    # the same setting with more data-loading workers (and one torch thread) resumes from step 1 through lerobot's
+    # own --resume
     finish = _FakeLerobotTrain(step=2, rc=0)
     monkeypatch.setattr(ft.subprocess, "run", finish)
     lines = []
-    model_dir = run_finetune(FinetuneConfig(**cfg, num_workers=2), log=lines.append)
+    model_dir = run_finetune(FinetuneConfig(**cfg, num_workers=2, torch_threads=1), log=lines.append)
     (cmd,) = finish.commands
     assert "--resume=true" in cmd and "--num_workers=2" in cmd
+    assert finish.envs[0]["OMP_NUM_THREADS"] == finish.envs[0]["MKL_NUM_THREADS"] == "1"
+    assert killed.envs[0].get("OMP_NUM_THREADS") == os.environ.get("OMP_NUM_THREADS")  # unset: torch's own count
     assert any(a.startswith("--config_path=") and "000001" in a for a in cmd)
     assert "resuming the interrupted run at step 1" in lines[0]
     record = json.loads((dest / "training_record.json").read_text())
@@ -134,6 +139,8 @@ def test_a_killed_finetune_is_checked_against_its_setting_and_resumed(tiny_root,
     assert (model_dir / "model.safetensors").read_bytes() == bytes([2]) * 16  # the step-2 model, not step 1's
     with pytest.raises(ValueError, match="num_workers"):
         FinetuneConfig(vla="act", ckpt="coarse", num_workers=-1)
+    with pytest.raises(ValueError, match="torch_threads"):
+        FinetuneConfig(vla="act", ckpt="coarse", torch_threads=0)
 
 
 def test_finetune_diffusion_at_a_reduced_resolution_through_lerobot_train(tiny_root, tmp_path):

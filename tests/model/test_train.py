@@ -355,3 +355,14 @@ def test_validation_measures_how_much_the_chunk_depends_on_the_historys_motion(t
     vals = records(job.cfg.out, "val")
     assert vals[-1]["step"] == 3 and vals[-1]["motion_mm"] > 0  # trained weights read the frames
     assert TrainJob(config(tiny, tmp_path / "nv", steps=2, warmup_steps=1)).validate()["motion_mm"] is None  # no vision: nothing to vary
+
+
+def test_torch_threads_sets_the_pool_and_is_recorded_not_part_of_the_recipe(tiny, tmp_path):
+    done = run_train(config(tiny, tmp_path / "run", steps=2, warmup_steps=1, torch_threads=2))
+    assert torch.get_num_threads() == 2
+    run = json.loads((done.run_dir / "run.json").read_text())
+    assert run["torch_threads"] == 2 and "torch_threads" not in run["recipe"]
+    torch.set_num_threads(1)
+    assert TrainJob(config(tiny, tmp_path / "run", steps=2, warmup_steps=1, resume=True)).step == 2  # resumes on 1
+    with pytest.raises(ValueError, match="torch_threads must be >= 1"):
+        config(tiny, tmp_path / "x", torch_threads=0)
