@@ -1,5 +1,6 @@
 """Training curves of one `dynagrasp train` run: open-loop validation per channel and closed-loop validation success
-against steps, DynaWM next to the raw base chunk, as one PNG.
+against steps, DynaWM next to the raw base chunk, and (runs that log it) ``motion_mm``, how much the chunk depends
+on the motion in the history, as one PNG.
 
     .venv/bin/python scripts/plot_run.py runs/reactive-coarse-residual docs/img/measured/curves.png
 """
@@ -21,7 +22,8 @@ def main(run: Path, out: Path) -> None:
     train = [r for r in recs if r["event"] == "train"]
     val = [r for r in recs if r["event"] == "val"]
     loop = [r for r in recs if r["event"] == "closed_loop"]
-    fig, ax = plt.subplots(1, 4, figsize=(17, 3.6))
+    motion = [r for r in val if r.get("motion_mm") is not None]
+    fig, ax = plt.subplots(1, 5 if motion else 4, figsize=(21 if motion else 17, 3.6))
     ax[0].plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8)
     ax[0].set(title="flow-matching loss (train)", xlabel="step", yscale="log")
     for a, key, title in ((ax[1], "pos_mm", "position error per step (mm)"),
@@ -35,6 +37,9 @@ def main(run: Path, out: Path) -> None:
     n = loop[0]["episodes"] if loop else 0
     ax[3].set(title=f"closed loop, validation seeds ({n} episodes)", xlabel="step", ylabel="success (%)")
     ax[3].legend()
+    if motion:
+        ax[4].plot([r["step"] for r in motion], [r["motion_mm"] for r in motion], "-o")
+        ax[4].set(title="motion_mm: chunk change, static history", xlabel="step")
     fig.suptitle(run.name)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
