@@ -71,7 +71,7 @@ def measure(threads: int, hogs: int, steps: int, batch: int) -> float:
     try:
         worker = ctx.Process(target=_steps_per_s, args=(threads, steps, batch, queue))
         worker.start()
-        rate = queue.get()
+        rate = queue.get(timeout=3600)  # raises queue.Empty instead of hanging if the worker died
         worker.join()
     finally:
         stop.set()
@@ -88,7 +88,7 @@ def main() -> None:
     ap.add_argument("--hogs", type=int, default=1)
     args = ap.parse_args()
     cores = len(os.sched_getaffinity(0))
-    settings = [(t, h) for h in (0, args.hogs) for t in sorted({1, cores})]
+    settings = [(t, h) for h in sorted({0, args.hogs}) for t in sorted({1, cores})]
     rates: dict[tuple[int, int], list[float]] = {s: [] for s in settings}
     for r in range(args.rounds):
         for t, h in settings:

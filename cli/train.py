@@ -85,7 +85,8 @@ def train(
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
                           keep_checkpoints=keep_checkpoints,
-                          log_every=log_every, num_workers=num_workers, torch_threads=torch_threads, norm_eps=norm_eps, stop_after=stop_after,
+                          log_every=log_every, num_workers=num_workers, torch_threads=torch_threads, norm_eps=norm_eps,
+                          stop_after=stop_after,
                           closed_loop_every=closed_loop_every, closed_loop_episodes=closed_loop_episodes,
                           closed_loop_latency=closed_loop_latency, closed_loop_workers=closed_loop_workers)
         job = TrainJob(cfg)

@@ -72,7 +72,7 @@ from torch import nn
 
 from dynagrasp_data.features import ACTION, ACTION_NAMES, OBS_STATE, STATE_NAMES
 from dynagrasp_data.files import write_json
-from dynagrasp_data.model.config import SIZES, VARIANTS, DynaWMConfig, make_config
+from dynagrasp_data.model.config import MOTIONS, SIZES, VARIANTS, DynaWMConfig, make_config
 from dynagrasp_data.model.data import (
     ACTION_IS_PAD,
     BASE_CHUNK,
@@ -154,7 +154,8 @@ class TrainConfig:
     num_workers: int = 2
     #: torch threads of the training process (None: torch's, one per core). 1 where other jobs share the cores: an
     #: oversubscribed thread pool spin-waits for descheduled threads (measured here: ~6x fewer samples/s, see
-    #: ``bench/bench_threads.py``). Float sums may run in another order on another count; not part of the recipe.
+    #: ``bench/bench_threads.py``). Float sums may run in another order on another count; not part of the recipe
+    #: (``run.json`` records the count of the run's first invocation).
     torch_threads: int | None = None
     prefetch_factor: int = 2  # batches in flight per worker
     stats_rows: int = 20_000
@@ -197,7 +198,10 @@ class TrainConfig:
             self.frame_stride = SIZES.get(self.size).video.frame_stride
         if self.motion is None:
             self.motion = SIZES.get(self.size).video.motion
-        self.model_config()  # validates the combination (e.g. motion with a pretrained encoder)
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if self.motion != "none" and not VARIANTS.get(self.variant).vision:
+            raise ValueError(f"--motion {self.motion} needs a variant with vision; {self.variant!r} has none")
         if self.warmup_steps is None:
             self.warmup_steps = min(1000, self.steps // 20)
         for name in ("steps", "batch_size", "val_every", "val_samples", "save_every", "keep_checkpoints", "log_every",
@@ -229,6 +233,7 @@ class TrainConfig:
                              "closed_loop_latency >= 0")
         if self.stop_after is not None and not 1 <= self.stop_after <= self.steps:
             raise ValueError(f"stop_after must be in [1, steps={self.steps}], got {self.stop_after!r}")
+        self.model_config()  # validates the combination (e.g. a motion input with a pretrained encoder)
 
     def recipe(self) -> dict[str, Any]:
         out = {k: getattr(self, k) for k in RECIPE}

@@ -204,7 +204,7 @@ class VideoEncoder(nn.Module):
 
     def forward(self, video: torch.Tensor) -> torch.Tensor:
         b = video.shape[0]
-        pixels = self.preprocess(video)  # (b*K, F, 3, S, S)
+        pixels = self.preprocess(video)  # (b*K, F, C, S, S)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.frozen):
             h = self.backbone(pixel_values_videos=pixels).last_hidden_state  # (b*K, N, Dv)
         tokens = self.proj(h) + self.pos_embed  # (b*K, N, D)

@@ -234,6 +234,10 @@ def test_motion_diff_checkpoint_round_trip_and_old_configs_read_as_rgb(tmp_path)
     m = DynaWM(make_config("debug", "residual", motion="diff"))
     base, video, state, action = batch(16)
     m.fit_normalizers(base, action, state)
+    with torch.no_grad():  # weights away from the do-no-harm initialisation, so the output depends on all of them
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    assert not torch.equal(m.generate(base, video, state), base)
     m.save_pretrained(tmp_path / "ckpt")
     loaded = DynaWM.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.video.motion == "diff" and loaded.config == m.config

@@ -340,6 +340,8 @@ def test_motion_is_in_the_recipe_and_the_checkpoint_and_a_resume_must_match(tiny
     with pytest.raises(ValueError, match="motion: run has 'diff', now 'none'"):
         TrainJob(config(tiny, tmp_path / "run", resume=True, **{**kw, "motion": "none"}))
     assert config(tiny, tmp_path / "other").motion == "none"  # the size's default: RGB
+    with pytest.raises(ValueError, match="needs a variant with vision"):
+        config(tiny, tmp_path / "nv", variant="no-vision", motion="diff")
 
 
 def test_validation_measures_how_much_the_chunk_depends_on_the_historys_motion(tiny, tmp_path):
@@ -354,7 +356,8 @@ def test_validation_measures_how_much_the_chunk_depends_on_the_historys_motion(t
     job.run()
     vals = records(job.cfg.out, "val")
     assert vals[-1]["step"] == 3 and vals[-1]["motion_mm"] > 0  # trained weights read the frames
-    assert TrainJob(config(tiny, tmp_path / "nv", steps=2, warmup_steps=1)).validate()["motion_mm"] is None  # no vision: nothing to vary
+    no_vision = TrainJob(config(tiny, tmp_path / "nv", steps=2, warmup_steps=1))
+    assert no_vision.validate()["motion_mm"] is None  # no frames: nothing to vary
 
 
 def test_torch_threads_sets_the_pool_and_is_recorded_not_part_of_the_recipe(tiny, tmp_path):

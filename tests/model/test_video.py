@@ -147,10 +147,15 @@ def test_motion_diff_adds_the_difference_from_the_oldest_frame():
     assert torch.equal(pixels[:, 0, 3:], torch.zeros_like(pixels[:, 0, 3:]))
     assert torch.equal(pixels[:, 5], pixels[:, 4])  # the tubelet pad repeats the last frame, difference included
     assert enc.backbone.embeddings.patch_embeddings.proj.in_channels == 6
-    # a static history has zero difference channels: its tokens differ from those of the same newest frame in motion
+    # the difference channels reach the tokens: zeroing their patch-embedding weights changes a moving clip's tokens
+    # and leaves a static clip's (whose differences are zero) as they were
     static = video[:, :, -1:].expand_as(video).contiguous()
     assert enc.preprocess(static)[:, :, 3:].abs().max() == 0
-    assert (enc(video) - enc(static)).abs().max() > 1e-4
+    blind = make(cfg)
+    with torch.no_grad():
+        blind.backbone.embeddings.patch_embeddings.proj.weight[:, 3:] = 0
+    assert (enc(video) - blind(video)).abs().max() > 1e-4
+    torch.testing.assert_close(enc(static), blind(static), rtol=0, atol=0)
 
 
 def test_motion_needs_a_from_scratch_encoder_and_known_names():
