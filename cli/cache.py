@@ -145,3 +145,32 @@ def cache_frames(
         console.print(f"{result.store}: {result.status}, {result.frames_written} of {result.frames} frames in "
                       f"{result.seconds:.1f} s ({result.frames_written / max(result.seconds, 1e-9):.0f} frames/s), "
                       f"{result.bytes / 1e6:.1f} MB on disk")
+
+
+def cache_targets(
+    root: Path = typer.Option(Path("data/dynagrasp"), "--root"),
+    task: str = typer.Option("all", "--task"),
+    out: Path = typer.Option(Path("caches"), "--out", help="folder (store named target-state.zarr) or a .zarr path"),
+    workers: int = typer.Option(1, "--workers", help="processes, each replaying whole datasets"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="rebuild a store made from something else"),
+) -> None:
+    """Replay every episode (physics only) and store the target's x, y, vx, vy at each frame: privileged labels
+    for ``train --aux-target``; never an input of a policy."""
+    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.cache.targets import ReplayMismatchError, TargetsConfig, run_cache_targets
+
+    check_out(out)
+    try:
+        cfg = TargetsConfig(root=root, tasks=_tasks(task), out=out, workers=workers, overwrite=overwrite)
+    except (UnknownNameError, ValueError) as e:
+        raise bad_input(str(e)) from None
+    with RichBar(console, "target state", "frames") as bar:
+        try:
+            result = run_cache_targets(cfg, on_event=bar)
+        except (StoreMismatchError, StoreSchemaError, ReplayMismatchError, FileNotFoundError, ValueError) as e:
+            raise bad_input(str(e)) from None
+    if result.status == "up-to-date":
+        console.print(f"{result.store} is up to date ({result.frames} frames); nothing to do")
+    else:
+        console.print(f"{result.store}: {result.status}, {result.frames_written} of {result.frames} frames in "
+                      f"{result.seconds:.1f} s; replays match the recordings to {result.max_replay_err:.2g}")

@@ -42,6 +42,10 @@ def train(
     weight_decay: float = typer.Option(0.01, "--weight-decay"),
     takeover_skip: int = typer.Option(0, "--takeover-skip", help="recovery episodes: the first K expert frames after "
                                       "the takeover are history only, not targets"),
+    aux_target: float = typer.Option(0.0, "--aux-target", help="weight of an auxiliary loss asking the video tokens "
+                                     "for the target's x, y, vx, vy (privileged labels of `dynagrasp cache-targets`, "
+                                     "training only; beyond the paper; 0: none)"),
+    targets: Path = typer.Option(None, "--targets", help="target-state store (default target-state.zarr beside --cache)"),
     torch_threads: int = typer.Option(None, "--torch-threads", help="torch threads (default: one per core; 1 when "
                                       "other jobs share the cores, where a full thread pool runs several times slower)"),
     ema: float = typer.Option(0.0, "--ema", help="decay of a moving average of the weights that checkpoints and "
@@ -82,6 +86,7 @@ def train(
                           variant=variant, frame_stride=frame_stride, motion=motion, frames=frames,
                           frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay, ema=ema, takeover_skip=takeover_skip,
+                          aux_target=aux_target, targets=targets,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
                           keep_checkpoints=keep_checkpoints,
@@ -125,7 +130,9 @@ def train(
                                   + (f" ({100 * sw:.1f} vs {100 * rec['grip_switch_acc_base']:.1f} % where it "
                                      "switches)" if sw is not None else "")
                                   + (f"; motion in the history moves the chunk {rec['motion_mm']:.3f} mm per step"
-                                     if rec.get("motion_mm") is not None else ""))
+                                     if rec.get("motion_mm") is not None else "")
+                                  + ("; target head R^2 " + ", ".join(f"{k} {v:.2f}" for k, v in rec["aux_r2"].items())
+                                     if rec.get("aux_r2") else ""))
 
         result = job.run(on_event)
     if result.status == "up-to-date":

@@ -58,8 +58,10 @@ import zarr
 from dynagrasp_data import __version__
 from dynagrasp_data.cache.store import (
     DatasetRef,
+    PerDatasetStore,
     StoreMismatchError,
     StoreSchemaError,
+    dataset_problems,
     open_group,
     provenance_diff,
     rebuild_command,
@@ -93,9 +95,9 @@ def resize_frames(frames: np.ndarray | Any, size: int) -> np.ndarray:
     return resize_uint8(x, size).numpy()
 
 
-class FrameStore:
+class FrameStore(PerDatasetStore):
     def __init__(self, group: zarr.Group, path: Path):
-        self.group, self.path = group, path
+        super().__init__(group, path)
         self._arrays: dict[str, Any] = {}  # dataset name -> its frames array (a group lookup is slow next to a frame read)
         self._raw: dict[str, _RawFrames] = {}  # dataset name -> its direct reader (raw layout, read-only stores)
 
@@ -180,18 +182,6 @@ class FrameStore:
     def compression(self) -> str:
         return str(self.group.attrs.get("compression", "zstd"))
 
-    @property
-    def provenance(self) -> dict[str, Any]:
-        return dict(self.group.attrs["provenance"])
-
-    @property
-    def complete(self) -> bool:
-        return bool(self.group.attrs["complete"])
-
-    @property
-    def names(self) -> list[str]:
-        return [d["name"] for d in self.provenance["datasets"]]
-
     def pending(self, name: str) -> list[int]:
         return [int(e) for e in np.flatnonzero(~self.group[name]["episode_done"][:])]
 
@@ -202,13 +192,7 @@ class FrameStore:
             problems.append(f"size: store has {self.size} px, expected {size} px")
         if self.group.attrs["resize"] != RESIZE:
             problems.append(f"resize: store made with {self.group.attrs['resize']!r}, this version uses {RESIZE!r}")
-        have = {d["name"]: d for d in self.provenance["datasets"]}
-        missing = [r.name for r in refs if r.name not in have]
-        if missing:
-            problems.append(f"the store has no frames for {missing} (it holds {list(have)})")
-        chosen = [r for r in refs if r.name in have]
-        problems += provenance_diff({"datasets": [have[r.name] for r in chosen]},
-                                    {"datasets": [r.to_json() for r in chosen]})
+        problems += dataset_problems(self.provenance, refs, "frames")
         if not self.complete:
             problems.append("the store is incomplete; finish it with `dynagrasp cache-frames`")
         if problems:

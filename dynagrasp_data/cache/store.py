@@ -71,6 +71,39 @@ def provenance_diff(have: dict[str, Any], want: dict[str, Any]) -> list[str]:
     return out
 
 
+class PerDatasetStore:
+    """What the per-dataset stores (frames, target states) share: a Zarr group with one sub-group per dataset and
+    ``provenance`` / ``complete`` attributes."""
+
+    def __init__(self, group: zarr.Group, path: Path):
+        self.group, self.path = group, path
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return dict(self.group.attrs["provenance"])
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.group.attrs["complete"])
+
+    @property
+    def names(self) -> list[str]:
+        return [d["name"] for d in self.provenance["datasets"]]
+
+
+def dataset_problems(provenance: dict[str, Any], refs: list[DatasetRef], what: str) -> list[str]:
+    """What keeps a per-dataset store (frames, target states) made with ``provenance`` from serving ``refs`` as they
+    are on disk: datasets it lacks (``what``: what it holds of them, for the message) and changed ones."""
+    have = {d["name"]: d for d in provenance["datasets"]}
+    problems = []
+    missing = [r.name for r in refs if r.name not in have]
+    if missing:
+        problems.append(f"the store has no {what} for {missing} (it holds {list(have)})")
+    chosen = [r for r in refs if r.name in have]
+    return problems + provenance_diff({"datasets": [have[r.name] for r in chosen]},
+                                      {"datasets": [r.to_json() for r in chosen]})
+
+
 def open_group(path: Path, mode: str, missing: str) -> zarr.Group:
     """The Zarr v3 group at ``path``: ``FileNotFoundError(missing)`` when there is none, :class:`StoreSchemaError`
     when the folder is not a Zarr v3 group."""

@@ -13,6 +13,8 @@ A sample is one row ``r`` of the chunk store, i.e. one frame ``t`` of episode ``
                                         episode's start the first frame is repeated. S = 256 from the videos, or the
                                         frame cache's size (``dynagrasp cache-frames``, no decoding at all)
     video_is_pad       (L,)    bool     True for those repeated frames
+    target_state       (4,)    float32  only with target labels (``train --aux-target``): the task target's x, y (m),
+                                        vx, vy (m/s) at t, from the target-state store (privileged; never an input)
     row, dataset_index, episode_index, frame_index   int64  where the sample comes from
 
 Padding follows lerobot's ``delta_timestamps`` (indices clamped to the episode, ``*_is_pad`` masks): the video comes
@@ -58,6 +60,7 @@ BASE_CHUNK = "base_chunk"
 VIDEO = "video"
 ACTION_IS_PAD = f"{ACTION}_is_pad"
 VIDEO_IS_PAD = f"{VIDEO}_is_pad"
+TARGET_STATE = "target_state"
 SOURCE_KEYS = ("row", "dataset_index", "episode_index", "frame_index")
 
 
@@ -215,12 +218,18 @@ class _DatasetHandle:
 
 class WindowDataset(torch.utils.data.Dataset):
     """Map-style dataset of training samples (see the module docstring); ``samples`` is an (n, 4) table of
-    ``(row, store dataset id, episode, frame)``, ``refs`` maps a store dataset id to its :class:`DatasetRef`."""
+    ``(row, store dataset id, episode, frame)``, ``refs`` maps a store dataset id to its :class:`DatasetRef`;
+    ``targets`` (optional) maps a store dataset id to its target-state labels (F, 4) by global frame index."""
 
     def __init__(self, store_path: str | Path, refs: dict[int, DatasetRef], samples: np.ndarray, vision: bool = True,
                  horizon: int = HORIZON, frames: str | Path | None = None, history: int = HISTORY, stride: int = 1,
-                 latency: int = 0):
+                 latency: int = 0, targets: dict[int, np.ndarray] | None = None):
         self.store_path, self.refs, self.vision, self.horizon = Path(store_path), dict(refs), vision, horizon
+        self.targets = targets
+        if targets is not None:
+            for d, ref in self.refs.items():
+                if d not in targets or targets[d].shape != (ref.frames, 4):
+                    raise ValueError(f"targets must hold ({ref.frames}, 4) labels for dataset {d} ({ref.name})")
         self.latency = latency  # K: the target chunk is the one to execute after K held steps (see _target)
         self.frames = Path(frames) if frames is not None and vision else None  # the frame cache, or None: videos
         self.offsets = history_offsets(history, stride)
@@ -234,9 +243,9 @@ class WindowDataset(torch.utils.data.Dataset):
 
     @classmethod
     def from_sources(cls, sources: TrainingSources, part: str, vision: bool = True, frames: str | Path | None = None,
-                     stride: int = 1, latency: int = 0) -> WindowDataset:
+                     stride: int = 1, latency: int = 0, targets: dict[int, np.ndarray] | None = None) -> WindowDataset:
         return cls(sources.store_path, dict(zip(sources.store_ids, sources.refs, strict=True)),
-                   getattr(sources, part), vision, frames=frames, stride=stride, latency=latency)
+                   getattr(sources, part), vision, frames=frames, stride=stride, latency=latency, targets=targets)
 
     def __getstate__(self) -> dict[str, Any]:  # what goes to a worker: paths and the sample table, no handles
         return {**self.__dict__, "_opened": None, "_frames": None, "_chunks": None}
@@ -298,9 +307,12 @@ class WindowDataset(torch.utils.data.Dataset):
             OBS_STATE: torch.from_numpy(state),
             **{key: torch.from_numpy(np.ascontiguousarray(picked[:, c])) for c, key in enumerate(SOURCE_KEYS)},
         }
+        at = first + picked[:, 3]  # (b,) global frame of each observation
+        if self.targets is not None:
+            out[TARGET_STATE] = torch.from_numpy(np.stack([self.targets[d][i] for d, i in zip(
+                picked[:, 1].tolist(), at.tolist(), strict=True)]).astype(np.float32))  # (b, 4)
         if not self.vision:
             return out
-        at = first + picked[:, 3]  # (b,) global frame of each observation
         want = at[:, None] + self.offsets[None]  # (b, L)
         out[VIDEO_IS_PAD] = torch.from_numpy(want < first[:, None])  # (b, L) frames before the episode's start
         if self._frames is not None:

@@ -113,6 +113,12 @@ class DynaWM(nn.Module):
         ``base_chunk`` (b, H, A) in action units, ``video`` (b, K, L, 3, H, W) (None for ``no-vision``), ``state``
         (b, 9); ``base_is_pad`` (b, H), True = padded (a suffix), only for the Mamba-3 readout step.
         """
+        c0, context, base, _ = self._condition(base_chunk, video, state, base_is_pad)
+        return c0, context, base
+
+    def _condition(self, base_chunk: torch.Tensor, video: torch.Tensor | None, state: torch.Tensor,
+                   base_is_pad: torch.Tensor | None) -> tuple[torch.Tensor, Context, torch.Tensor, torch.Tensor | None]:
+        """:meth:`condition` and the video encoder's tokens (b, K*N, D) (None without vision)."""
         self._check_inputs(base_chunk, video, state)
         b = base_chunk.shape[0]
         base = self.action_norm.normalize(base_chunk.to(self.dtype))  # (b, H, A)
@@ -124,9 +130,11 @@ class DynaWM(nn.Module):
         c0 = torch.cat((z_a, z_s), dim=-1)  # (b, d_a + d_s)
         if self.video_encoder is not None:
             tokens = self.video_encoder(video)  # (b, K*N, D)
+            seen = tokens
         else:
             tokens = self.null_video.expand(b, -1, -1)  # (b, 1, D)
-        return c0, self.dit.encode_context(tokens), base
+            seen = None
+        return c0, self.dit.encode_context(tokens), base, seen
 
     # ------------------------------------------------------------------------------------------- training
 
@@ -139,16 +147,19 @@ class DynaWM(nn.Module):
         action_is_pad: torch.Tensor | None = None,
         base_is_pad: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
+        return_tokens: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
         """Flow-matching MSE between predicted and target velocity, averaged over unpadded action steps.
 
         ``action`` (b, H, A) is the demonstrated chunk in action units; ``action_is_pad`` (b, H) is True where the
         demonstration ran past the episode end (lerobot's ``action_is_pad``); those steps carry no loss.
+        ``return_tokens``: also return the video encoder's tokens (b, K*N, D) (None without vision), for an
+        auxiliary loss on them (``train --aux-target``).
         """
         if action.shape != base_chunk.shape:
             raise ValueError(f"action must have the base chunk's shape {tuple(base_chunk.shape)}, got {tuple(action.shape)}")
         _check_finite("action", action)
-        c0, context, base = self.condition(base_chunk, video, state, base_is_pad)  # (b, C), ctx, (b, H, A)
+        c0, context, base, tokens = self._condition(base_chunk, video, state, base_is_pad)  # (b, C), ctx, (b, H, A)
         x1 = self.action_norm.normalize(action.to(self.dtype))  # (b, H, A)  data, tau = 1
         if self.variant.start == "base":
             x0 = base  # (b, H, A)
@@ -161,9 +172,11 @@ class DynaWM(nn.Module):
         v = self.dit(x_tau, tau, c0, context)  # (b, H, A)
         err = (v - u).pow(2).mean(dim=-1)  # (b, H)
         if action_is_pad is None:
-            return err.mean()
-        keep = (~action_is_pad).to(err.dtype)  # (b, H)
-        return (err * keep).sum() / keep.sum().clamp_min(1.0)
+            loss = err.mean()
+        else:
+            keep = (~action_is_pad).to(err.dtype)  # (b, H)
+            loss = (err * keep).sum() / keep.sum().clamp_min(1.0)
+        return (loss, tokens) if return_tokens else loss
 
     # ------------------------------------------------------------------------------------------- inference
 

@@ -11,7 +11,11 @@ Recipe, one for every base policy (separate weights per base policy: the run dir
     warm-up over ``warmup_steps`` then cosine decay to ``min_lr_ratio * lr`` at ``steps`` (:func:`lr_factor`);
   * gradient clipping at ``grad_clip`` (global L2 norm); bf16 autocast where CUDA supports bf16, fp32 elsewhere
     (CPU autocast is left off);
-  * ``batch_size`` is per process: the global batch is ``batch_size x processes``.
+  * ``batch_size`` is per process: the global batch is ``batch_size x processes``;
+  * optional, beyond the paper: ``aux_target`` > 0 adds ``aux_target x`` an auxiliary MSE asking the video tokens for
+    the task target's x, y, vx, vy (privileged labels of ``dynagrasp cache-targets``, standardised on the training
+    rows) through a linear head on the tokens pooled per view and time slice (:class:`TargetHead`, the probe's
+    readout). The head lives in the training state only; checkpoints hold DynaWM as without it.
 
 Normalisation convention (stated once, here): DynaWM's per-dimension normalisers ``(x - mean) / std`` are fitted once,
 before step 0, on the TRAINING episodes only: the action normaliser on the cached base chunks (all H steps) together
@@ -42,7 +46,7 @@ Run directory (``runs/<vla>-<ckpt>-<variant>``)::
         normalization.json                the normaliser statistics and the convention
         provenance.json                   the chunk store's provenance, the datasets, the split, the recipe
         training_state.pt                 step, optimizer and LR-scheduler state (for --resume); with --ema, the
-                                          trained weights
+                                          trained weights; with --aux-target, the target head
     checkpoints/last -> step-NNNNNNN
 
 Determinism and resume: the model is initialised from ``seed``; the batches of step ``s`` are a function of
@@ -76,6 +80,7 @@ from dynagrasp_data.model.config import MOTIONS, SIZES, VARIANTS, DynaWMConfig, 
 from dynagrasp_data.model.data import (
     ACTION_IS_PAD,
     BASE_CHUNK,
+    TARGET_STATE,
     VIDEO,
     StepBatchSampler,
     TrainingSources,
@@ -95,11 +100,11 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
-RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0, "motion": "none"}
+RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0, "motion": "none", "aux_target": 0.0}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "motion", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
-          "norm_eps", "init_from", "ema", "takeover_skip")
+          "norm_eps", "init_from", "ema", "takeover_skip", "aux_target")
 
 
 @dataclass
@@ -131,6 +136,11 @@ class TrainConfig:
     #: recovery episodes (``collect --source recovery``): also drop the first k expert frames after the takeover from
     #: the targets (the expert re-planning from the arm's state); 0: every expert frame is a target
     takeover_skip: int = 0
+    #: weight of the auxiliary target-state loss (see the module docstring; needs a variant with vision and a
+    #: target-state store); 0: none, the paper
+    aux_target: float = 0.0
+    #: the target-state store (``dynagrasp cache-targets``); None: ``target-state.zarr`` beside the chunk store
+    targets: Path | None = None
     steps: int = 30_000
     batch_size: int = 32  # per process
     lr: float = 1e-4
@@ -202,6 +212,10 @@ class TrainConfig:
             raise ValueError(f"motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if self.motion != "none" and not VARIANTS.get(self.variant).vision:
             raise ValueError(f"--motion {self.motion} needs a variant with vision; {self.variant!r} has none")
+        if not (self.aux_target >= 0 and math.isfinite(self.aux_target)):
+            raise ValueError(f"aux_target must be a finite weight >= 0, got {self.aux_target!r}")
+        if self.aux_target and not VARIANTS.get(self.variant).vision:
+            raise ValueError(f"--aux-target asks the video tokens for the target; {self.variant!r} has no vision")
         if self.warmup_steps is None:
             self.warmup_steps = min(1000, self.steps // 20)
         for name in ("steps", "batch_size", "val_every", "val_samples", "save_every", "keep_checkpoints", "log_every",
@@ -253,6 +267,12 @@ class TrainConfig:
         return make_config(self.size, self.variant, frame_stride=self.frame_stride, motion=self.motion,
                            norm_eps=self.norm_eps)
 
+    def targets_path(self) -> Path:
+        """The target-state store ``aux_target`` reads (see ``targets``)."""
+        from dynagrasp_data.cache.targets import default_targets_path
+
+        return Path(self.targets) if self.targets is not None else default_targets_path(Path(self.cache).parent)
+
     def frames_path(self) -> Path | None:
         """The frame cache to read (see ``frames``), or None to decode the videos."""
         from dynagrasp_data.cache.frames import default_frames_path
@@ -299,6 +319,7 @@ def resolve_tasks(root: Path, selector: str = "all") -> list[str]:
 
 
 def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW over ``model``'s parameters (the objective's: DynaWM's, then the target head's if any)."""
     decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
     rest = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
     # fused: one kernel for all parameters (several times cheaper a step for size cpu; docs/results.md), same update rule
@@ -311,16 +332,45 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.
         optimizer, partial(lr_factor, warmup=cfg.warmup_steps, total=cfg.steps, min_ratio=cfg.min_lr_ratio))
 
 
-class FlowObjective(nn.Module):
-    """The training forward pass (what DDP wraps): a batch of samples -> DynaWM's flow-matching loss."""
+class TargetHead(nn.Module):
+    """The auxiliary readout of ``aux_target``: video tokens (b, K*T'*P, D) -> pooled per view and time slice
+    (b, K*T'*D) -> linear -> the target's standardised x, y, vx, vy (b, 4). ``mean`` / ``std`` (4,): the labels'
+    statistics over the training rows."""
 
-    def __init__(self, model: DynaWM):
+    def __init__(self, num_views: int, slices: int, width: int, mean: torch.Tensor, std: torch.Tensor):
         super().__init__()
-        self.model = model
+        self.num_views, self.slices = num_views, slices
+        self.proj = nn.Linear(num_views * slices * width, 4)
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32).clone())
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32).clamp_min(1e-6).clone())
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        b, D = tokens.shape[0], tokens.shape[-1]
+        pooled = tokens.reshape(b, self.num_views, self.slices, -1, D).mean(dim=3)  # (b, K, T', D)
+        return self.proj(pooled.reshape(b, -1))  # (b, 4) standardised
+
+    def standardise(self, target: torch.Tensor) -> torch.Tensor:
+        return (target - self.mean) / self.std  # (b, 4)
+
+
+class FlowObjective(nn.Module):
+    """The training forward pass (what DDP wraps): a batch of samples -> DynaWM's flow-matching loss, plus
+    ``aux_weight`` times the target head's MSE when there is a head (``last_aux``: that MSE, detached)."""
+
+    def __init__(self, model: DynaWM, head: TargetHead | None = None, aux_weight: float = 0.0):
+        super().__init__()
+        self.model, self.head, self.aux_weight = model, head, aux_weight
+        self.last_aux: torch.Tensor | None = None
 
     def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        return self.model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
-                               action_is_pad=batch[ACTION_IS_PAD], generator=generator)
+        args = (batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION])
+        if self.head is None:
+            return self.model.loss(*args, action_is_pad=batch[ACTION_IS_PAD], generator=generator)
+        loss, tokens = self.model.loss(*args, action_is_pad=batch[ACTION_IS_PAD], generator=generator,
+                                       return_tokens=True)
+        aux = (self.head(tokens) - self.head.standardise(batch[TARGET_STATE])).pow(2).mean()
+        self.last_aux = aux.detach()
+        return loss + self.aux_weight * aux
 
 
 def _worker_init(_: int) -> None:
@@ -436,21 +486,55 @@ class TrainJob:
         #: A resumed run's checkpoint holds the average; its training state holds the trained weights.
         self.ema = copy.deepcopy(self.model).requires_grad_(False).eval() if cfg.ema else None
         self.vision = model.variant.vision
-        optimizer = make_optimizer(self.model, cfg)
+        #: store dataset id -> the target-state labels (F, 4) by global frame, with ``aux_target``; else None
+        self.targets = self._target_labels() if cfg.aux_target else None
+        self.head = self._target_head() if self.targets is not None else None
+        flow = FlowObjective(self.model, self.head, cfg.aux_target).to(self.acc.device)
+        self._flow, self._params = flow, list(flow.parameters())  # DynaWM's, then the head's
+        optimizer = make_optimizer(flow, cfg)
         self.scheduler = make_scheduler(optimizer, cfg)
         if resume_from is not None:
             state = torch.load(resume_from / STATE_FILE, map_location="cpu", weights_only=True)
             if self.ema is not None:
                 self.model.load_state_dict(state["model"])
+            if self.head is not None:
+                self.head.load_state_dict(state["target_head"])
             optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
             self.step = int(state["step"])
             self.stats_counts = state.get("stats_counts", {})
-        self.objective, self.optimizer = self.acc.prepare(FlowObjective(self.model), optimizer)
+        self.objective, self.optimizer = self.acc.prepare(flow, optimizer)
         self._val_data: WindowDataset | None = None
         if self.acc.is_main_process:
             self._start_files(resumed=resume_from is not None)
         self.acc.wait_for_everyone()
+
+    def _target_labels(self) -> dict[int, np.ndarray]:
+        """The target-state store's labels of the training datasets (refused unless it matches them)."""
+        from dynagrasp_data.cache.targets import TargetStore
+
+        path = self.cfg.targets_path()
+        try:
+            store = TargetStore.open(path)
+        except FileNotFoundError:
+            raise FileNotFoundError(
+                f"--aux-target needs the target-state store {path}; make it with `dynagrasp cache-targets --root "
+                f"{self.cfg.root} --task {','.join(r.name for r in self.sources.refs)} --out {path.parent}`") from None
+        store.check(self.sources.refs)
+        return {d: store.read(ref.name) for d, ref in zip(self.sources.store_ids, self.sources.refs, strict=True)}
+
+    def _target_head(self) -> TargetHead:
+        """A fresh target head (seeded after the model), its label statistics over the training rows."""
+        rows = []
+        for d, ref in zip(self.sources.store_ids, self.sources.refs, strict=True):
+            mine = self.sources.train[self.sources.train[:, 1] == d]  # (n_d, 4) row, d, episode, frame
+            starts = np.concatenate([[0], np.cumsum(ref.episode_lengths)])
+            rows.append(self.targets[d][starts[mine[:, 2]] + mine[:, 3]])
+        labels = torch.from_numpy(np.concatenate(rows).astype(np.float64))  # (n, 4)
+        v = self.model.config.video
+        torch.manual_seed(self.cfg.seed + 1)
+        return TargetHead(v.num_views, v.padded_frames // v.tubelet_size, self.model.config.dit.width,
+                          labels.mean(0).float(), labels.std(0).float()).to(self.acc.device)
 
     @property
     def is_main(self) -> bool:
@@ -543,6 +627,8 @@ class TrainJob:
                  "world_size": self.world, "stats_counts": self.stats_counts}
         if self.ema is not None:
             state["model"] = self.model.state_dict()  # the trained weights (the checkpoint holds their average)
+        if self.head is not None:
+            state["target_head"] = self.head.state_dict()
         torch.save(state, tmp / STATE_FILE)
         if final.exists():
             shutil.rmtree(final)
@@ -613,20 +699,24 @@ class TrainJob:
             self._val_data = WindowDataset(self.sources.store_path, dict(zip(self.sources.store_ids, self.sources.refs,
                                                                              strict=True)), rows, vision=self.vision,
                                            frames=self.frames, stride=self.model.config.video.frame_stride,
-                                           latency=self.cfg.latency_steps)
+                                           latency=self.cfg.latency_steps, targets=self.targets)
         mine = np.arange(len(rows))[self.rank::self.world]
         model, dev = self.served, self.acc.device
         model.eval()
         names = ["loss", "steps", "err_dynawm", "err_base", "pos_dynawm", "pos_base", "rot_dynawm", "rot_base",
                  "grip_dynawm", "grip_base", "switch_steps", "switch_dynawm", "switch_base", "motion"]
         sums = torch.zeros(len(names), dtype=torch.float64, device=dev)
+        aux = torch.zeros(3, 4, dtype=torch.float64, device=dev)  # per field: squared error, sum y, sum y^2
         for k, lo in enumerate(range(0, len(mine), self.cfg.batch_size)):
             batch = self._val_data.batch(mine[lo:lo + self.cfg.batch_size].tolist())
             batch = {key: v.to(dev) for key, v in batch.items()}
             g = torch.Generator(device=dev).manual_seed(noise_seed(self.cfg.seed, k, self.rank, stream=1))
             with self.acc.autocast():
-                loss = model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
-                                  action_is_pad=batch[ACTION_IS_PAD], generator=g)
+                loss, tokens = model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
+                                          action_is_pad=batch[ACTION_IS_PAD], generator=g, return_tokens=True)
+                if self.head is not None:
+                    y = self.head.standardise(batch[TARGET_STATE]).double()  # (b, 4)
+                    aux += torch.stack([(self.head(tokens).double() - y).pow(2).sum(0), y.sum(0), y.pow(2).sum(0)])
                 noise_state = g.get_state()
                 pred = model.generate(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], generator=g)
                 static = None
@@ -658,6 +748,7 @@ class TrainJob:
             sums += torch.stack(row)
         self.model.train()
         sums = self.acc.reduce(sums, "sum") if self.world > 1 else sums
+        aux = self.acc.reduce(aux, "sum") if self.world > 1 else aux
         s = dict(zip(names, sums.tolist(), strict=True))
         steps, sw = max(s["steps"], 1.0), max(s["switch_steps"], 1.0)
         out = {"event": "val", "step": self.step, "on": on, "samples": len(rows), "val_loss": s["loss"] / steps}
@@ -667,6 +758,13 @@ class TrainJob:
                     f"grip_switch_acc_{arm}": s[f"switch_{arm}"] / sw if s["switch_steps"] else None}
         out["switch_steps"] = int(s["switch_steps"])
         out["motion_mm"] = s["motion"] / steps if self.vision else None
+        if self.head is not None:  # R^2 of the head on the held-out rows, per field (1: exact, 0: the mean's)
+            n = max(len(rows), 1)
+            sst = (aux[2] - aux[1].pow(2) / n).clamp_min(1e-12)
+            from dynagrasp_data.cache.targets import FIELDS
+
+            out["aux_mse"] = aux[0].sum().item() / (4 * n)
+            out["aux_r2"] = dict(zip(FIELDS, (1 - aux[0] / sst).tolist(), strict=True))
         return out
 
     # ------------------------------------------------------------------ training
@@ -674,7 +772,8 @@ class TrainJob:
         """This rank's training batches of steps ``start .. end - 1``."""
         cfg = self.cfg
         data = WindowDataset.from_sources(self.sources, "train", vision=self.vision, frames=self.frames,
-                                          stride=self.model.config.video.frame_stride, latency=cfg.latency_steps)
+                                          stride=self.model.config.video.frame_stride, latency=cfg.latency_steps,
+                                          targets=self.targets)
         sampler = StepBatchSampler(len(data), cfg.batch_size, cfg.seed, end, start, self.rank, self.world)
         extra: dict[str, Any] = {}
         if cfg.num_workers:
@@ -690,7 +789,7 @@ class TrainJob:
         with self.acc.autocast():
             loss = self.objective(batch, g)
         self.acc.backward(loss)
-        grad_norm = self.acc.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        grad_norm = self.acc.clip_grad_norm_(self._params, self.cfg.grad_clip)
         lr = self.scheduler.get_last_lr()[0]
         self.optimizer.step()
         self.scheduler.step()
@@ -723,10 +822,13 @@ class TrainJob:
         self.model.train()
         train_rec = val_rec = None
         loss_sum, n, t_log = torch.zeros((), device=acc.device), 0, time.perf_counter()
+        aux_sum = torch.zeros((), device=acc.device)
         for batch in self.loader(self.step, end):
             batch = {k: v.to(acc.device, non_blocking=True) for k, v in batch.items()}
             loss, grad_norm, lr = self.update(batch)
             loss_sum += loss
+            if self.head is not None:
+                aux_sum += self._flow.last_aux
             n += 1
             report.advance(self.step)
             if self.step % cfg.log_every == 0 or self.step == end:
@@ -738,9 +840,12 @@ class TrainJob:
                 train_rec = {"event": "train", "step": self.step, "loss": mean, "lr": lr, "grad_norm": grad_norm.item(),
                              "samples_per_s": n * cfg.batch_size * self.world / dt,
                              "epoch": self.step * cfg.batch_size * self.world / len(self.sources.train)}
+                if self.head is not None:  # the target head's MSE (standardised units), inside the loss above
+                    train_rec["aux_loss"] = (acc.reduce(aux_sum, "mean") if self.world > 1 else aux_sum).item() / n
                 if self.is_main:
                     self._log(train_rec, on_event)
                 loss_sum, n, t_log = torch.zeros((), device=acc.device), 0, time.perf_counter()
+                aux_sum = torch.zeros((), device=acc.device)
             if self.step % cfg.val_every == 0 or self.step == cfg.steps:
                 val_rec = self.validate()
                 if self.is_main:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -369,3 +370,50 @@ def test_torch_threads_sets_the_pool_and_is_recorded_not_part_of_the_recipe(tiny
     assert TrainJob(config(tiny, tmp_path / "run", steps=2, warmup_steps=1, resume=True)).step == 2  # resumes on 1
     with pytest.raises(ValueError, match="torch_threads must be >= 1"):
         config(tiny, tmp_path / "x", torch_threads=0)
+
+
+def test_aux_target_fits_a_head_on_the_tokens_resumes_exactly_and_leaves_the_checkpoint_as_it_was(tiny, tmp_path):
+    from dynagrasp_data.cache.targets import TargetsConfig, TargetStore, run_cache_targets
+
+    root, _ = tiny
+    targets = tmp_path / "target-state.zarr"
+    kw = dict(variant="residual", steps=8, warmup_steps=1, val_every=4, aux_target=1.0, lr=3e-3, targets=targets)
+    with pytest.raises(FileNotFoundError, match="dynagrasp cache-targets --root"):
+        TrainJob(config(tiny, tmp_path / "none", **kw))
+    run_cache_targets(TargetsConfig(root=root, tasks=["base-2"], out=targets))
+    straight = run_train(config(tiny, tmp_path / "straight", **kw))
+    train = records(straight.run_dir)
+    assert all(r["aux_loss"] > 0 for r in train)
+    val = records(straight.run_dir, "val")
+    assert [r["step"] for r in val] == [4, 8] and set(val[-1]["aux_r2"]) == {"x", "y", "vx", "vy"}
+    # the labels it fits are the store's, and its gradient reaches the head and the video encoder, scaled by the weight
+    job = TrainJob(config(tiny, tmp_path / "probe", **kw))
+    lab = TargetStore.open(targets).read("base-2")
+    batch = job.loader(0, 1).dataset.batch([0, 1])
+    grads = {}
+    for w in (0.0, 1.0):
+        job._flow.aux_weight = w
+        job._flow.zero_grad()
+        job._flow(batch, torch.Generator().manual_seed(0)).backward()
+        grads[w] = (job.head.proj.weight.grad.abs().sum().item(),
+                    torch.cat([p.grad.flatten() for p in job.model.video_encoder.parameters() if p.grad is not None]))
+    assert grads[0.0][0] == 0 < grads[1.0][0] and not torch.allclose(grads[0.0][1], grads[1.0][1])
+    starts = [0, *torch.tensor(job.sources.refs[0].episode_lengths).cumsum(0).tolist()]
+    want = np.stack([lab[starts[int(e)] + int(t)] for e, t in zip(batch["episode_index"], batch["frame_index"], strict=True)])
+    assert torch.equal(batch["target_state"], torch.from_numpy(want))
+    # a stopped and resumed run repeats the straight one's losses, the head's included
+    run_train(config(tiny, tmp_path / "split", stop_after=5, **kw))
+    assert "target_head" in torch.load(tmp_path / "split" / "checkpoints" / "last" / STATE_FILE, weights_only=True)
+    resumed = run_train(config(tiny, tmp_path / "split", resume=True, **kw))
+    assert without_timing(records(resumed.run_dir)) == without_timing(train)
+    assert records(resumed.run_dir, "val") == val
+    # the checkpoint is a DynaWM like any other (no head), and the recipe records the weight
+    plain = run_train(config(tiny, tmp_path / "plain", **{**kw, "aux_target": 0.0}))
+    assert set(DynaWM.from_pretrained(straight.checkpoint).state_dict()) == set(
+        DynaWM.from_pretrained(plain.checkpoint).state_dict())
+    assert "aux_loss" not in records(plain.run_dir)[0] and "aux_r2" not in records(plain.run_dir, "val")[0]
+    assert json.loads((straight.run_dir / "run.json").read_text())["recipe"]["aux_target"] == 1.0
+    with pytest.raises(ValueError, match="aux_target: run has 1.0, now 0.5"):
+        TrainJob(config(tiny, tmp_path / "split", resume=True, **{**kw, "aux_target": 0.5}))
+    with pytest.raises(ValueError, match="has no vision"):
+        config(tiny, tmp_path / "nv", variant="no-vision", aux_target=1.0)

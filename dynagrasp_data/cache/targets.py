@@ -1,0 +1,286 @@
+"""The target-state store: the task target's position and velocity at every frame of a set of datasets (privileged).
+
+``dynagrasp cache-targets`` replays every episode's recorded actions from its seed (physics only, no rendering) and
+records, at each frame's observation, the first target object's world ``x, y`` (m) and ``vx, vy`` (m/s). The policies
+never see these numbers; ``train --aux-target W`` uses them as labels of an auxiliary loss that asks the video
+encoder's tokens for the target's state (a lever beyond the paper, reported apart from it). A replay is exact here
+(MuJoCo is deterministic for one build): each episode's replayed robot state is compared with the recorded
+``observation.state`` at every frame, and a replay that drifts more than ``REPLAY_TOLERANCE`` is refused, naming
+the episode (a dataset recorded with another MuJoCo build or another version of the scene).
+
+Schema (checked by :meth:`TargetStore.open`; a mismatch raises :class:`StoreSchemaError` naming what is wrong)::
+
+    target-state.zarr/                 group, attrs:
+        format           str           == FORMAT
+        fields           list[str]     FIELDS (x, y, vx, vy)
+        provenance       dict          datasets [{name, root, fingerprint, episodes, frames}], code_version, created
+        complete         bool          every dataset written
+      <dataset name>/
+        target      (F, 4) float32     the target's x, y, vx, vy at frame f (the dataset's global frame index)
+        replay_err  (E,)   float32     max |replayed - recorded| robot state over episode e (rad or m)
+
+The write unit is a dataset (a few seconds of physics each; a killed run redoes the datasets it had not finished,
+which gives the same numbers). Up to date once complete and made from the datasets on disk; made from other
+datasets, refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import multiprocessing as mp
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from dynagrasp_data import __version__
+from dynagrasp_data.cache.store import (
+    DatasetRef,
+    PerDatasetStore,
+    StoreMismatchError,
+    StoreSchemaError,
+    dataset_problems,
+    open_group,
+    provenance_diff,
+    rebuild_command,
+)
+from dynagrasp_data.progress import OnEvent, Reporter
+
+FORMAT = "dynagrasp-target-state/1"
+FIELDS = ("x", "y", "vx", "vy")
+STORE_NAME = "target-state.zarr"
+#: largest replayed-vs-recorded robot state difference accepted (joint rad / finger m); replays here are bit-exact
+REPLAY_TOLERANCE = 1e-4
+
+
+def default_targets_path(cache_dir: str | Path) -> Path:
+    """Where ``cache-targets`` writes, and ``train --aux-target`` looks for, the target-state store."""
+    return Path(cache_dir) / STORE_NAME
+
+
+class ReplayMismatchError(RuntimeError):
+    """A recorded episode does not replay to its recorded states."""
+
+
+class TargetStore(PerDatasetStore):
+    @classmethod
+    def create(cls, path: str | Path, refs: list[DatasetRef]) -> TargetStore:
+        path = Path(path)
+        if not refs or not any(r.frames for r in refs):
+            raise ValueError("no frames to label: the selected datasets are empty")
+        group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        for r in refs:
+            sub = group.create_group(r.name)
+            sub.create_array("target", shape=(r.frames, len(FIELDS)), dtype="float32", fill_value=np.nan,
+                             chunks=(max(1, r.frames), len(FIELDS)), dimension_names=("frame", "field"))
+            sub.create_array("replay_err", shape=(len(r.episode_lengths),), dtype="float32", fill_value=np.nan,
+                             chunks=(max(1, len(r.episode_lengths)),))
+            sub.attrs["done"] = False
+        group.attrs.update({
+            "format": FORMAT, "fields": list(FIELDS), "complete": False,
+            "provenance": {"datasets": [r.to_json() for r in refs], "code_version": __version__,
+                           "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")},
+        })
+        return cls(group, path)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> TargetStore:
+        path = Path(path)
+        store = cls(open_group(path, mode, f"no target-state store at {path}; make one with `dynagrasp cache-targets`"),
+                    path)
+        store.validate()
+        return store
+
+    def validate(self) -> None:
+        a, where = self.group.attrs, str(self.path)
+        if a.get("format") != FORMAT:
+            raise StoreSchemaError(f"{where}: format {a.get('format')!r}, expected {FORMAT!r}")
+        for key in ("fields", "provenance", "complete"):
+            if key not in a:
+                raise StoreSchemaError(f"{where}: attribute {key!r} missing")
+        if list(a["fields"]) != list(FIELDS):
+            raise StoreSchemaError(f"{where}: fields {a['fields']}, expected {list(FIELDS)}")
+        for d in a["provenance"]["datasets"]:
+            if d["name"] not in self.group:
+                raise StoreSchemaError(f"{where}: group {d['name']!r} missing")
+            sub = self.group[d["name"]]
+            for name in ("target", "replay_err"):
+                if name not in sub:
+                    raise StoreSchemaError(f"{where}/{d['name']}: array {name!r} missing")
+            if sub["target"].shape != (d["frames"], len(FIELDS)) or str(sub["target"].dtype) != "float32":
+                raise StoreSchemaError(f"{where}/{d['name']}: target is {sub['target'].dtype}{sub['target'].shape}, "
+                                       f"expected float32{(d['frames'], len(FIELDS))}")
+            if sub["replay_err"].shape != (d["episodes"],):
+                raise StoreSchemaError(f"{where}/{d['name']}: replay_err has {sub['replay_err'].shape[0]} entries "
+                                       f"for {d['episodes']} episodes")
+
+    def done(self, name: str) -> bool:
+        return bool(self.group[name].attrs.get("done", False))
+
+    def check(self, refs: list[DatasetRef]) -> None:
+        """Raise :class:`StoreMismatchError` unless this complete store holds ``refs`` as they are on disk."""
+        problems = dataset_problems(self.provenance, refs, "targets")
+        if not self.complete:
+            problems.append("the store is incomplete; finish it with `dynagrasp cache-targets`")
+        if problems:
+            raise StoreMismatchError(f"target-state store {self.path} does not match the datasets:\n  "
+                                     + "\n  ".join(problems) + "\nrebuild it: "
+                                     + rebuild_command("cache-targets", "", refs, self.path.parent))
+
+    def read(self, name: str) -> np.ndarray:
+        """Dataset ``name``'s labels, (F, 4) float32 (x, y, vx, vy by global frame index)."""
+        return np.asarray(self.group[name]["target"][:], np.float32)
+
+    def replay_errors(self, name: str) -> np.ndarray:
+        return np.asarray(self.group[name]["replay_err"][:], np.float32)
+
+    def write_dataset(self, name: str, target: np.ndarray, replay_err: np.ndarray) -> None:
+        sub = self.group[name]
+        if target.shape != sub["target"].shape or replay_err.shape != sub["replay_err"].shape:
+            raise ValueError(f"{name}: labels {target.shape} / errors {replay_err.shape}, expected "
+                             f"{sub['target'].shape} / {sub['replay_err'].shape}")
+        sub["target"][:] = target.astype(np.float32)
+        sub["replay_err"][:] = replay_err.astype(np.float32)
+        sub.attrs["done"] = True
+
+    def finalize(self) -> None:
+        left = [n for n in self.names if not self.done(n)]
+        if left:
+            raise RuntimeError(f"{self.path}: datasets not written yet: {left}")
+        self.group.attrs["complete"] = True
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # consolidated metadata is not in the v3 spec yet; zarr says so each time
+            zarr.consolidate_metadata(str(self.path))
+
+
+def replay_dataset(ref: DatasetRef, tolerance: float = REPLAY_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """(labels (F, 4), replay error per episode (E,)) of one dataset, by replaying each episode's recorded actions
+    from its seed; :class:`ReplayMismatchError` when an episode's replayed robot state leaves the recorded one."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from dynagrasp_data.datasets import episode_seeds, repo_id
+    from dynagrasp_data.features import ACTION, OBS_STATE
+    from dynagrasp_data.sim.env import make_env
+
+    ds = LeRobotDataset(repo_id(ref.name), root=ref.root)
+    table = ds.hf_dataset.with_format("numpy", columns=[ACTION, OBS_STATE])[:]
+    actions, states = (np.stack(table[k]) if table[k].dtype == object else table[k] for k in (ACTION, OBS_STATE))
+    seeds = episode_seeds(Path(ref.root))
+    if len(seeds) != len(ref.episode_lengths):
+        raise StoreMismatchError(f"{ref.root}: {len(seeds)} seeds recorded for {len(ref.episode_lengths)} episodes")
+    env = make_env(ref.name, render_images=False)
+    try:
+        k = env.spec_task.targets[0]  # index into info["objects"]
+        labels = np.empty((ref.frames, len(FIELDS)), np.float64)
+        errors = np.empty(len(ref.episode_lengths), np.float64)
+        start = 0
+        for e, n in enumerate(ref.episode_lengths):
+            obs, info = env.reset(seed=seeds[e])
+            worst = 0.0
+            for t in range(n):
+                i = start + t
+                worst = max(worst, float(np.abs(obs["agent_pos"] - states[i]).max()))
+                o = info["objects"][k]
+                labels[i] = (o["pos"][0], o["pos"][1], o["linvel"][0], o["linvel"][1])
+                if t + 1 < n:
+                    obs, _, _, _, info = env.step(actions[i])
+            if worst > tolerance:
+                raise ReplayMismatchError(
+                    f"{ref.name} episode {e} (seed {seeds[e]}) does not replay to its recorded states (off by "
+                    f"{worst:.3g} > {tolerance:g}): recorded with another MuJoCo build or scene; re-collect it")
+            errors[e] = worst
+            start += n
+    finally:
+        env.close()
+    return labels.astype(np.float32), errors.astype(np.float32)
+
+
+def _fill(path: Path, ref: DatasetRef) -> int:
+    store = TargetStore.open(path, mode="r+")
+    if store.done(ref.name):
+        return 0
+    labels, errors = replay_dataset(ref)
+    store.write_dataset(ref.name, labels, errors)
+    return ref.frames
+
+
+def _worker(args: tuple[str, DatasetRef]) -> tuple[str, int]:
+    path, ref = args
+    return ref.name, _fill(Path(path), ref)
+
+
+@dataclass
+class TargetsConfig:
+    """One ``dynagrasp cache-targets`` run. The CLI has one flag per field with the same default (``--task`` sets
+    ``tasks``)."""
+
+    root: Path = Path("data/dynagrasp")
+    tasks: list[str] = field(default_factory=list)
+    out: Path = Path("caches")  # a directory (target-state.zarr inside) or a path ending in .zarr
+    workers: int = 1
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        self.root, self.out = Path(self.root), Path(self.out)
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+
+    @property
+    def store_path(self) -> Path:
+        return self.out if self.out.suffix == ".zarr" else default_targets_path(self.out)
+
+
+@dataclass
+class TargetsResult:
+    store: Path
+    status: str  # "up-to-date" | "written" | "resumed"
+    frames: int
+    frames_written: int
+    seconds: float
+    max_replay_err: float
+
+
+def run_cache_targets(cfg: TargetsConfig, on_event: OnEvent | None = None) -> TargetsResult:
+    """Fill (or bring up to date) the target-state store of ``cfg``; ``on_event`` gets the job's progress
+    (:mod:`dynagrasp_data.progress`; units are frames)."""
+    from dynagrasp_data.datasets import dataset_refs
+    from dynagrasp_data.sim.tasks import select_tasks
+
+    t0 = time.perf_counter()
+    refs = dataset_refs(cfg.root, cfg.tasks or select_tasks("all"))
+    path, status = cfg.store_path, "written"
+    if path.exists() and not cfg.overwrite:
+        store = TargetStore.open(path, mode="r+")
+        diff = provenance_diff(store.provenance, {"datasets": [r.to_json() for r in refs]})
+        if diff:
+            raise StoreMismatchError(f"{path} was made from something else and would be overwritten:\n  "
+                                     + "\n  ".join(diff) + "\npass --overwrite to rebuild it, or --out elsewhere")
+        status = "up-to-date" if store.complete else "resumed"
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        store = TargetStore.create(path, refs)
+    total_all = sum(r.frames for r in refs)
+    todo = [r for r in refs if not store.done(r.name)]
+    written = 0
+    if todo:
+        report = Reporter("cache-targets", on_event, total_all, total_all - sum(r.frames for r in todo),
+                          store=str(path))
+        with report:
+            if cfg.workers == 1 or len(todo) == 1:
+                for r in todo:
+                    n = _fill(path, r)
+                    written += n
+                    report.advance(by=n)
+            else:
+                with mp.get_context("spawn").Pool(min(cfg.workers, len(todo))) as pool:
+                    for _, n in pool.imap_unordered(_worker, [(str(path), r) for r in todo]):
+                        written += n
+                        report.advance(by=n)
+    store = TargetStore.open(path, mode="r+")
+    if not store.complete:
+        store.finalize()
+    worst = max(float(np.max(store.replay_errors(n), initial=0.0)) for n in store.names)
+    return TargetsResult(path, status, total_all, written, time.perf_counter() - t0, worst)

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from dynagrasp_data.cache import targets as targets_mod
+from dynagrasp_data.cache.store import StoreMismatchError
+from dynagrasp_data.cache.targets import ReplayMismatchError, TargetsConfig, TargetStore, run_cache_targets
+from dynagrasp_data.datasets import dataset_refs, episode_seeds
+
+TASKS = ["base-2", "speed-1"]
+
+
+def test_labels_are_the_simulated_target_at_each_observation(tiny_root, tmp_path, env_cache):
+    r = run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path))
+    assert r.status == "written" and r.frames_written == r.frames > 100 and r.max_replay_err == 0.0
+    store = TargetStore.open(r.store)
+    store.check(dataset_refs(tiny_root, TASKS))
+    for name in TASKS:
+        lab = store.read(name)
+        ref = dataset_refs(tiny_root, [name])[0]
+        assert lab.shape == (ref.frames, 4) and np.isfinite(lab).all()
+        env = env_cache(name, render_images=False)
+        _, info = env.reset(seed=episode_seeds(tiny_root / name)[0])
+        o = info["objects"][env.spec_task.targets[0]]
+        np.testing.assert_allclose(lab[0], [o["pos"][0], o["pos"][1], o["linvel"][0], o["linvel"][1]], atol=1e-6)
+        # the first frames (the ball rolls free): the velocity labels are the positions' rate of change at 30 Hz
+        speed = float(np.linalg.norm(lab[:10, 2:], axis=1).mean())
+        rate = np.diff(lab[:11, :2], axis=0) * 30  # (10, 2) m/s
+        assert speed > 0.03 and np.abs(rate - lab[:10, 2:]).max() < 0.15 * speed
+    assert run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path)).status == "up-to-date"
+    with pytest.raises(StoreMismatchError, match="datasets"):
+        run_cache_targets(TargetsConfig(root=tiny_root, tasks=["base-2"], out=tmp_path))
+    with pytest.raises(StoreMismatchError, match="cache-targets"):
+        store.check([*dataset_refs(tiny_root, ["base-2"]), _changed(dataset_refs(tiny_root, ["speed-1"])[0])])
+
+
+def _changed(ref):  # the same dataset after a re-collection
+    from dataclasses import replace
+
+    return replace(ref, fingerprint="0" * 64)
+
+
+def test_a_replay_that_leaves_the_recording_is_refused_naming_the_episode(tiny_root, tmp_path, monkeypatch):
+    import dynagrasp_data.datasets as ds
+
+    real = ds.episode_seeds
+    monkeypatch.setattr(ds, "episode_seeds", lambda root: [s + 1 for s in real(root)])  # the wrong seeds
+    with pytest.raises(ReplayMismatchError, match=r"speed-1 episode 0 \(seed 1\)"):
+        run_cache_targets(TargetsConfig(root=tiny_root, tasks=["speed-1"], out=tmp_path))
+
+
+def test_killed_run_resumes_to_the_same_labels(tiny_root, tmp_path, monkeypatch):
+    real, calls = targets_mod.replay_dataset, []
+
+    def dies(ref, *a, **kw):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(ref.name)
+        return real(ref, *a, **kw)
+
+    monkeypatch.setattr(targets_mod, "replay_dataset", dies)
+    with pytest.raises(KeyboardInterrupt):
+        run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "k"))
+    monkeypatch.setattr(targets_mod, "replay_dataset", real)
+    partial = TargetStore.open(tmp_path / "k" / "target-state.zarr")
+    assert not partial.complete and [partial.done(n) for n in TASKS] == [True, False]
+    r = run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "k"))
+    assert r.status == "resumed" and r.frames_written == dataset_refs(tiny_root, ["speed-1"])[0].frames
+    clean = run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "c", workers=2))
+    for name in TASKS:
+        np.testing.assert_array_equal(TargetStore.open(r.store).read(name), TargetStore.open(clean.store).read(name))
+
+
+def test_cli(tiny_root, tmp_path):
+    runner = CliRunner()
+    args = ["cache-targets", "--root", str(tiny_root), "--task", "base-2", "--out", str(tmp_path)]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0 and "written" in r.output and "replays match" in r.output, r.output
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0 and "up to date" in r.output
+    r = runner.invoke(app, ["cache-targets", "--root", str(tiny_root), "--task", "base-1"])
+    assert r.exit_code == 2 and "dynagrasp collect --task base-1" in r.output
+    r = runner.invoke(app, ["cache-targets", "--root", str(tiny_root), "--task", "base-2", "--workers", "0"])
+    assert r.exit_code == 2 and "--workers" in r.output
