@@ -121,7 +121,8 @@ def rebuild_command(command: str, flags: str, refs: list[DatasetRef], out: str |
     roots = sorted({str(Path(r.root).parent) for r in refs})
     where = f" --root {roots[0]}" if len(roots) == 1 else ""
     tasks = f" --task {','.join(r.name for r in refs)}" if refs else ""
-    return f"`dynagrasp {command} {flags}{where}{tasks} --out {out} --overwrite`"
+    flags = f" {flags}" if flags else ""
+    return f"`dynagrasp {command}{flags}{where}{tasks} --out {out} --overwrite`"
 
 
 class ChunkStore:

@@ -1,7 +1,8 @@
 """The target-state store: the task target's position and velocity at every frame of a set of datasets (privileged).
 
 ``dynagrasp cache-targets`` replays every episode's recorded actions from its seed (physics only, no rendering) and
-records, at each frame's observation, the first target object's world ``x, y`` (m) and ``vx, vy`` (m/s). The policies
+records, at each frame's observation, the first target object's world ``x, y`` (m) and ``vx, vy`` (m/s) (tasks with
+several targets, the Amount family, are labelled by their first one only). The policies
 never see these numbers; ``train --aux-target W`` uses them as labels of an auxiliary loss that asks the video
 encoder's tokens for the target's state (a lever beyond the paper, reported apart from it). A replay is exact here
 (MuJoCo is deterministic for one build): each episode's replayed robot state is compared with the recorded
@@ -128,7 +129,7 @@ class TargetStore(PerDatasetStore):
         if problems:
             raise StoreMismatchError(f"target-state store {self.path} does not match the datasets:\n  "
                                      + "\n  ".join(problems) + "\nrebuild it: "
-                                     + rebuild_command("cache-targets", "", refs, self.path.parent))
+                                     + rebuild_command("cache-targets", "", refs, self.path))
 
     def read(self, name: str) -> np.ndarray:
         """Dataset ``name``'s labels, (F, 4) float32 (x, y, vx, vy by global frame index)."""

@@ -15,7 +15,8 @@ Recipe, one for every base policy (separate weights per base policy: the run dir
   * optional, beyond the paper: ``aux_target`` > 0 adds ``aux_target x`` an auxiliary MSE asking the video tokens for
     the task target's x, y, vx, vy (privileged labels of ``dynagrasp cache-targets``, standardised on the training
     rows) through a linear head on the tokens pooled per view and time slice (:class:`TargetHead`, the probe's
-    readout). The head lives in the training state only; checkpoints hold DynaWM as without it.
+    readout). The head lives in the training state only; checkpoints hold DynaWM as without it. The head's gradient
+    counts toward the one global clipping norm; the logged ``loss`` is the flow term, ``aux_loss`` the head's MSE.
 
 Normalisation convention (stated once, here): DynaWM's per-dimension normalisers ``(x - mean) / std`` are fitted once,
 before step 0, on the TRAINING episodes only: the action normaliser on the cached base chunks (all H steps) together
@@ -355,11 +356,13 @@ class TargetHead(nn.Module):
 
 class FlowObjective(nn.Module):
     """The training forward pass (what DDP wraps): a batch of samples -> DynaWM's flow-matching loss, plus
-    ``aux_weight`` times the target head's MSE when there is a head (``last_aux``: that MSE, detached)."""
+    ``aux_weight`` times the target head's MSE when there is a head (``last_flow`` / ``last_aux``: the two terms of
+    the last call, detached)."""
 
     def __init__(self, model: DynaWM, head: TargetHead | None = None, aux_weight: float = 0.0):
         super().__init__()
         self.model, self.head, self.aux_weight = model, head, aux_weight
+        self.last_flow: torch.Tensor | None = None
         self.last_aux: torch.Tensor | None = None
 
     def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
@@ -369,7 +372,7 @@ class FlowObjective(nn.Module):
         loss, tokens = self.model.loss(*args, action_is_pad=batch[ACTION_IS_PAD], generator=generator,
                                        return_tokens=True)
         aux = (self.head(tokens) - self.head.standardise(batch[TARGET_STATE])).pow(2).mean()
-        self.last_aux = aux.detach()
+        self.last_flow, self.last_aux = loss.detach(), aux.detach()
         return loss + self.aux_weight * aux
 
 
@@ -519,7 +522,7 @@ class TrainJob:
         except FileNotFoundError:
             raise FileNotFoundError(
                 f"--aux-target needs the target-state store {path}; make it with `dynagrasp cache-targets --root "
-                f"{self.cfg.root} --task {','.join(r.name for r in self.sources.refs)} --out {path.parent}`") from None
+                f"{self.cfg.root} --task {','.join(r.name for r in self.sources.refs)} --out {path}`") from None
         store.check(self.sources.refs)
         return {d: store.read(ref.name) for d, ref in zip(self.sources.store_ids, self.sources.refs, strict=True)}
 
@@ -715,6 +718,8 @@ class TrainJob:
                 loss, tokens = model.loss(batch[BASE_CHUNK], batch.get(VIDEO), batch[OBS_STATE], batch[ACTION],
                                           action_is_pad=batch[ACTION_IS_PAD], generator=g, return_tokens=True)
                 if self.head is not None:
+                    if self.ema is not None:  # the head was fitted to the trained weights' tokens, not the average's
+                        tokens = self.model.video_encoder(batch[VIDEO])
                     y = self.head.standardise(batch[TARGET_STATE]).double()  # (b, 4)
                     aux += torch.stack([(self.head(tokens).double() - y).pow(2).sum(0), y.sum(0), y.pow(2).sum(0)])
                 noise_state = g.get_state()
@@ -759,12 +764,13 @@ class TrainJob:
         out["switch_steps"] = int(s["switch_steps"])
         out["motion_mm"] = s["motion"] / steps if self.vision else None
         if self.head is not None:  # R^2 of the head on the held-out rows, per field (1: exact, 0: the mean's)
-            n = max(len(rows), 1)
-            sst = (aux[2] - aux[1].pow(2) / n).clamp_min(1e-12)
             from dynagrasp_data.cache.targets import FIELDS
 
+            n = max(len(rows), 1)
+            sst = (aux[2] - aux[1].pow(2) / n).tolist()  # per field; ~0 for a field that does not vary there
             out["aux_mse"] = aux[0].sum().item() / (4 * n)
-            out["aux_r2"] = dict(zip(FIELDS, (1 - aux[0] / sst).tolist(), strict=True))
+            out["aux_r2"] = {f: (1 - e / t if t > 1e-9 * n else None) for f, e, t in zip(FIELDS, aux[0].tolist(), sst,
+                                                                                          strict=True)}
         return out
 
     # ------------------------------------------------------------------ training
@@ -826,9 +832,9 @@ class TrainJob:
         for batch in self.loader(self.step, end):
             batch = {k: v.to(acc.device, non_blocking=True) for k, v in batch.items()}
             loss, grad_norm, lr = self.update(batch)
+            if self.head is not None:  # log the flow loss as "loss" (comparable with val_loss and other runs)
+                loss, aux_sum = self._flow.last_flow, aux_sum + self._flow.last_aux
             loss_sum += loss
-            if self.head is not None:
-                aux_sum += self._flow.last_aux
             n += 1
             report.advance(self.step)
             if self.step % cfg.log_every == 0 or self.step == end:
@@ -840,7 +846,7 @@ class TrainJob:
                 train_rec = {"event": "train", "step": self.step, "loss": mean, "lr": lr, "grad_norm": grad_norm.item(),
                              "samples_per_s": n * cfg.batch_size * self.world / dt,
                              "epoch": self.step * cfg.batch_size * self.world / len(self.sources.train)}
-                if self.head is not None:  # the target head's MSE (standardised units), inside the loss above
+                if self.head is not None:  # the target head's MSE (standardised units); the step's loss adds W x it
                     train_rec["aux_loss"] = (acc.reduce(aux_sum, "mean") if self.world > 1 else aux_sum).item() / n
                 if self.is_main:
                     self._log(train_rec, on_event)

@@ -408,10 +408,16 @@ def test_aux_target_fits_a_head_on_the_tokens_resumes_exactly_and_leaves_the_che
     assert without_timing(records(resumed.run_dir)) == without_timing(train)
     assert records(resumed.run_dir, "val") == val
     # the checkpoint is a DynaWM like any other (no head), and the recipe records the weight
+    from safetensors import safe_open
+
     plain = run_train(config(tiny, tmp_path / "plain", **{**kw, "aux_target": 0.0}))
-    assert set(DynaWM.from_pretrained(straight.checkpoint).state_dict()) == set(
-        DynaWM.from_pretrained(plain.checkpoint).state_dict())
+    def keys(ckpt):
+        with safe_open(str(ckpt / "model.safetensors"), "pt") as f:
+            return set(f.keys())
+
+    assert keys(straight.checkpoint) == keys(plain.checkpoint) and not any("head" in k for k in keys(plain.checkpoint))
     assert "aux_loss" not in records(plain.run_dir)[0] and "aux_r2" not in records(plain.run_dir, "val")[0]
+    assert train[0]["loss"] == records(plain.run_dir)[0]["loss"]  # "loss" is the flow term: same first step
     assert json.loads((straight.run_dir / "run.json").read_text())["recipe"]["aux_target"] == 1.0
     with pytest.raises(ValueError, match="aux_target: run has 1.0, now 0.5"):
         TrainJob(config(tiny, tmp_path / "split", resume=True, **{**kw, "aux_target": 0.5}))
