@@ -1,6 +1,6 @@
 """Training curves of one `dynagrasp train` run: open-loop validation per channel and closed-loop validation success
-against steps, DynaWM next to the raw base chunk, and (runs that log it) ``motion_mm``, how much the chunk depends
-on the motion in the history, as one PNG.
+against steps, DynaWM next to the raw base chunk, and (runs that log them) ``motion_mm``, how much the chunk depends
+on the motion in the history, and ``aux_r2``, the target head's held-out R^2 per field (``--aux-target``), as one PNG.
 
     .venv/bin/python scripts/plot_run.py runs/reactive-coarse-residual docs/img/measured/curves.png
 """
@@ -23,7 +23,9 @@ def main(run: Path, out: Path) -> None:
     val = [r for r in recs if r["event"] == "val"]
     loop = [r for r in recs if r["event"] == "closed_loop"]
     motion = [r for r in val if r.get("motion_mm") is not None]
-    fig, ax = plt.subplots(1, 5 if motion else 4, figsize=(21 if motion else 17, 3.6))
+    aux = [r for r in val if r.get("aux_r2")]
+    panels = 4 + bool(motion) + bool(aux)
+    fig, ax = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6))
     ax[0].plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8)
     ax[0].set(title="flow-matching loss (train)", xlabel="step", yscale="log")
     for a, key, title in ((ax[1], "pos_mm", "position error per step (mm)"),
@@ -40,6 +42,13 @@ def main(run: Path, out: Path) -> None:
     if motion:
         ax[4].plot([r["step"] for r in motion], [r["motion_mm"] for r in motion], "-o")
         ax[4].set(title="motion_mm: chunk change, static history", xlabel="step")
+    if aux:
+        a = ax[-1]
+        for field in aux[-1]["aux_r2"]:
+            pts = [(r["step"], r["aux_r2"][field]) for r in aux if r["aux_r2"].get(field) is not None]
+            a.plot([p[0] for p in pts], [p[1] for p in pts], "-o", label=field)
+        a.set(title="target head R^2 (val episodes)", xlabel="step", ylim=(0, 1))
+        a.legend()
     fig.suptitle(run.name)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
