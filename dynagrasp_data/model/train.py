@@ -15,8 +15,10 @@ Recipe, one for every base policy (separate weights per base policy: the run dir
   * optional, beyond the paper: ``aux_target`` > 0 adds ``aux_target x`` an auxiliary MSE asking the video tokens for
     the task target's x, y, vx, vy (privileged labels of ``dynagrasp cache-targets``, standardised on the training
     rows) through a linear head on the tokens pooled per view and time slice (:class:`TargetHead`, the probe's
-    readout). The head lives in the training state only; checkpoints hold DynaWM as without it. The head's gradient
-    counts toward the one global clipping norm; the logged ``loss`` is the flow term, ``aux_loss`` the head's MSE.
+    readout). The head lives in the training state only; checkpoints hold DynaWM as without it. DynaWM's gradient and
+    the head's are clipped apart (``grad_clip`` each; with one global norm a weight of 1 had the head's gradient, norm
+    2-8, scale every DynaWM update down 3-8x); ``grad_norm`` is DynaWM's; the logged ``loss`` is the flow term,
+    ``aux_loss`` the head's MSE.
 
 Normalisation convention (stated once, here): DynaWM's per-dimension normalisers ``(x - mean) / std`` are fitted once,
 before step 0, on the TRAINING episodes only: the action normaliser on the cached base chunks (all H steps) together
@@ -493,7 +495,7 @@ class TrainJob:
         self.targets = self._target_labels() if cfg.aux_target else None
         self.head = self._target_head() if self.targets is not None else None
         flow = FlowObjective(self.model, self.head, cfg.aux_target).to(self.acc.device)
-        self._flow, self._params = flow, list(flow.parameters())  # DynaWM's, then the head's
+        self._flow = flow
         optimizer = make_optimizer(flow, cfg)
         self.scheduler = make_scheduler(optimizer, cfg)
         if resume_from is not None:
@@ -795,7 +797,9 @@ class TrainJob:
         with self.acc.autocast():
             loss = self.objective(batch, g)
         self.acc.backward(loss)
-        grad_norm = self.acc.clip_grad_norm_(self._params, self.cfg.grad_clip)
+        grad_norm = self.acc.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        if self.head is not None:  # clipped apart: the fresh head's large gradient must not shrink DynaWM's update
+            self.acc.clip_grad_norm_(self.head.parameters(), self.cfg.grad_clip)
         lr = self.scheduler.get_last_lr()[0]
         self.optimizer.step()
         self.scheduler.step()
