@@ -398,6 +398,17 @@ def test_aux_target_fits_a_head_on_the_tokens_resumes_exactly_and_leaves_the_che
         grads[w] = (job.head.proj.weight.grad.abs().sum().item(),
                     torch.cat([p.grad.flatten() for p in job.model.video_encoder.parameters() if p.grad is not None]))
     assert grads[0.0][0] == 0 < grads[1.0][0] and not torch.allclose(grads[0.0][1], grads[1.0][1])
+    # DynaWM's gradient and the head's are clipped apart: the head's size never scales DynaWM's update
+    clipped, real = [], job.acc.clip_grad_norm_
+    def clip(params, limit):
+        params = list(params)
+        clipped.append({id(p) for p in params})
+        return real(params, limit)
+
+    job.acc.clip_grad_norm_ = clip
+    job._flow.aux_weight = 1.0
+    job.update(batch)
+    assert clipped == [{id(p) for p in job.model.parameters()}, {id(p) for p in job.head.parameters()}]
     starts = [0, *torch.tensor(job.sources.refs[0].episode_lengths).cumsum(0).tolist()]
     want = np.stack([lab[starts[int(e)] + int(t)] for e, t in zip(batch["episode_index"], batch["frame_index"], strict=True)])
     assert torch.equal(batch["target_state"], torch.from_numpy(want))
