@@ -9,6 +9,7 @@ from rich.console import Console
 
 from cli.progress import RichBar
 from cli.sim import bad_input, check_out
+from dynagrasp_data.model.config import DEFAULT_VARIANT
 from dynagrasp_data.policies import policy_help
 from dynagrasp_data.registry import UnknownNameError
 
@@ -23,9 +24,10 @@ def train(
     task: str = typer.Option("all", "--task", help="all (every dataset under --root), a family, a task, or a list"),
     cache: Path = typer.Option(None, "--cache", help="chunk store (default caches/<vla>-<ckpt>.zarr)"),
     size: str = typer.Option("small", "--size", help="DynaWM size: paper, small, cpu (fast CPU recipe), debug"),
-    variant: str = typer.Option("residual", "--variant",
-                                help="residual (default: flow from the base chunk), full (the paper's noise start), "
-                                     "no-vision, direct-start, no-base-chunk"),
+    variant: str = typer.Option(DEFAULT_VARIANT, "--variant",
+                                help="direct-start (default: flow from the base chunk, no action encoder; measured "
+                                     "best here), residual (flow from the base chunk, Mamba-3 action encoder), full "
+                                     "(the paper's noise start), no-vision, no-base-chunk"),
     frame_stride: int = typer.Option(None, "--frame-stride",
                                      help="control steps between history frames (default: the size's, 1 = the paper)"),
     motion: str = typer.Option(None, "--motion", help="video input per frame: none (RGB, the paper) or diff (RGB and "

@@ -19,8 +19,8 @@ $dg finetune-base --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --out
 $dg cache-chunks --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --checkpoints "$D/checkpoints" --out "$D/caches"
 $dg cache-frames --size 128 --root "$D/data" --task "$TASKS" --out "$D/caches"   # train reads it: no video decoding
 $dg train --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --cache "$D/caches/act-coarse.zarr" --size cpu \
-  --steps 30 --batch-size 4 --val-every 30 --val-samples 32 --save-every 30 --num-workers 0 --out "$D/runs/act-coarse-residual"
-$dg eval --vla act --ckpt coarse --checkpoints "$D/checkpoints" --dynawm "$D/runs/act-coarse-residual" --also-base \
+  --steps 30 --batch-size 4 --val-every 30 --val-samples 32 --save-every 30 --num-workers 0 --out "$D/runs/act-coarse-direct-start"
+$dg eval --vla act --ckpt coarse --checkpoints "$D/checkpoints" --dynawm "$D/runs/act-coarse-direct-start" --also-base \
   --task "$TASKS" --episodes 2 --max-steps 150 --workers 2 --out "$D/results"
 $dg report --results "$D/results" --out "$D/report"
 echo "== demo done: everything is under $D (SMOKE SCALE; the full recipe is docs/reproduce.md) =="

@@ -210,8 +210,9 @@ def group_systems(records: list[dict]) -> list[System]:
         s.variant or "", s.dynawm_hash or ""))
 
 
-#: Variants reported as "the" DynaWM of a setting (the rest are ablations): the default and the paper's.
-MAIN_VARIANTS = ("residual", "full")
+#: Variants reported as "the" DynaWM of a setting (the rest are ablations): the default, the previous default and
+#: the paper's.
+MAIN_VARIANTS = ("direct-start", "residual", "full")
 
 
 def _vla_order() -> list[str]:

@@ -193,20 +193,25 @@ class Variant:
 VARIANTS: Registry[Variant] = Registry("DynaWM variant")
 for _v in (
     Variant("residual", "base chunk (Mamba-3) + video (V-JEPA 2) + state; the flow starts at the base chunk, so step 0 "
-            "of training returns the base (do-no-harm); the default", start="base"),
+            "of training returns the base (do-no-harm)", start="base"),
     Variant("full", "base chunk (Mamba-3) + video (V-JEPA 2) + state; flow from noise (the paper's regeneration)"),
     Variant("no-vision", "no video: cross-attention to one learned null token", vision=False),
-    Variant("direct-start", "no action encoder; the flow starts from the normalised base chunk (paper Table 4b)",
+    Variant("direct-start", "video (V-JEPA 2) + state, no action encoder; the flow starts from the normalised base "
+            "chunk (paper Table 4b; do-no-harm like residual); the default: measured best here (docs/results.md)",
             action_encoder=False, start="base"),
     Variant("no-base-chunk", "vision + state only: z_a is a learned token", action_encoder=False),
 ):
     VARIANTS.add(_v.name, _v)
 
+#: The variant ``train`` builds unless told otherwise: the one that raised its base most in closed loop here
+#: (validation seeds, then evaluation seeds; docs/results.md, session 13), against the paper's Table 4b.
+DEFAULT_VARIANT = "direct-start"
+
 
 @dataclass(frozen=True)
 class DynaWMConfig:
     size: str = "custom"  # the SIZES name it came from (provenance only)
-    variant: str = "residual"
+    variant: str = DEFAULT_VARIANT
     horizon: int = HORIZON
     action_dim: int = ACTION_DIM
     state_dim: int = STATE_DIM
@@ -281,7 +286,7 @@ SIZES.add("debug", DynaWMConfig(
 ))
 
 
-def make_config(size: str = "small", variant: str = "residual", frame_stride: int | None = None,
+def make_config(size: str = "small", variant: str = DEFAULT_VARIANT, frame_stride: int | None = None,
                 motion: str | None = None, **overrides: Any) -> DynaWMConfig:
     """The ``size`` config with ``variant``, the video history's ``frame_stride`` and ``motion`` input (None: the
     size's) and any top-level field overrides (validated)."""

@@ -79,7 +79,7 @@ from torch import nn
 
 from dynagrasp_data.features import ACTION, ACTION_NAMES, OBS_STATE, STATE_NAMES
 from dynagrasp_data.files import write_json
-from dynagrasp_data.model.config import MOTIONS, SIZES, VARIANTS, DynaWMConfig, make_config
+from dynagrasp_data.model.config import DEFAULT_VARIANT, MOTIONS, SIZES, VARIANTS, DynaWMConfig, make_config
 from dynagrasp_data.model.data import (
     ACTION_IS_PAD,
     BASE_CHUNK,
@@ -123,7 +123,7 @@ class TrainConfig:
     tasks: list[str] = field(default_factory=list)  # task names; empty: every dataset under root
     cache: Path | None = None  # the chunk store; None: caches/<vla>-<ckpt>.zarr
     size: str = "small"
-    variant: str = "residual"
+    variant: str = DEFAULT_VARIANT
     #: control steps between the video history's frames (None: the size's, 1 for every size = the paper's)
     frame_stride: int | None = None
     #: the video encoder's per-frame input: ``none`` (RGB, the paper) or ``diff`` (RGB and the difference from the

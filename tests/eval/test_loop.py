@@ -14,6 +14,7 @@ from dynagrasp_data.eval.loop import (
     hold,
     run_episode,
 )
+from dynagrasp_data.model.config import DEFAULT_VARIANT
 from dynagrasp_data.policies.expert import ExpertPolicy
 from dynagrasp_data.policies.lerobot import lerobot_batch
 from dynagrasp_data.policies.reactive import ReactivePolicy
@@ -144,12 +145,13 @@ def test_gripper_decision_has_hysteresis():
     assert decide_gripper(np.array([0.5, 0.45], np.float32), closed=True).tolist() == [1, 1]
 
 
-@pytest.mark.parametrize("task", ["base-2", "speed-1"])
-def test_untrained_residual_dynawm_reproduces_its_base_episode_by_episode(env_cache, tmp_path, task):
-    """Do-no-harm by construction: at initialisation the default variant returns the base chunk exactly, so the
-    closed-loop DynaWM arm is the base arm, action for action (reactive coarse base, noise seeded per episode)."""
-    ref = DynaWMRef.resolve(save_tiny_dynawm(tmp_path / "residual", variant="residual"))
-    assert ref.variant == "residual" and ref.gripper == "hysteresis"
+@pytest.mark.parametrize("task, variant", [("base-2", DEFAULT_VARIANT), ("speed-1", "residual")])
+def test_untrained_base_start_dynawm_reproduces_its_base_episode_by_episode(env_cache, tmp_path, task, variant):
+    """Do-no-harm by construction: at initialisation the default variant (and residual) returns the base chunk
+    exactly, so the closed-loop DynaWM arm is the base arm, action for action (reactive coarse base, noise seeded
+    per episode)."""
+    ref = DynaWMRef.resolve(save_tiny_dynawm(tmp_path / variant, variant=variant))
+    assert ref.variant == variant and ref.gripper == "hysteresis"
     env = env_cache(task, render_images=True, max_steps=60)
     for seed in (SEED, SEED + 1):
         base = run_episode(env, ReactivePolicy(0.01), seed, LoopConfig())

@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from dynagrasp_data.model.config import (
+    DEFAULT_VARIANT,
     SIZES,
     VARIANTS,
     ActionEncoderConfig,
@@ -20,7 +21,8 @@ from dynagrasp_data.registry import UnknownNameError
 def test_tables():
     assert SIZES.names() == ["paper", "small", "cpu", "debug"]
     assert VARIANTS.names() == ["residual", "full", "no-vision", "direct-start", "no-base-chunk"]
-    assert DynaWMConfig().variant == "residual" and VARIANTS.get("residual").start == "base"
+    assert DynaWMConfig().variant == DEFAULT_VARIANT == "direct-start"
+    assert VARIANTS.get("direct-start").start == VARIANTS.get("residual").start == "base"
     paper = SIZES.get("paper")
     assert (paper.dit.depth, paper.dit.width, paper.dit.heads) == (8, 512, 8)
     assert (paper.action.d_state, paper.action.out_dim, paper.horizon, paper.video.num_frames) == (128, 256, 10, 5)

@@ -99,11 +99,12 @@ def test_direct_start_with_zero_velocity_returns_the_base_chunk():
     assert (full.generate(base, video, state, generator=gen(0)) - base).abs().max() > 1e-3
 
 
-def test_residual_is_the_base_at_initialisation_and_learns_away_from_it(one_thread):
-    """Do-no-harm by construction: the default variant returns the base chunk bit for bit before training, draws
-    no noise, and training moves it towards the demonstrations."""
-    m = model("residual")
-    assert m.config.variant == "residual" == make_config("debug").variant
+@pytest.mark.parametrize("variant", ["direct-start", "residual"])
+def test_base_start_is_the_base_at_initialisation_and_learns_away_from_it(one_thread, variant):
+    """Do-no-harm by construction: the default variant (and residual) returns the base chunk bit for bit before
+    training, draws no noise, and training moves it towards the demonstrations."""
+    m = model(variant)
+    assert make_config("debug").variant == "direct-start" and m.config.variant == variant
     base, video, state, action = batch(8)
     assert torch.equal(m.generate(base, video, state), base)
     assert torch.equal(m.generate(base, video, state, generator=gen(0)), m.generate(base, video, state, generator=gen(1)))

@@ -264,7 +264,7 @@ def test_two_processes(tiny, tmp_path):
     assert [r["step"] for r in train] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in train)
     (val,) = records(out, "val")
     assert val["samples"] == 6 and math.isfinite(val["err_dynawm"])
-    assert DynaWM.from_pretrained(out / "checkpoints/last").config.variant == "residual"
+    assert DynaWM.from_pretrained(out / "checkpoints/last").config.variant == "direct-start"  # the default
 
 
 def test_validation_reports_each_channel_and_the_residual_starts_at_the_base(tiny, tmp_path):
