@@ -8,16 +8,13 @@ from dynagrasp_data.datasets import repo_id
 from dynagrasp_data.features import ACTION
 
 
-def init_act_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
-    """Save an *untrained* ACT (random weights, ResNet-18 from scratch, lerobot's layout) to ``out``: a real lerobot
-    policy for smoke runs, benchmarks and tests with no training. ``stats``: a dataset directory (its normalisation
-    stats are used) or a stats dict. ``config`` overrides ACTConfig fields (e.g. ``dim_model=32`` for a tiny one)."""
+def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: int, settings: dict) -> Path:
+    """Build lerobot policy ``kind`` ("act" or "diffusion") with random weights on DynaGrasp's features (three
+    256 px cameras, 9-D state, 7-D action) and save it with its pre/post-processors to ``out``."""
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
 
     from dynagrasp_data.features import CAMERAS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_DIM
 
@@ -25,11 +22,26 @@ def init_act_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0
         stats = LeRobotDatasetMetadata(repo_id(Path(stats).name), root=Path(stats)).stats
     feats = {OBS_IMAGES[c]: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for c in CAMERAS}
     feats[OBS_STATE] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
-    settings = {"chunk_size": 10, "n_action_steps": 10, "pretrained_backbone_weights": None, "device": "cpu", **config}
-    cfg = ACTConfig(input_features=feats, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))}, **settings)
+    cfg = make_policy_config(kind, input_features=feats, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))},
+                             **{"pretrained_backbone_weights": None, "device": "cpu", **settings})
     torch.manual_seed(seed)
-    policy = ACTPolicy(cfg)
+    policy = get_policy_class(kind)(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
     for obj in (policy, pre, post):
         obj.save_pretrained(out)
     return Path(out)
+
+
+def init_act_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
+    """Save an *untrained* ACT (random weights, ResNet-18 from scratch, lerobot's layout) to ``out``: a real lerobot
+    policy for smoke runs, benchmarks and tests with no training. ``stats``: a dataset directory (its normalisation
+    stats are used) or a stats dict. ``config`` overrides ACTConfig fields (e.g. ``dim_model=32`` for a tiny one)."""
+    return _save_untrained("act", stats, out, seed, {"chunk_size": 10, "n_action_steps": 10, **config})
+
+
+def init_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
+    """Save an *untrained* Diffusion Policy to ``out``, shaped as ``finetune-base --vla diffusion`` trains it (one
+    observation step, horizon 16, 10 actions per chunk). ``config`` overrides DiffusionConfig fields: the cost knobs
+    (``resize_shape``, ``down_dims``, ``noise_scheduler_type``, ``num_inference_steps``) or a tiny size for tests."""
+    settings = {"n_obs_steps": 1, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 6, "use_group_norm": True}
+    return _save_untrained("diffusion", stats, out, seed, {**settings, **config})

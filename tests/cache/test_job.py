@@ -15,7 +15,7 @@ from dynagrasp_data.datasets import dataset_refs, episode_seeds
 from dynagrasp_data.policies.lerobot import FrameSource, LeRobotPolicy
 from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.sim.env import make_env
-from dynagrasp_data.testing.checkpoints import init_act_checkpoint
+from dynagrasp_data.testing.checkpoints import init_act_checkpoint, init_diffusion_checkpoint
 from tests.helpers import check_progress
 
 TASKS = ["base-2", "speed-1"]
@@ -177,25 +177,9 @@ def test_cli_exit_codes(tiny_root, tmp_path):
 
 
 def _tiny_diffusion(root, out):
-    """A tiny Diffusion Policy (DDIM noise from torch's global generator) in lerobot's layout, random weights."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-    from lerobot.policies.factory import make_pre_post_processors
-
-    feats = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)) for c in ("front", "side", "wrist")}
-    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
-    cfg = DiffusionConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                          n_obs_steps=1, horizon=16, n_action_steps=10, drop_n_last_frames=6, resize_shape=(32, 32),
-                          down_dims=(16, 32), diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=8,
-                          pretrained_backbone_weights=None, use_group_norm=True, num_inference_steps=2, device="cpu")
-    torch.manual_seed(0)
-    policy = DiffusionPolicy(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=LeRobotDatasetMetadata("dynagrasp/base-2", root=root).stats)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return out
+    """A tiny Diffusion Policy (its noise drawn from torch's global generator) in lerobot's layout, random weights."""
+    return init_diffusion_checkpoint(root, out, resize_shape=(32, 32), down_dims=(16, 32), diffusion_step_embed_dim=16,
+                                     spatial_softmax_num_keypoints=8, num_inference_steps=2)
 
 
 @pytest.mark.slow
