@@ -30,4 +30,5 @@ bench: setup
 	$(VENV)/python bench/bench_model.py
 	$(VENV)/python bench/bench_train.py
 	$(VENV)/python bench/bench_fastpath.py
+	$(VENV)/python bench/bench_base_cost.py
 	LP_NUM_THREADS=1 taskset -c 0 $(VENV)/python bench/bench_eval.py
