@@ -7,8 +7,8 @@ one with lerobot's ``aggregate_datasets`` (``lerobot-train`` reads one dataset),
 ``<root>/_merged/<fingerprint>/``, reused while the sources are unchanged.
 
 The checkpoint lands in ``checkpoints/<vla>/<ckpt>/pretrained_model`` (lerobot's layout), next to
-``training_record.json`` (command, steps, epochs, frames, datasets and their fingerprints, wall time, the log's
-last loss) and the full lerobot run directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``).
+``training_record.json`` (command, steps, epochs, frames, datasets and their fingerprints, wall time summed over
+the invocations of a resumed run, kept in ``training_spans.json``, the log's last loss) and the full lerobot run directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``).
 ``--policy-path`` registers an existing checkpoint instead of training one: a local directory is copied, a hub id
 is recorded and loaded by lerobot when used.
 """
@@ -202,7 +202,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     if dest.exists() and cfg.overwrite:
         shutil.rmtree(dest)
     dest.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
+    t0 = _now()
     if cfg.policy_path:
         src = check_policy_path(cfg.policy_path)
         if isinstance(src, Path):
@@ -243,12 +243,15 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         f"of {frames} frames ({len(tasks)} tasks)"
         + (f"; resuming the interrupted run at step {resumed_from}" if resumed_from is not None else ""))
     log_path = dest / "train.log"
+    spans = _training_spans(dest, resume, t0)
     if resumed_from != steps:  # a run killed after its last checkpoint only needs the copy below
         with log_path.open("a" if resume is not None else "w") as fh:
             proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env(cfg.torch_threads))
         if proc.returncode != 0:
             tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
             raise RuntimeError(f"lerobot-train failed (exit {proc.returncode}); log {log_path}:\n{tail}")
+    spans[-1].update(ended=_now(), to_step=steps)
+    write_json(dest / SPANS_FILE, spans)
     done = _last_checkpoint(run_dir)
     if done is None or done[0] != steps:
         raise RuntimeError(f"lerobot-train ended without a checkpoint at step {steps} in {run_dir / 'checkpoints'} "
@@ -263,7 +266,9 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         "vla": cfg.vla, "ckpt": cfg.ckpt, "command": cmd, "steps": steps, "batch_size": cfg.batch_size,
         "epochs": steps * cfg.batch_size / frames, "budget_epochs": cfg.budget_epochs, "frames": frames,
         "datasets": [r.to_json() for r in refs], "train_dataset": str(ds_root), "device": cfg.device,
-        "wall_time_s": round(time.time() - t0, 1),  # this invocation's; a resumed run's earlier time is not in it
+        # the checkpoint's cost over every invocation that led to it (a killed one up to its last checkpoint)
+        "wall_time_s": round(sum(s["ended"] - s["started"] for s in spans), 1),
+        "invocation_wall_times_s": [round(s["ended"] - s["started"], 1) for s in spans],
         "last_loss": float(losses[-1]) if losses else None,
         "hash": checkpoint_hash(model_dir), "action_key": ACTION, "resumed_from_step": resumed_from,
     }
@@ -277,6 +282,28 @@ _RESUME_FLAGS = ("--steps=", "--save_freq=", "--log_freq=", "--policy.device=", 
 #: Written beside the run directory before lerobot-train starts: the datasets (with fingerprints) and the flags a
 #: resumed run must share.
 SETTING_FILE = "run_setting.json"
+
+
+#: Beside the run directory: one span per ``lerobot-train`` invocation of the run (unix ``started``/``ended``,
+#: ``from_step``/``to_step``), so that a checkpoint trained over several sessions reports its whole wall time.
+SPANS_FILE = "training_spans.json"
+_now = time.time  # the wall clock of the spans (a test sets it)
+
+
+def _training_spans(dest: Path, resume: tuple[int, Path] | None, t0: float) -> list[dict]:
+    """The run's spans so far plus this invocation's (open), written to ``SPANS_FILE``. A fresh run starts a new
+    list. An earlier invocation left open (killed) is closed at the checkpoint this one resumes from: the time
+    after it produced nothing the final model descends from (a span that saved no checkpoint counts zero)."""
+    path = dest / SPANS_FILE
+    spans = json.loads(path.read_text()) if resume is not None and path.is_file() else []
+    for s in spans:
+        if s.get("ended") is None:
+            saved = (resume[1] / "training_state" / "training_step.json").stat().st_mtime
+            produced = s["started"] <= saved and resume[0] > s["from_step"]
+            s.update(ended=saved if produced else s["started"], to_step=resume[0] if produced else s["from_step"])
+    spans.append({"started": t0, "from_step": 0 if resume is None else resume[0], "ended": None, "to_step": None})
+    write_json(path, spans)
+    return spans
 
 
 def _last_checkpoint(run_dir: Path) -> tuple[int, Path] | None:

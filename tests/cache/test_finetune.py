@@ -177,3 +177,26 @@ def test_cost_knobs_are_refused_where_lerobot_has_none():
         FinetuneConfig(vla="diffusion", ckpt="coarse", sampler="euler")
     with pytest.raises(ValueError, match="--inference-steps"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", inference_steps=0)
+
+
+def test_a_resumed_finetune_reports_the_wall_time_of_every_invocation(tiny_root, tmp_path, monkeypatch):
+    """A fine run spans sessions: its record sums each invocation's time up to the checkpoint the next one resumed
+    from (what came after it in a killed invocation is lost work), not only the last invocation's."""
+    import dynagrasp_data.cache.finetune as ft
+
+    clock = iter([1000.0, 5000.0, 5500.0])  # t0 of the killed run; t0 and end of the resumed one
+    monkeypatch.setattr(ft, "_now", lambda: next(clock))
+    cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, batch_size=2, steps=2,
+               save_every=1)
+    monkeypatch.setattr(ft.subprocess, "run", _FakeLerobotTrain(step=1, rc=-9))
+    with pytest.raises(RuntimeError, match="exit -9"):
+        run_finetune(FinetuneConfig(**cfg))
+    dest = tmp_path / "act" / "coarse"
+    state = dest / "run" / "checkpoints" / "000001" / "training_state" / "training_step.json"
+    os.utime(state, (3000.0, 3000.0))  # its step-1 checkpoint was saved 2,000 s in; it was killed later
+    monkeypatch.setattr(ft.subprocess, "run", _FakeLerobotTrain(step=2, rc=0))
+    run_finetune(FinetuneConfig(**cfg))
+    record = json.loads((dest / "training_record.json").read_text())
+    assert record["invocation_wall_times_s"] == [2000.0, 500.0] and record["wall_time_s"] == 2500.0
+    spans = json.loads((dest / ft.SPANS_FILE).read_text())
+    assert [(s["from_step"], s["to_step"]) for s in spans] == [(0, 1), (1, 2)]
