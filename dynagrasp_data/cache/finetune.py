@@ -8,7 +8,8 @@ one with lerobot's ``aggregate_datasets`` (``lerobot-train`` reads one dataset),
 
 The checkpoint lands in ``checkpoints/<vla>/<ckpt>/pretrained_model`` (lerobot's layout), next to
 ``training_record.json`` (command, steps, epochs, frames, datasets and their fingerprints, wall time summed over
-the invocations of a resumed run, kept in ``training_spans.json``, the log's last loss) and the full lerobot run directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``).
+the invocations of a resumed run, kept in ``training_spans.json``, the log's last loss) and the full lerobot run
+directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``).
 ``--policy-path`` registers an existing checkpoint instead of training one: a local directory is copied, a hub id
 is recorded and loaded by lerobot when used.
 """
