@@ -43,6 +43,8 @@ def finetune_base(
     sampler: str = typer.Option(None, "--sampler", help="Diffusion: ddpm or ddim at inference (recorded in the "
                                 "checkpoint; ddim with --inference-steps 10 is ~6x cheaper a chunk than ddpm's 100)"),
     inference_steps: int = typer.Option(None, "--inference-steps", help="Diffusion: denoising steps per chunk"),
+    lr: float = typer.Option(None, "--lr", help="peak learning rate (lerobot's --policy.optimizer_lr; default: the "
+                             "policy's own, e.g. 1e-4 for Diffusion)"),
     eval_every: int = typer.Option(0, "--eval-every", help="lerobot-train evaluates the policy on the training tasks "
                                    "every N steps (--env.type=dynagrasp; 0: never)"),
     eval_episodes: int = typer.Option(2, "--eval-episodes", help="episodes per task of those evaluations"),
@@ -63,7 +65,7 @@ def finetune_base(
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
                              num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
                              sampler=sampler,
-                             inference_steps=inference_steps, eval_every=eval_every,
+                             inference_steps=inference_steps, lr=lr, eval_every=eval_every,
                              eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:

@@ -66,6 +66,7 @@ class FinetuneConfig:
     down_dims: tuple[int, ...] | None = None  # Diffusion's U-Net widths (COST_KNOBS)
     sampler: str | None = None  # Diffusion's noise scheduler at inference, DDPM or DDIM (COST_KNOBS; None: lerobot's)
     inference_steps: int | None = None  # its denoising steps per chunk (None: lerobot's, all training timesteps)
+    lr: float | None = None  # lerobot's peak learning rate (``--policy.optimizer_lr``; None: the policy's default)
     #: closed-loop success during training, by lerobot-train itself on DynaGrasp-32 (``--env.type=dynagrasp`` of the
     #: ``lerobot_env_dynagrasp`` plugin, the training tasks): every N steps, ``eval_episodes`` per task (seeds
     #: lerobot's ``--seed`` + k), logged by lerobot-train ("Suite <family> aggregated"). 0: none.
@@ -87,6 +88,8 @@ class FinetuneConfig:
             raise ValueError(f"epochs must be positive, got {self.epochs}")
         if self.save_every is not None and self.save_every <= 0:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
+        if self.lr is not None and not 0 < self.lr < 1:
+            raise ValueError(f"--lr must be in (0, 1), got {self.lr}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         if self.torch_threads is not None and self.torch_threads < 1:
@@ -182,6 +185,8 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     for name in ("sampler", "inference_steps"):
         if getattr(cfg, name) is not None:
             cmd.append(knobs[name].format(v=getattr(cfg, name)))
+    if cfg.lr is not None:  # every registered lerobot policy's config has optimizer_lr
+        cmd.append(f"--policy.optimizer_lr={cfg.lr}")
     if cfg.eval_every:
         cmd += ["--env.type=dynagrasp", f"--env.task={','.join(cfg.tasks)}", f"--env_eval_freq={cfg.eval_every}",
                 f"--eval.n_episodes={cfg.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false"]

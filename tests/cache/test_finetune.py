@@ -22,6 +22,11 @@ def test_epoch_budgets_follow_the_paper():
     assert "--policy.path=lerobot/smolvla_base" in cmd and "--steps=100" in cmd
     cmd = lerobot_train_command(FinetuneConfig(vla="act", ckpt="coarse"), "dynagrasp/x", "/d", 5, "/run")
     assert "--policy.type=act" in cmd and "--policy.pretrained_backbone_weights=null" in cmd
+    assert not any(a.startswith("--policy.optimizer_lr") for a in cmd)  # the policy's own default
+    cmd = lerobot_train_command(FinetuneConfig(vla="diffusion", ckpt="coarse", lr=3e-4), "dynagrasp/x", "/d", 5, "/run")
+    assert "--policy.optimizer_lr=0.0003" in cmd
+    with pytest.raises(ValueError, match="--lr must be in"):
+        FinetuneConfig(vla="act", ckpt="coarse", lr=0)
 
 
 @pytest.mark.slow
