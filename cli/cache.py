@@ -34,6 +34,8 @@ def finetune_base(
     policy_path: str = typer.Option(None, "--policy-path", help="register this checkpoint (dir or hub id) instead"),
     imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
     save_every: int = typer.Option(None, "--save-every", help="checkpoint every N steps; a killed run resumes from the last"),
+    keep_checkpoints: int = typer.Option(None, "--keep-checkpoints", help="keep the newest N lerobot checkpoints "
+                                         "whole (resumable); older ones keep only their weights (default: all whole)"),
     num_workers: int = typer.Option(0, "--num-workers", help="lerobot-train data-loading workers (raise on a GPU machine)"),
     torch_threads: int = typer.Option(None, "--torch-threads", help="lerobot-train's torch threads (default: one per "
                                       "core; 1 when other jobs share the cores)"),
@@ -63,6 +65,7 @@ def finetune_base(
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
+                             keep_checkpoints=keep_checkpoints,
                              num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
                              sampler=sampler,
                              inference_steps=inference_steps, lr=lr, eval_every=eval_every,

@@ -9,13 +9,16 @@ one with lerobot's ``aggregate_datasets`` (``lerobot-train`` reads one dataset),
 The checkpoint lands in ``checkpoints/<vla>/<ckpt>/pretrained_model`` (lerobot's layout), next to
 ``training_record.json`` (command, steps, epochs, frames, datasets and their fingerprints, wall time summed over
 the invocations of a resumed run, kept in ``training_spans.json``, the log's last loss) and the full lerobot run
-directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``).
+directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``). lerobot keeps every checkpoint whole
+(weights and optimiser state; 444 MB each for the 64 px Diffusion setting); ``--keep-checkpoints N`` thins all but
+the newest N to their weights while the run goes on (still evaluable with ``--policy-path``, no longer resumable).
 ``--policy-path`` registers an existing checkpoint instead of training one: a local directory is copied, a hub id
 is recorded and loaded by lerobot when used.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -24,6 +27,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +66,8 @@ class FinetuneConfig:
     extra_args: list[str] = field(default_factory=list)
     overwrite: bool = False
     save_every: int | None = None  # lerobot checkpoint interval in steps (None: only the last); a killed run resumes
+    #: the newest N lerobot checkpoints stay whole (resumable); older ones keep only their weights (None: all whole)
+    keep_checkpoints: int | None = None
     resize: int | None = None  # input resolution (px, square) the policy resizes its 256 px views to (COST_KNOBS)
     down_dims: tuple[int, ...] | None = None  # Diffusion's U-Net widths (COST_KNOBS)
     sampler: str | None = None  # Diffusion's noise scheduler at inference, DDPM or DDIM (COST_KNOBS; None: lerobot's)
@@ -88,6 +94,9 @@ class FinetuneConfig:
             raise ValueError(f"epochs must be positive, got {self.epochs}")
         if self.save_every is not None and self.save_every <= 0:
             raise ValueError(f"save_every must be positive, got {self.save_every}")
+        if self.keep_checkpoints is not None and self.keep_checkpoints < 1:
+            raise ValueError(f"--keep-checkpoints must be >= 1 (the newest checkpoint is what a killed run resumes "
+                             f"from), got {self.keep_checkpoints}")
         if self.lr is not None and not 0 < self.lr < 1:
             raise ValueError(f"--lr must be in (0, 1), got {self.lr}")
         if self.num_workers < 0:
@@ -251,7 +260,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     log_path = dest / "train.log"
     spans = _training_spans(dest, resume, t0)
     if resumed_from != steps:  # a run killed after its last checkpoint only needs the copy below
-        with log_path.open("a" if resume is not None else "w") as fh:
+        with log_path.open("a" if resume is not None else "w") as fh, _thinning(run_dir, cfg.keep_checkpoints):
             proc = subprocess.run(run_cmd, stdout=fh, stderr=subprocess.STDOUT, env=_offline_env(cfg.torch_threads))
         if proc.returncode != 0:
             tail = "".join(log_path.read_text().splitlines(keepends=True)[-15:])
@@ -310,6 +319,51 @@ def _training_spans(dest: Path, resume: tuple[int, Path] | None, t0: float) -> l
     spans.append({"started": t0, "from_step": 0 if resume is None else resume[0], "ended": None, "to_step": None})
     write_json(path, spans)
     return spans
+
+
+THIN_EVERY_S = 30.0  # how often a running fine-tune thins its older checkpoints (``--keep-checkpoints``)
+
+
+def thin_checkpoints(run_dir: Path, keep: int) -> list[Path]:
+    """Drops the optimiser state (``training_state/``) of every complete lerobot checkpoint in ``run_dir`` but the
+    newest ``keep``; their weights (``pretrained_model/``) stay. Returns the thinned checkpoint directories. A
+    checkpoint lerobot is still writing is not complete, so never counted among the newest."""
+    whole = []
+    for d in (run_dir / "checkpoints").glob("[0-9]*"):
+        try:
+            whole.append((int(json.loads((d / "training_state" / "training_step.json").read_text())["step"]), d))
+        except (OSError, ValueError, KeyError):  # no optimiser state (thinned), or one still being written
+            continue
+    whole.sort()
+    thinned = []
+    for _step, d in whole[:-keep]:
+        shutil.rmtree(d / "training_state")
+        thinned.append(d)
+    return thinned
+
+
+@contextlib.contextmanager
+def _thinning(run_dir: Path, keep: int | None):
+    """While the block runs (lerobot-train), thin ``run_dir``'s checkpoints every :data:`THIN_EVERY_S` seconds in a
+    background thread, and once more at the end, so that a long run never holds more than ``keep`` optimiser
+    states (plus the one being written). ``keep`` None: nothing is thinned."""
+    if keep is None:
+        yield
+        return
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.wait(THIN_EVERY_S):
+            thin_checkpoints(run_dir, keep)
+
+    thread = threading.Thread(target=watch, name="thin-checkpoints", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        thin_checkpoints(run_dir, keep)
 
 
 def _last_checkpoint(run_dir: Path) -> tuple[int, Path] | None:

@@ -205,3 +205,51 @@ def test_a_resumed_finetune_reports_the_wall_time_of_every_invocation(tiny_root,
     assert record["invocation_wall_times_s"] == [2000.0, 500.0] and record["wall_time_s"] == 2500.0
     spans = json.loads((dest / ft.SPANS_FILE).read_text())
     assert [(s["from_step"], s["to_step"]) for s in spans] == [(0, 1), (1, 2)]
+
+
+def test_keep_checkpoints_thins_older_ones_while_the_run_goes_on(tiny_root, tmp_path, monkeypatch):
+    """``--keep-checkpoints 1``: while lerobot-train runs, every checkpoint but the newest loses its optimiser state
+    and keeps its weights; the newest stays whole, so a longer run resumes from it."""
+    import subprocess
+    import time
+
+    import dynagrasp_data.cache.finetune as ft
+
+    monkeypatch.setattr(ft, "THIN_EVERY_S", 0.01)
+    seen = {}
+
+    def run(cmd, stdout, stderr, env):
+        fake = _FakeLerobotTrain(step=0, rc=0)
+        for step in (1, 2, 3):
+            fake.step = step
+            fake(cmd, stdout, stderr, env)
+            if step == 3:  # the run is still going: the watcher thins behind it
+                for _ in range(500):
+                    if not (ckpts / "000002" / "training_state").exists():
+                        break
+                    time.sleep(0.01)
+                seen["during"] = sorted(p.parent.name for p in ckpts.glob("*/training_state"))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    dest = tmp_path / "act" / "coarse"
+    ckpts = dest / "run" / "checkpoints"
+    cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, batch_size=2, save_every=1,
+               keep_checkpoints=1)
+    monkeypatch.setattr(ft.subprocess, "run", run)
+    model_dir = run_finetune(FinetuneConfig(**cfg, steps=3))
+    assert seen["during"] == ["000003"]
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000001", "000002", "000003"]
+    for name in ("000001", "000002"):  # thinned: weights only
+        assert not (ckpts / name / "training_state").exists()
+        assert (ckpts / name / "pretrained_model" / "model.safetensors").is_file()
+    assert (model_dir / "model.safetensors").read_bytes() == bytes([3]) * 16
+    # a longer run resumes from the newest, whole checkpoint
+    shutil.rmtree(model_dir)
+    (dest / "training_record.json").unlink()
+    finish = _FakeLerobotTrain(step=4, rc=0)
+    monkeypatch.setattr(ft.subprocess, "run", finish)
+    run_finetune(FinetuneConfig(**cfg, steps=4))
+    assert any(a.startswith("--config_path=") and "000003" in a for a in finish.commands[0])
+    assert [p.parent.name for p in ckpts.glob("*/training_state")] == ["000004"]
+    with pytest.raises(ValueError, match="--keep-checkpoints must be >= 1"):
+        FinetuneConfig(vla="act", ckpt="coarse", keep_checkpoints=0)

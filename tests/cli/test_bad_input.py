@@ -63,6 +63,7 @@ CASES = [
     ("finetune zero steps", ["finetune-base", "--vla", "act", *R, "--steps", "0"], "steps"),
     ("finetune negative epochs", ["finetune-base", "--vla", "act", *R, "--epochs", "-1"], "epochs"),
     ("finetune zero save-every", ["finetune-base", "--vla", "act", *R, "--save-every", "0"], "save_every"),
+    ("finetune zero keep-checkpoints", ["finetune-base", "--vla", "act", *R, "--keep-checkpoints", "0"], "keep-checkpoints"),
     ("finetune device gpu", ["finetune-base", "--vla", "act", *R, "--device", "gpu"], "gpu"),
     ("finetune device cuda", ["finetune-base", "--vla", "act", *R, "--device", "cuda", "--out", "{tmp}/ck"], "cuda"),
     ("finetune missing policy path", ["finetune-base", "--vla", "act", "--policy-path", "{missing}", "--out",
