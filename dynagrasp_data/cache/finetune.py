@@ -324,19 +324,34 @@ def _training_spans(dest: Path, resume: tuple[int, Path] | None, t0: float) -> l
 THIN_EVERY_S = 30.0  # how often a running fine-tune thins its older checkpoints (``--keep-checkpoints``)
 
 
-def thin_checkpoints(run_dir: Path, keep: int) -> list[Path]:
-    """Drops the optimiser state (``training_state/``) of every complete lerobot checkpoint in ``run_dir`` but the
-    newest ``keep``; their weights (``pretrained_model/``) stay. Returns the thinned checkpoint directories. A
-    checkpoint lerobot is still writing is not complete, so never counted among the newest."""
-    whole = []
+def _saved_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
+    """(step, directory) of every lerobot-train checkpoint in ``run_dir`` that is whole and saved, oldest first.
+    lerobot writes ``training_state/training_step.json`` first and re-points ``checkpoints/last`` (unlink +
+    symlink) only after the whole checkpoint is written, so a checkpoint newer than ``last`` is still being
+    written (or was cut short by a kill) and is left out; with ``last`` missing (a kill between unlink and symlink)
+    the newest one is whole. Thinned checkpoints (no training state) are left out."""
+    found = []
     for d in (run_dir / "checkpoints").glob("[0-9]*"):
+        state = d / "training_state" / "training_step.json"
         try:
-            whole.append((int(json.loads((d / "training_state" / "training_step.json").read_text())["step"]), d))
-        except (OSError, ValueError, KeyError):  # no optimiser state (thinned), or one still being written
+            if d.is_dir() and (d / "pretrained_model" / "train_config.json").is_file():
+                found.append((int(json.loads(state.read_text())["step"]), d.resolve()))
+        except (OSError, ValueError, KeyError):  # no training state (thinned), or one still being written
             continue
-    whole.sort()
+    last = run_dir / "checkpoints" / "last"
+    try:
+        newest = int(json.loads((last / "training_state" / "training_step.json").read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        newest = None
+    return sorted(f for f in found if newest is None or f[0] <= newest)
+
+
+def thin_checkpoints(run_dir: Path, keep: int) -> list[Path]:
+    """Drops the optimiser state (``training_state/``) of every saved lerobot checkpoint in ``run_dir`` but the
+    newest ``keep``; their weights (``pretrained_model/``) stay. A checkpoint still being written is never
+    counted among the newest (:func:`_saved_checkpoints`). Returns the thinned checkpoint directories."""
     thinned = []
-    for _step, d in whole[:-keep]:
+    for _step, d in _saved_checkpoints(run_dir)[:-keep]:
         shutil.rmtree(d / "training_state")
         thinned.append(d)
     return thinned
@@ -367,18 +382,10 @@ def _thinning(run_dir: Path, keep: int | None):
 
 
 def _last_checkpoint(run_dir: Path) -> tuple[int, Path] | None:
-    """(step, directory) of the newest complete ``lerobot-train`` checkpoint in ``run_dir``, None when there is
-    none. Complete: its train config and training step are written. ``checkpoints/last`` is not trusted alone
-    (lerobot re-points it by unlink + symlink, so a kill can leave it missing)."""
-    found = []
-    for d in (run_dir / "checkpoints").glob("[0-9]*"):
-        state = d / "training_state" / "training_step.json"
-        if d.is_dir() and state.is_file() and (d / "pretrained_model" / "train_config.json").is_file():
-            try:
-                found.append((int(json.loads(state.read_text())["step"]), d.resolve()))
-            except (ValueError, KeyError, json.JSONDecodeError):
-                continue
-    return max(found) if found else None
+    """(step, directory) of the newest saved ``lerobot-train`` checkpoint in ``run_dir`` (:func:`_saved_checkpoints`),
+    None when there is none."""
+    saved = _saved_checkpoints(run_dir)
+    return saved[-1] if saved else None
 
 
 def _resume_checkpoint(run_dir: Path, setting_file: Path, cmd: list[str], setting: dict,

@@ -106,6 +106,10 @@ class _FakeLerobotTrain:
         (ckpt / "pretrained_model").mkdir()
         (ckpt / "pretrained_model" / "train_config.json").write_text(json.dumps({"batch_size": 2}))
         (ckpt / "pretrained_model" / "model.safetensors").write_bytes(bytes([self.step]) * 16)
+        last = ckpt.parent / "last"  # re-pointed once the checkpoint is whole, as lerobot does
+        if last.is_symlink():
+            last.unlink()
+        last.symlink_to(ckpt.name)
         stdout.write(f"step:{self.step} loss:0.5\n")
         return subprocess.CompletedProcess(cmd, self.rc)
 
@@ -228,7 +232,7 @@ def test_keep_checkpoints_thins_older_ones_while_the_run_goes_on(tiny_root, tmp_
                     if not (ckpts / "000002" / "training_state").exists():
                         break
                     time.sleep(0.01)
-                seen["during"] = sorted(p.parent.name for p in ckpts.glob("*/training_state"))
+                seen["during"] = sorted(p.parent.name for p in ckpts.glob("[0-9]*/training_state"))
         return subprocess.CompletedProcess(cmd, 0)
 
     dest = tmp_path / "act" / "coarse"
@@ -238,7 +242,7 @@ def test_keep_checkpoints_thins_older_ones_while_the_run_goes_on(tiny_root, tmp_
     monkeypatch.setattr(ft.subprocess, "run", run)
     model_dir = run_finetune(FinetuneConfig(**cfg, steps=3))
     assert seen["during"] == ["000003"]
-    assert sorted(p.name for p in ckpts.iterdir()) == ["000001", "000002", "000003"]
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000001", "000002", "000003", "last"]
     for name in ("000001", "000002"):  # thinned: weights only
         assert not (ckpts / name / "training_state").exists()
         assert (ckpts / name / "pretrained_model" / "model.safetensors").is_file()
@@ -250,6 +254,25 @@ def test_keep_checkpoints_thins_older_ones_while_the_run_goes_on(tiny_root, tmp_
     monkeypatch.setattr(ft.subprocess, "run", finish)
     run_finetune(FinetuneConfig(**cfg, steps=4))
     assert any(a.startswith("--config_path=") and "000003" in a for a in finish.commands[0])
-    assert [p.parent.name for p in ckpts.glob("*/training_state")] == ["000004"]
+    assert [p.parent.name for p in ckpts.glob("[0-9]*/training_state")] == ["000004"]
     with pytest.raises(ValueError, match="--keep-checkpoints must be >= 1"):
         FinetuneConfig(vla="act", ckpt="coarse", keep_checkpoints=0)
+
+
+def test_a_checkpoint_still_being_written_is_neither_resumed_from_nor_kept_for_it(tmp_path):
+    """lerobot writes a checkpoint's training step first and re-points ``last`` once the whole checkpoint is
+    written: a newer directory than ``last`` (being written, or cut short by a kill) does not count."""
+    from dynagrasp_data.cache.finetune import _last_checkpoint, thin_checkpoints
+
+    ckpts = tmp_path / "run" / "checkpoints"
+    for step in (1, 2, 3):
+        (ckpts / f"{step:06d}" / "training_state").mkdir(parents=True)
+        (ckpts / f"{step:06d}" / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+        (ckpts / f"{step:06d}" / "pretrained_model").mkdir()
+        (ckpts / f"{step:06d}" / "pretrained_model" / "train_config.json").write_text("{}")
+    (ckpts / "last").symlink_to("000002")  # step 3 has its training step, not yet its optimiser state
+    assert _last_checkpoint(tmp_path / "run")[0] == 2
+    assert thin_checkpoints(tmp_path / "run", keep=1) == [(ckpts / "000001").resolve()]
+    assert (ckpts / "000002" / "training_state").is_dir() and (ckpts / "000003" / "training_state").is_dir()
+    (ckpts / "last").unlink()  # killed between lerobot's unlink and symlink: the newest is whole
+    assert _last_checkpoint(tmp_path / "run")[0] == 3
