@@ -35,6 +35,9 @@ CONFIGS = {
                                                                  noise_scheduler_type="DDIM", num_inference_steps=5)),
     "diffusion 64px U-Net 64/128/256 DDIM 5": ("diffusion", dict(resize_shape=(64, 64), down_dims=(64, 128, 256),
                                                                  noise_scheduler_type="DDIM", num_inference_steps=5)),
+    "diffusion 64px U-Net 64/128/256 DDIM 5, 2 obs 10 apart": ("diffusion", dict(
+        resize_shape=(64, 64), down_dims=(64, 128, 256), noise_scheduler_type="DDIM", num_inference_steps=5,
+        n_obs_steps=2, obs_stride=10)),
     "act 256px (lerobot defaults)": ("act", {}),
 }
 
@@ -69,15 +72,17 @@ def main() -> None:
 
     env = make_env(args.task)
     obs, info = env.reset(seed=0)
-    batch = lerobot_batch(obs, info["instruction"])
+    # a base with a history reads its frames stacked (the loop hands it the rendered ones; they cost no more here)
+    batches = {n: lerobot_batch(obs if p.frame_offsets == (0,) else [obs] * len(p.frame_offsets), info["instruction"])
+               for n, p in policies.items()}
     chunk_ms = {n: [] for n in configs}
     step_ms = {n: [] for n in configs}
     for _ in range(args.rounds):
         for name, pol in policies.items():
-            pol.chunk_batch(batch, seed=0)  # warm
+            pol.chunk_batch(batches[name], seed=0)  # warm
             t = time.perf_counter()
             for _ in range(args.calls):
-                pol.chunk_batch(batch, seed=0)
+                pol.chunk_batch(batches[name], seed=0)
             chunk_ms[name].append((time.perf_counter() - t) / args.calls * 1e3)
             step_ms[name].append(train[name]() * 1e3 / args.batch)
     ref = next(iter(configs))
@@ -103,12 +108,14 @@ def _train_step(path: Path, kind: str, batch_size: int, dataset: Path):
     from dynagrasp_data.features import ACTION, CAMERAS, OBS_IMAGES, OBS_STATE
 
     cfg = PreTrainedConfig.from_pretrained(path)
-    policy = get_policy_class(kind).from_pretrained(path, config=cfg)
+    policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
     policy.train()
     pre, _ = make_pre_post_processors(cfg, pretrained_path=str(path))
     item = LeRobotDataset(repo_id(dataset.name), root=dataset)[0]
     horizon = cfg.horizon if kind == "diffusion" else cfg.chunk_size
-    obs_axis = (lambda x: x[:, None]) if kind == "diffusion" else (lambda x: x)  # diffusion: (B, n_obs_steps, ...)
+    n_obs = getattr(cfg, "n_obs_steps", 1)
+    # diffusion: (B, n_obs_steps, ...), the history's frames as lerobot's dataset stacks them
+    obs_axis = (lambda x: torch.stack([x] * n_obs, 1)) if kind == "diffusion" else (lambda x: x)
     raw = {OBS_IMAGES[c]: obs_axis(item[OBS_IMAGES[c]][None].repeat(batch_size, 1, 1, 1)) for c in CAMERAS}
     raw[OBS_STATE] = obs_axis(item[OBS_STATE][None].repeat(batch_size, 1))
     raw[ACTION] = item[ACTION][None, None].repeat(batch_size, horizon, 1)

@@ -45,6 +45,10 @@ def finetune_base(
     sampler: str = typer.Option(None, "--sampler", help="Diffusion: ddpm or ddim at inference (recorded in the "
                                 "checkpoint; ddim with --inference-steps 10 is ~6x cheaper a chunk than ddpm's 100)"),
     inference_steps: int = typer.Option(None, "--inference-steps", help="Diffusion: denoising steps per chunk"),
+    obs_steps: int = typer.Option(None, "--obs-steps", help="Diffusion: observation steps the policy sees (default 1; "
+                                  "more trains it as dynagrasp_diffusion)"),
+    obs_stride: int = typer.Option(None, "--obs-stride", help="Diffusion: control steps between those observations "
+                                   "(default 1; e.g. 10 so that a 64 px view shows the ball move)"),
     lr: float = typer.Option(None, "--lr", help="peak learning rate (lerobot's --policy.optimizer_lr; default: the "
                              "policy's own, e.g. 1e-4 for Diffusion)"),
     eval_every: int = typer.Option(0, "--eval-every", help="lerobot-train evaluates the policy on the training tasks "
@@ -67,8 +71,8 @@ def finetune_base(
                              imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
                              keep_checkpoints=keep_checkpoints,
                              num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
-                             sampler=sampler,
-                             inference_steps=inference_steps, lr=lr, eval_every=eval_every,
+                             sampler=sampler, inference_steps=inference_steps, obs_steps=obs_steps,
+                             obs_stride=obs_stride, lr=lr, eval_every=eval_every,
                              eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:

@@ -84,6 +84,25 @@ def save_tiny_act(out):
     return out
 
 
+def save_tiny_history_diffusion(out, stride: int):
+    """A randomly initialised tiny ``dynagrasp_diffusion`` (two observation steps ``stride`` control steps apart, 32 px,
+    DDIM 2 steps) with hand-made normalisation stats."""
+    import numpy as np
+
+    from dynagrasp_data.testing.checkpoints import init_diffusion_checkpoint
+
+    def box(n, lo, hi):
+        return {"mean": np.full(n, (lo + hi) / 2, np.float32), "std": np.full(n, (hi - lo) / 4, np.float32),
+                "min": np.full(n, lo, np.float32), "max": np.full(n, hi, np.float32)}
+
+    stats = {f"observation.images.{c}": {k: v.reshape(3, 1, 1) for k, v in box(3, 0.0, 1.0).items()}
+             for c in ("front", "side", "wrist")}
+    stats["observation.state"], stats["action"] = box(9, -1.0, 1.0), box(7, -0.02, 0.02)
+    return init_diffusion_checkpoint(stats, out, n_obs_steps=2, obs_stride=stride, resize_shape=(32, 32),
+                                     down_dims=(16, 32), diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=8,
+                                     num_inference_steps=2, noise_scheduler_type="DDIM")
+
+
 def check_progress(events: list[dict], job: str) -> dict:
     """``events`` follow the progress protocol (:mod:`dynagrasp_data.progress`): one ``start`` of ``job`` first, one
     ``stop`` last, ``done`` never falling and never above ``total``; returns the start event."""

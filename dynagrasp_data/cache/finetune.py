@@ -39,6 +39,9 @@ from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, check_ckpt_kind, check_policy_path, checkpoint_dir, checkpoint_hash
 
 SAMPLERS = ("DDPM", "DDIM")  # lerobot 0.6.1's Diffusion noise_scheduler_type values
+#: Diffusion predicts ``horizon`` (16) actions from the first observation step on and executes ``n_action_steps``
+#: (10) from the current one: n_obs_steps + n_action_steps - 1 <= horizon
+MAX_OBS_STEPS = 7
 
 
 @dataclass
@@ -72,6 +75,10 @@ class FinetuneConfig:
     down_dims: tuple[int, ...] | None = None  # Diffusion's U-Net widths (COST_KNOBS)
     sampler: str | None = None  # Diffusion's noise scheduler at inference, DDPM or DDIM (COST_KNOBS; None: lerobot's)
     inference_steps: int | None = None  # its denoising steps per chunk (None: lerobot's, all training timesteps)
+    #: an observation history (COST_KNOBS): ``obs_steps`` frames ``obs_stride`` control steps apart, trained as the
+    #: policy's ``history_type`` (Diffusion: ``dynagrasp_diffusion``); None for both: one frame
+    obs_steps: int | None = None
+    obs_stride: int | None = None
     lr: float | None = None  # lerobot's peak learning rate (``--policy.optimizer_lr``; None: the policy's default)
     #: closed-loop success during training, by lerobot-train itself on DynaGrasp-32 (``--env.type=dynagrasp`` of the
     #: ``lerobot_env_dynagrasp`` plugin, the training tasks): every N steps, ``eval_episodes`` per task (seeds
@@ -111,7 +118,7 @@ class FinetuneConfig:
         check_device(self.device)
         if self.policy_path is not None:
             check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
-        for name in ("resize", "down_dims", "sampler", "inference_steps"):
+        for name in ("resize", "down_dims", "sampler", "inference_steps", "obs_steps", "obs_stride"):
             if getattr(self, name) is not None and name not in spec.cost_knobs:
                 have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
                 raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
@@ -129,7 +136,17 @@ class FinetuneConfig:
         if self.inference_steps is not None and not 1 <= self.inference_steps <= 1000:
             raise ValueError(f"--inference-steps must be in [1, 1000] (at most the training timesteps), "
                              f"got {self.inference_steps}")
+        if self.obs_steps is not None and not 1 <= self.obs_steps <= MAX_OBS_STEPS:
+            raise ValueError(f"--obs-steps must be in [1, {MAX_OBS_STEPS}] (the frames of the history the policy sees), "
+                             f"got {self.obs_steps}")
+        if self.obs_stride is not None and not 1 <= self.obs_stride <= 60:
+            raise ValueError(f"--obs-stride must be in [1, 60] control steps (30 Hz), got {self.obs_stride}")
         self.root, self.out = Path(self.root), Path(self.out)
+
+    @property
+    def history(self) -> bool:
+        """True when the policy is trained with an observation history (``--obs-steps`` / ``--obs-stride``)."""
+        return self.obs_steps is not None or self.obs_stride is not None
 
     @property
     def budget_epochs(self) -> float:
@@ -171,8 +188,18 @@ def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
 def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, steps: int, run_dir: Path) -> list[str]:
     spec = POLICIES.get(cfg.vla)
     cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+    flags = list(spec.train_flags)
     if spec.base_checkpoint:
         cmd.append(f"--policy.path={spec.base_checkpoint}")
+    elif cfg.history:
+        # the history type, its n_obs_steps and the frames its sampler drops at an episode's end in place of the
+        # one-frame ones: drop_n_last_frames = horizon - n_action_steps - n_obs_steps + 1 (lerobot's rule)
+        cmd.append(f"--policy.type={spec.history_type}")
+        given = dict(f[2:].split("=", 1) for f in flags)
+        n_obs = cfg.obs_steps or 1
+        drop = int(given["policy.horizon"]) - int(given["policy.n_action_steps"]) - n_obs + 1
+        flags = [f for f in flags if not f.startswith(("--policy.n_obs_steps=", "--policy.drop_n_last_frames="))]
+        flags += [f"--policy.drop_n_last_frames={drop}"]
     else:
         cmd.append(f"--policy.type={spec.lerobot_type}")
     cmd += [
@@ -180,13 +207,15 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
         f"--batch_size={cfg.batch_size}", f"--output_dir={run_dir}", "--policy.push_to_hub=false",
         "--wandb.enable=false", f"--policy.device={cfg.device}", f"--save_freq={min(steps, cfg.save_every or steps)}",
         f"--log_freq={max(1, min(100, steps // 10))}", f"--num_workers={cfg.num_workers}",
-        *spec.train_flags,
+        *flags,
     ]
     if spec.lerobot_type in ("act", "diffusion") and not cfg.imagenet_backbone:
         cmd.append("--policy.pretrained_backbone_weights=null")
         if spec.lerobot_type == "diffusion":  # BatchNorm -> GroupNorm: lerobot's advice for a ResNet from scratch
             cmd.append("--policy.use_group_norm=true")
     knobs = spec.cost_knobs
+    if cfg.history:
+        cmd += [knobs["obs_steps"].format(v=cfg.obs_steps or 1), knobs["obs_stride"].format(v=cfg.obs_stride or 1)]
     if cfg.resize is not None:
         cmd.append(knobs["resize"].format(v=cfg.resize))
     if cfg.down_dims is not None:

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data.features import ACTION_DIM, CAMERAS, HISTORY, HORIZON
-from dynagrasp_data.policies import checkpoint_hash
+from dynagrasp_data.policies import checkpoint_hash, frame_offsets, reads_history
 
 DEFAULT_N_ACTION_STEPS = 5
 
@@ -248,6 +248,13 @@ class EpisodeResult:
     actions: np.ndarray = field(repr=False)  # (steps, 7) float32, what was executed
 
 
+def planned_frames(offsets: tuple[int, ...], period: int) -> Callable[[int], bool]:
+    """Whether the observation at control step ``t`` is read by some chunk: chunks are planned at steps 0,
+    ``period``, 2 ``period``, ... (each plan is ``latency_steps`` holds + ``n_action_steps`` actions) and each reads
+    the observations at its step + ``offsets``."""
+    return lambda t: any((t - o) % period == 0 for o in offsets)
+
+
 def hold(gripper: float) -> np.ndarray:
     a = np.zeros(ACTION_DIM, np.float32)
     a[6] = gripper
@@ -283,6 +290,9 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
     t_start = time.perf_counter()
     obs, info = env.reset(seed=seed)
     base.reset(env, seed)
+    observes = reads_history(base)
+    if observes:
+        base.observe(0, obs)
     history = None
     if regenerator is not None:
         regenerator.reset(seed)
@@ -298,9 +308,10 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
     gripper = 0.0
     done = False
     # when only the base reads pixels (no DynaWM history, no video), the three views are rendered only for the
-    # observations a chunk is planned from: rendering (most of a control step on CPU) does not touch the physics, so the
-    # episode is the same step for step
+    # observations a chunk is planned from (and those a base with a history reads back): rendering (most of a
+    # control step on CPU) does not touch the physics, so the episode is the same step for step
     sparse = env.render_images and history is None and on_frame is None
+    wanted = planned_frames(frame_offsets(base), cfg.latency_steps + cfg.n_action_steps)
     try:
         while not done:
             plan, b_s, d_s = next_plan(env, obs, info, base, cfg, gripper, regenerator, history)
@@ -311,8 +322,10 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
             for k, a in enumerate(plan):
                 a = np.asarray(a, np.float32)
                 if sparse:
-                    env.render_images = k == len(plan) - 1  # the next chunk is planned from this step's observation
+                    env.render_images = wanted(env.steps + 1)  # a chunk is planned from (or reads) this observation
                 obs, _, terminated, truncated, info = env.step(a)
+                if observes and env.render_images:
+                    base.observe(env.steps, obs)
                 executed.append(a)
                 gripper = float(np.clip(a[6], 0.0, 1.0))
                 n_chunk += k >= cfg.latency_steps

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data.eval.loop import DynaWMRef, FrameHistory, LoopConfig, Regenerator, next_plan
-from dynagrasp_data.policies import PolicyRef, resolve_policy
+from dynagrasp_data.policies import PolicyRef, reads_history, resolve_policy
 
 TAKEOVER_STREAM = 0x7A4E  # second word of the per-seed generator that draws T
 
@@ -96,6 +96,9 @@ class TakeoverPolicy:
         self.T = self.spec.takeover_step(seed)
         self.t = 0
         self.base.reset(self.env, seed)
+        self.observes = reads_history(self.base)
+        if self.observes:
+            self.base.observe(0, obs)
         self.regen.reset(seed)
         self.history = None
         if self.regen.needs_images:
@@ -113,6 +116,8 @@ class TakeoverPolicy:
             return np.asarray(self.expert.act(obs, info), np.float32)
         if t > 0 and self.history is not None:
             self.history.push(obs)  # the observation the last action led to, as the evaluation loop pushes it
+        if t > 0 and self.observes:
+            self.base.observe(t, obs)  # collection renders every step
         if not self.plan:
             if t > 0:
                 self.base.advance(self.executed)

@@ -63,6 +63,10 @@ class BasePolicy(Protocol):
     def advance(self, n: int) -> None:
         """The first ``n`` actions of the last chunk were executed."""
 
+    # A policy that reads past observations (a lerobot checkpoint with an observation history) also has
+    # ``frame_offsets`` ((T,) non-positive control-step offsets, oldest first) and ``observe(step, obs)``, which the
+    # evaluation loop calls with every observation those offsets reach (rendered for it): :func:`reads_history`.
+
     def cache_shards(self, refs: list, store, shards: list[int], *, batch_size: int, num_workers: int,
                      on_rows: Callable[[int], None]) -> Iterator[tuple[int, np.ndarray]]:
         """(shard, its chunks (rows, H, 7)) for each of ``shards`` of the chunk store ``store`` over the datasets
@@ -88,6 +92,9 @@ class PolicySpec:
     extra: str = ""  # lerobot extra that brings its dependencies
     train_flags: tuple[str, ...] = ()  # lerobot-train flags that make its chunks H x 7 with one observation
     cost_knobs: Mapping[str, str] = field(default_factory=dict)  # FinetuneConfig field -> lerobot-train flag format
+    #: lerobot type trained instead when ``--obs-steps`` / ``--obs-stride`` ask for an observation history (its
+    #: ``n_obs_steps`` frames ``obs_stride`` control steps apart); None: the policy sees one frame
+    history_type: str | None = None
     note: str = ""
 
     def setting(self, ckpt: str) -> Any:
@@ -98,6 +105,17 @@ class PolicySpec:
 
 
 POLICIES: Registry[PolicySpec] = Registry("base policy")
+
+
+def frame_offsets(policy) -> tuple[int, ...]:
+    """The control-step offsets (oldest first) of the observations ``policy``'s chunk reads; (0,) for the current
+    observation alone (every policy without ``frame_offsets``)."""
+    return tuple(getattr(policy, "frame_offsets", (0,)))
+
+
+def reads_history(policy) -> bool:
+    """Whether ``policy`` reads observations before the current one (and so must be shown them: ``observe``)."""
+    return frame_offsets(policy) != (0,)
 
 
 @dataclass(frozen=True)

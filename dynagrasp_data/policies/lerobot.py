@@ -31,23 +31,36 @@ from dynagrasp_data.features import CAMERAS, HORIZON, OBS_IMAGES, OBS_STATE
 from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, check_chunk, checkpoint_hash
 
 
-def lerobot_batch(obs: dict, instruction: str) -> dict:
+def lerobot_batch(obs: dict | list[dict], instruction: str) -> dict:
     """The lerobot batch of one env observation: ``observation.images.<cam>`` float (1, 3, H, W) in [0, 1],
-    ``observation.state`` (1, 9) float32, ``task`` [instruction] — what a ``LeRobotDataset`` frame holds."""
+    ``observation.state`` (1, 9) float32, ``task`` [instruction] — what a ``LeRobotDataset`` frame holds. A list of
+    observations (a policy's history, oldest first) stacks them: (1, T, 3, H, W) and (1, T, 9)."""
     import torch
 
+    if isinstance(obs, list):
+        one = [lerobot_batch(o, instruction) for o in obs]
+        batch = {k: torch.stack([b[k][0] for b in one])[None] for k in (*(OBS_IMAGES[c] for c in CAMERAS), OBS_STATE)}
+        batch["task"] = [instruction]
+        return batch
     batch = {OBS_IMAGES[c]: torch.from_numpy(obs["pixels"][c]).permute(2, 0, 1)[None].float() / 255.0 for c in CAMERAS}
     batch[OBS_STATE] = torch.from_numpy(np.asarray(obs["agent_pos"], np.float32))[None]
     batch["task"] = [instruction]
     return batch
 
 
+def history_frames(frame: int, offsets: tuple[int, ...]) -> list[int]:
+    """The frames a policy with observation ``offsets`` (non-positive, oldest first) reads at ``frame``: before the
+    episode's first frame, the first (as lerobot's dataset clamps its delta indices to the episode)."""
+    return [max(0, frame + o) for o in offsets]
+
+
 class FrameSource:
     """Map-style dataset: store row (dataset, episode, frame) -> the lerobot batch item a deployed policy would see
-    at that frame."""
+    at that frame: its views (3, H, W) and state (9,), or with observation ``offsets`` other than (0,) the frames
+    of its history stacked, (T, 3, H, W) and (T, 9) (:func:`history_frames`)."""
 
-    def __init__(self, refs: list[DatasetRef], index: np.ndarray):
-        self.refs, self.index = refs, index
+    def __init__(self, refs: list[DatasetRef], index: np.ndarray, offsets: tuple[int, ...] = (0,)):
+        self.refs, self.index, self.offsets = refs, index, tuple(offsets)
         self._datasets = None  # opened lazily, once per process (decoders do not survive a fork)
 
     def _open(self):
@@ -63,9 +76,17 @@ class FrameSource:
         if self._datasets is None:
             self._open()
         d, ep, fr = (int(x) for x in self.index[i])
-        item = self._datasets[d][int(self._starts[d][ep] + fr)]
-        out = {OBS_IMAGES[c]: item[OBS_IMAGES[c]] for c in CAMERAS}
-        out[OBS_STATE] = item[OBS_STATE]
+        start = int(self._starts[d][ep])
+        if self.offsets == (0,):
+            item = self._datasets[d][start + fr]
+            out = {OBS_IMAGES[c]: item[OBS_IMAGES[c]] for c in CAMERAS}
+            out[OBS_STATE] = item[OBS_STATE]
+        else:
+            import torch
+
+            items = [self._datasets[d][start + f] for f in history_frames(fr, self.offsets)]
+            item = items[-1]
+            out = {k: torch.stack([it[k] for it in items]) for k in (*(OBS_IMAGES[c] for c in CAMERAS), OBS_STATE)}
         out["task"] = item["task"]
         return out
 
@@ -75,23 +96,36 @@ class LeRobotPolicy:
 
     Sampling policies (Diffusion, the flow-matching VLAs) draw their noise from torch's global generator: caching
     seeds it per batch (the batch's first row), evaluation per episode (``reset``), so a chunk is a function of
-    (checkpoint, frame, seed)."""
+    (checkpoint, frame, seed).
+
+    A checkpoint with an observation history (``n_obs_steps`` > 1: ``dynagrasp_diffusion``'s frames ``obs_stride``
+    steps apart, or lerobot Diffusion's consecutive ones) reads the frames at ``frame_offsets``: caching stacks them
+    from the recording (:class:`FrameSource`), evaluation from the rendered observations the loop hands to
+    :meth:`observe`."""
 
     needs_images = True
+    #: lerobot types whose offline ``predict_action_chunk`` takes a stacked history (B, T, ...)
+    HISTORY_TYPES = ("diffusion", "dynagrasp_diffusion")
 
     def __init__(self, path: str | Path, device: str = "cpu", horizon: int = HORIZON):
         import torch
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+        from lerobot.utils.import_utils import register_third_party_plugins
 
+        register_third_party_plugins()  # as lerobot's own scripts do: the plugin's types (dynagrasp_diffusion)
         self.path = str(path)
         cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = device
         self.config = cfg
         self.type = cfg.type
-        if getattr(cfg, "n_obs_steps", 1) != 1:
-            raise ValueError(f"{self.path}: a {cfg.type} checkpoint with n_obs_steps={cfg.n_obs_steps}; dynagrasp feeds "
-                             "one observation per chunk (finetune-base trains with --policy.n_obs_steps=1)")
+        n_obs = getattr(cfg, "n_obs_steps", 1)
+        if n_obs != 1 and cfg.type not in self.HISTORY_TYPES:
+            raise ValueError(f"{self.path}: a {cfg.type} checkpoint with n_obs_steps={n_obs}; dynagrasp feeds an "
+                             f"observation history only to {', '.join(self.HISTORY_TYPES)} (retrain with one)")
+        #: (T,) control-step offsets of the observations a chunk reads, oldest first; (0,): the current one only
+        self.frame_offsets = tuple(int(o) for o in cfg.observation_delta_indices) if n_obs != 1 else (0,)
+        self._frames: dict[int, dict] = {}  # evaluation: control step -> rendered observation (the history)
         self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
         self.policy.eval()
         self.policy.requires_grad_(False)
@@ -113,7 +147,7 @@ class LeRobotPolicy:
         with self._torch.inference_mode():
             self.policy.reset()
             b = self.pre(dict(batch))
-            if self.type == "diffusion" and b["observation.state"].ndim == 2:
+            if self.type in self.HISTORY_TYPES and b["observation.state"].ndim == 2:
                 # lerobot's offline predict_action_chunk adds the observation-step axis to the images, not to the
                 # state it then reads n_obs_steps from: (B, 9) -> (B, 1, 9)
                 b["observation.state"] = b["observation.state"].unsqueeze(1)
@@ -124,9 +158,26 @@ class LeRobotPolicy:
     # ------------------------------------------------------------------------------------------- evaluation
     def reset(self, env, seed: int) -> None:
         self._torch.manual_seed(seed)
+        self._frames = {}
+
+    def observe(self, step: int, obs: dict) -> None:
+        """A rendered observation at control step ``step`` (the reset's is 0); only the frames a later chunk reads
+        are kept. The loop calls it for policies whose ``frame_offsets`` reach back (:func:`reads_history`)."""
+        self._frames[step] = obs
+        for s in [s for s in self._frames if s < step + self.frame_offsets[0]]:
+            del self._frames[s]
 
     def chunk(self, env, obs: dict, info: dict) -> np.ndarray:
-        return self.chunk_batch(lerobot_batch(obs, info["instruction"]))
+        if self.frame_offsets == (0,):
+            return self.chunk_batch(lerobot_batch(obs, info["instruction"]))
+        t = int(env.steps)
+        self.observe(t, obs)
+        want = history_frames(t, self.frame_offsets)
+        missing = [s for s in want if s not in self._frames]
+        if missing:
+            raise RuntimeError(f"{self.type} policy at {self.path} reads the observations of steps {want}; steps "
+                               f"{missing} were not observed (the loop must render them and call observe)")
+        return self.chunk_batch(lerobot_batch([self._frames[s] for s in want], info["instruction"]))
 
     def advance(self, n: int) -> None:
         pass
@@ -149,7 +200,7 @@ class LeRobotPolicy:
             batches += [list(range(pos + a, pos + min(a + batch_size, hi - lo))) for a in range(0, hi - lo, batch_size)]
             pos += hi - lo
         loader = torch.utils.data.DataLoader(
-            FrameSource(refs, index), batch_sampler=batches, num_workers=num_workers,
+            FrameSource(refs, index, self.frame_offsets), batch_sampler=batches, num_workers=num_workers,
             multiprocessing_context="spawn" if num_workers else None,
         )
         rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
@@ -178,7 +229,8 @@ _CHUNK10 = ("--policy.chunk_size=10", "--policy.n_action_steps=10")
 #: Diffusion trained with DDPM samples with 100 denoising steps by default; DDIM with 10, on the same trained weights
 #: (both schedulers noise the training samples alike), is several times cheaper a chunk (docs/results.md).
 _DIFFUSION_KNOBS = {"resize": "--policy.resize_shape=[{v},{v}]", "down_dims": "--policy.down_dims=[{v}]",
-                    "sampler": "--policy.noise_scheduler_type={v}", "inference_steps": "--policy.num_inference_steps={v}"}
+                    "sampler": "--policy.noise_scheduler_type={v}", "inference_steps": "--policy.num_inference_steps={v}",
+                    "obs_steps": "--policy.n_obs_steps={v}", "obs_stride": "--policy.obs_stride={v}"}
 
 for _spec in (
     PolicySpec("smolvla", "SmolVLA (lerobot/smolvla_base fine-tuned)", LeRobotPolicy.from_ref, weights=True,
@@ -198,6 +250,6 @@ for _spec in (
                lerobot_type="diffusion", fine_epochs=4.5, extra="diffusion",
                train_flags=("--policy.n_obs_steps=1", "--policy.horizon=16", "--policy.n_action_steps=10",
                             "--policy.drop_n_last_frames=6"),
-               cost_knobs=_DIFFUSION_KNOBS),
+               cost_knobs=_DIFFUSION_KNOBS, history_type="dynagrasp_diffusion"),
 ):
     POLICIES.add(_spec.name, _spec)

@@ -9,15 +9,17 @@ from dynagrasp_data.features import ACTION
 
 
 def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: int, settings: dict) -> Path:
-    """Build lerobot policy ``kind`` ("act" or "diffusion") with random weights on DynaGrasp's features (three
-    256 px cameras, 9-D state, 7-D action) and save it with its pre/post-processors to ``out``."""
+    """Build lerobot policy ``kind`` ("act", "diffusion" or "dynagrasp_diffusion") with random weights on DynaGrasp's
+    features (three 256 px cameras, 9-D state, 7-D action) and save it with its pre/post-processors to ``out``."""
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
+    from lerobot.utils.import_utils import register_third_party_plugins
 
     from dynagrasp_data.features import CAMERAS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_DIM
 
+    register_third_party_plugins()  # the plugin's policy types
     if not isinstance(stats, dict):
         stats = LeRobotDatasetMetadata(repo_id(Path(stats).name), root=Path(stats)).stats
     feats = {OBS_IMAGES[c]: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for c in CAMERAS}
@@ -42,6 +44,11 @@ def init_act_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0
 def init_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
     """Save an *untrained* Diffusion Policy to ``out``, shaped as ``finetune-base --vla diffusion`` trains it (one
     observation step, horizon 16, 10 actions per chunk). ``config`` overrides DiffusionConfig fields: the cost knobs
-    (``resize_shape``, ``down_dims``, ``noise_scheduler_type``, ``num_inference_steps``) or a tiny size for tests."""
-    settings = {"n_obs_steps": 1, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 6, "use_group_norm": True}
-    return _save_untrained("diffusion", stats, out, seed, {**settings, **config})
+    (``resize_shape``, ``down_dims``, ``noise_scheduler_type``, ``num_inference_steps``) or a tiny size for tests.
+    ``obs_stride`` (or ``n_obs_steps`` > 1) makes it a ``dynagrasp_diffusion`` with that history, as
+    ``--obs-steps`` / ``--obs-stride`` train it."""
+    n_obs = config.pop("n_obs_steps", 1)
+    settings = {"n_obs_steps": n_obs, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 7 - n_obs,
+                "use_group_norm": True}
+    kind = "dynagrasp_diffusion" if n_obs > 1 or "obs_stride" in config else "diffusion"
+    return _save_untrained(kind, stats, out, seed, {**settings, **config})

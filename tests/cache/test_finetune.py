@@ -173,6 +173,25 @@ def test_finetune_diffusion_at_a_reduced_resolution_through_lerobot_train(tiny_r
     assert chunk.shape == (2, 10, 7) and np.isfinite(chunk).all()
 
 
+@pytest.mark.slow
+def test_finetune_diffusion_with_a_strided_observation_history_through_lerobot_train(tiny_root, tmp_path):
+    """``--obs-steps 2 --obs-stride 5`` trains lerobot-train's ``dynagrasp_diffusion`` (the plugin's type, found by
+    lerobot-train itself) with the history's sampler margin; the checkpoint reads the frames 5 steps apart."""
+    cfg = FinetuneConfig(vla="diffusion", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, steps=2,
+                         batch_size=2, resize=32, down_dims=(16, 32), sampler="ddim", inference_steps=2, obs_steps=2,
+                         obs_stride=5,
+                         extra_args=["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8"])
+    cmd = lerobot_train_command(cfg, "r", tiny_root, 2, tmp_path / "run")
+    assert {"--policy.type=dynagrasp_diffusion", "--policy.n_obs_steps=2", "--policy.obs_stride=5",
+            "--policy.drop_n_last_frames=5", "--policy.horizon=16"} <= set(cmd)
+    assert not {"--policy.type=diffusion", "--policy.n_obs_steps=1", "--policy.drop_n_last_frames=6"} & set(cmd)
+    saved = json.loads((run_finetune(cfg) / "config.json").read_text())
+    assert (saved["type"], saved["n_obs_steps"], saved["obs_stride"], saved["drop_n_last_frames"]) == (
+        "dynagrasp_diffusion", 2, 5, 5)
+    policy = LeRobotPolicy(tmp_path / "diffusion" / "coarse" / "pretrained_model")
+    assert policy.frame_offsets == (-5, 0)
+
+
 def test_cost_knobs_are_refused_where_lerobot_has_none():
     with pytest.raises(ValueError, match="not an option of 'act'.*diffusion"):
         FinetuneConfig(vla="act", ckpt="coarse", resize=96)
@@ -186,6 +205,12 @@ def test_cost_knobs_are_refused_where_lerobot_has_none():
         FinetuneConfig(vla="diffusion", ckpt="coarse", sampler="euler")
     with pytest.raises(ValueError, match="--inference-steps"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", inference_steps=0)
+    with pytest.raises(ValueError, match="not an option of 'act'"):
+        FinetuneConfig(vla="act", ckpt="coarse", obs_stride=10)
+    with pytest.raises(ValueError, match=r"--obs-steps must be in \[1, 7\]"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", obs_steps=8)
+    with pytest.raises(ValueError, match="--obs-stride"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", obs_stride=0)
 
 
 def test_a_resumed_finetune_reports_the_wall_time_of_every_invocation(tiny_root, tmp_path, monkeypatch):

@@ -61,6 +61,8 @@ CASES = [
     ("finetune privileged policy", ["finetune-base", "--vla", "reactive", *R], "reactive"),
     ("finetune zero batch", ["finetune-base", "--vla", "act", *R, "--batch-size", "0"], "batch_size"),
     ("finetune zero steps", ["finetune-base", "--vla", "act", *R, "--steps", "0"], "steps"),
+    ("finetune long history", ["finetune-base", "--vla", "diffusion", *R, "--obs-steps", "9"], "--obs-steps"),
+    ("finetune act history", ["finetune-base", "--vla", "act", *R, "--obs-stride", "10"], "not an option of 'act'"),
     ("finetune negative epochs", ["finetune-base", "--vla", "act", *R, "--epochs", "-1"], "epochs"),
     ("finetune zero save-every", ["finetune-base", "--vla", "act", *R, "--save-every", "0"], "save_every"),
     ("finetune zero keep-checkpoints", ["finetune-base", "--vla", "act", *R, "--keep-checkpoints", "0"], "keep-checkpoints"),

@@ -19,7 +19,7 @@ from dynagrasp_data.policies.expert import ExpertPolicy
 from dynagrasp_data.policies.lerobot import lerobot_batch
 from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.policies.uniform import RandomPolicy
-from tests.helpers import save_tiny_act, save_tiny_dynawm
+from tests.helpers import save_tiny_act, save_tiny_dynawm, save_tiny_history_diffusion
 
 SEED = 1_000_000
 
@@ -242,6 +242,28 @@ def test_base_arm_renders_only_where_it_plans_and_runs_the_same_episode(env_cach
     with pytest.raises(FloatingPointError):
         run_episode(env, base, SEED, cfg)
     assert env.render_images  # left as it was found
+
+
+def test_a_base_with_a_history_is_shown_the_frames_it_reads_and_only_those_are_rendered(env_cache, tmp_path,
+                                                                                           monkeypatch):
+    """A base reading the frame 3 steps back (``dynagrasp_diffusion``): with sparse rendering the loop renders the
+    planning observations and the ones 3 steps before them, and the episode is the one where every frame is
+    rendered (a video), action for action."""
+    from dynagrasp_data.policies import resolve_policy
+
+    base = resolve_policy("diffusion", "coarse", policy_path=save_tiny_history_diffusion(tmp_path / "d", 3)).build()
+    assert base.frame_offsets == (-3, 0)
+    env = env_cache("speed-2", render_images=True, max_steps=23)
+    cfg = LoopConfig(n_action_steps=4)
+    dense = run_episode(env, base, SEED, cfg, on_frame=lambda obs, info: None)
+    renders = []
+    render_camera = type(env).render_camera
+    monkeypatch.setattr(type(env), "render_camera", lambda self, cam: renders.append(cam) or render_camera(self, cam))
+    sparse = run_episode(env, base, SEED, cfg)
+    np.testing.assert_array_equal(sparse.actions, dense.actions)
+    assert sparse.chunks == dense.chunks == 6  # planned at steps 0, 4, ..., 20
+    # the reset's frame, steps 4, 8, ..., 20 (planning) and 1, 5, ..., 21 (3 before the next plan)
+    assert len(renders) == 3 * (1 + 5 + 6)
 
 
 def test_lerobot_batch_layout():

@@ -121,3 +121,57 @@ def test_lerobot_train_evaluates_on_dynagrasp_and_lerobot_eval_scores_its_checkp
     info = _lerobot_eval(model, tmp_path / "le", "base-2", n=2, seed=1_000_000, extra=["--env.episode_length=12"])
     successes = info["per_task"][0]["metrics"]["successes"]
     assert successes == [False, False] and info["overall"]["pc_success"] == 0.0
+
+
+def _tiny_history_diffusion(tiny_root, out, stride: int):
+    from dynagrasp_data.testing.checkpoints import init_diffusion_checkpoint
+
+    return init_diffusion_checkpoint(tiny_root / "base-2", out, n_obs_steps=2, obs_stride=stride, resize_shape=(32, 32),
+                                     down_dims=(16, 32), diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=8,
+                                     num_inference_steps=2, noise_scheduler_type="DDIM")
+
+
+def test_dynagrasp_diffusion_reads_its_observations_obs_stride_steps_apart(tiny_root, tmp_path):
+    """``dynagrasp_diffusion``: lerobot's dataset (with the delta timestamps lerobot-train resolves from the config)
+    hands it frames t - stride and t, clamped at the episode's start; in a rollout its queue keeps every step and
+    gives the model the same two frames, so the rollout's chunk is the offline chunk of those frames."""
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    from dynagrasp_data.features import CAMERAS, OBS_IMAGES, OBS_STATE
+
+    ckpt = _tiny_history_diffusion(tiny_root, tmp_path / "d", stride=4)
+    assert json.loads((ckpt / "config.json").read_text())["type"] == "dynagrasp_diffusion"
+    policy = get_policy_class("dynagrasp_diffusion").from_pretrained(ckpt).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    assert policy.config.observation_delta_indices == [-4, 0]
+    assert policy.config.action_delta_indices == list(range(-1, 15))  # Diffusion's own action window, unchanged
+
+    plain = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2")
+    strided = LeRobotDataset("dynagrasp/base-2", root=tiny_root / "base-2",
+                             delta_timestamps=resolve_delta_timestamps(policy.config, plain.meta))
+    start = int(plain.meta.episodes["dataset_from_index"][1])
+    for t, want in ((9, [5, 9]), (2, [0, 2])):  # frames before the episode's first are its first
+        item = strided[start + t]
+        for k, f in enumerate(want):
+            assert torch.equal(item[OBS_STATE][k], plain[start + f][OBS_STATE])
+            assert torch.equal(item[OBS_IMAGES["front"]][k], plain[start + f][OBS_IMAGES["front"]])
+
+    def frame(f):
+        it = plain[start + f]
+        return {**{OBS_IMAGES[c]: it[OBS_IMAGES[c]][None] for c in CAMERAS}, OBS_STATE: it[OBS_STATE][None],
+                "task": [it["task"]]}
+
+    policy.reset()
+    with torch.inference_mode():
+        for f in range(10):  # a chunk at step 0 (10 actions), then the queue is empty again at step 10
+            policy.select_action(pre(frame(f)))
+        torch.manual_seed(7)
+        online = post(policy.select_action(pre(frame(10))))
+        policy.reset()
+        stacked = {k: torch.cat([frame(6)[k], frame(10)[k]])[None] for k in (*(OBS_IMAGES[c] for c in CAMERAS), OBS_STATE)}
+        torch.manual_seed(7)
+        offline = post(policy.predict_action_chunk(pre({**stacked, "task": frame(10)["task"]})))
+    torch.testing.assert_close(online, offline[:, 0])

@@ -14,7 +14,9 @@ episodes.
 
 It also registers ``--policy.type=dynagrasp_replay`` (:mod:`lerobot_env_dynagrasp.configuration_dynagrasp_replay`),
 the oracle that replays a dataset's recorded actions: for the seeds a dataset was collected with it succeeds, in
-either tool, which checks that env, dataset and seeds agree.
+either tool, which checks that env, dataset and seeds agree; and ``--policy.type=dynagrasp_diffusion``
+(:mod:`lerobot_env_dynagrasp.configuration_dynagrasp_diffusion`), lerobot's Diffusion Policy with its observation
+steps ``obs_stride`` control steps apart, so that a base trained on 64 px views sees the ball move.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, inherited by async vector env workers
 
 from lerobot_env_dynagrasp.config import DynaGraspEnvConfig, make_task_env  # noqa: E402
+from lerobot_env_dynagrasp.configuration_dynagrasp_diffusion import DynagraspDiffusionConfig  # noqa: E402
 from lerobot_env_dynagrasp.configuration_dynagrasp_replay import DynagraspReplayConfig  # noqa: E402
 
-__all__ = ["DynaGraspEnvConfig", "DynagraspReplayConfig", "make_task_env"]
+__all__ = ["DynaGraspEnvConfig", "DynagraspDiffusionConfig", "DynagraspReplayConfig", "make_task_env"]
