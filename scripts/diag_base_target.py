@@ -7,6 +7,11 @@ target steers towards it: its chunk's net displacement in the table plane turns 
 gripper-to-target direction near 1) and changes with the placement. A blind one sends the same chunk whatever
 the placement. The privileged ``reactive`` base on the same states is the positive control.
 
+A base with an observation history (``frame_offsets``, e.g. the frame 10 steps back) is shown each past frame as
+recorded with the target displaced alike (``--move all``: the same motion, displaced), or only the past frames'
+target displaced (``--move past``: the same current view, another motion; a one-frame policy cannot tell these
+apart, so its spread is 0 by construction; the reactive control reads the current position and moves 0 too).
+
     PYTHONPATH=. .venv/bin/python scripts/diag_base_target.py CHECKPOINT ROOT TASK [--episode 0] [--at 0,15,30]
 
 Prints, per frame and policy: the mean cosine of displacement and gripper-to-target direction, the spread of
@@ -23,7 +28,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dynagrasp_data.datasets import dataset_refs, episode_seeds, repo_id
 from dynagrasp_data.features import ACTION
-from dynagrasp_data.policies.lerobot import LeRobotPolicy, lerobot_batch
+from dynagrasp_data.policies.lerobot import LeRobotPolicy, history_frames, lerobot_batch
 from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.sim.env import make_env
 
@@ -55,6 +60,8 @@ def main() -> None:
     ap.add_argument("--episode", type=int, default=0)
     ap.add_argument("--at", default="0,15,30", help="frames of the demonstration to probe, comma-separated")
     ap.add_argument("--offset", type=float, default=0.08, help="m between placements")
+    ap.add_argument("--move", choices=("all", "past"), default="all",
+                    help="a base with a history: displace the target in every frame it reads, or in the past ones only")
     args = ap.parse_args()
     torch.set_num_threads(1)
     task, root, ep = args.task, args.root, args.episode
@@ -68,24 +75,35 @@ def main() -> None:
     obs, info = env.reset(seed=episode_seeds(f"{root}/{task}")[ep])
     obj = env.spec_task.targets[0]
     grid = args.offset * np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], float)  # (9, 2)
+    body = env.ids.object_bodies[obj]
     t = 0
+    states = {0: (env.data.qpos.copy(), env.data.qvel.copy())}  # step -> the simulator's state (the history's frames)
     for stop in at:
         while t < stop:
             obs, _, _, _, info = env.step(ds[first + t][ACTION].numpy())
             t += 1
-        saved = (env.data.qpos.copy(), env.data.qvel.copy())
-        centre = env.data.xpos[env.ids.object_bodies[obj]][:2].copy()
+            states[t] = (env.data.qpos.copy(), env.data.qvel.copy())
+        centre = env.data.xpos[body][:2].copy()
         ee = env.data.site_xpos[env.ids.ee_site][:2].copy()
         rows = {"policy": [], "reactive": []}
         targets = []
+        steps = history_frames(t, pol.frame_offsets)  # oldest first; the last is t
         for g in grid:
-            place(env, obj, centre + g)
-            o = env._obs()
-            targets.append(centre + g)
-            rows["policy"].append(pol.chunk_batch(lerobot_batch(o, info["instruction"]), seed=0)[0][:, :2].sum(0))
+            frames = []
+            for k, s in enumerate(steps):
+                env.data.qpos[:], env.data.qvel[:] = states[s]
+                mujoco.mj_forward(env.model, env.data)
+                if args.move == "all" or k < len(steps) - 1:
+                    place(env, obj, env.data.xpos[body][:2] + g)
+                frames.append(env._obs())
+            targets.append(env.data.xpos[body][:2].copy())  # the current frame's target
+            batch = lerobot_batch(frames if len(frames) > 1 else frames[0], info["instruction"])
+            rows["policy"].append(pol.chunk_batch(batch, seed=0)[0][:, :2].sum(0))
             rows["reactive"].append(reactive.chunk_from_env(env, info)[0][:, :2].sum(0))
-        env.data.qpos[:], env.data.qvel[:] = saved
+        env.data.qpos[:], env.data.qvel[:] = states[t]
         mujoco.mj_forward(env.model, env.data)
+        if args.move == "past":  # the current target is where it is: its spread says what the motion alone does
+            targets = [centre - g for g in grid]  # the past displaced by +g reads as a velocity towards -g
         targets = np.array(targets)  # (9, 2)
         to_target = targets - ee
         for name, d in rows.items():
