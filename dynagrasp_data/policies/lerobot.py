@@ -17,6 +17,9 @@ pi05       ``pi05``                     lerobot/pi05_base      2-3 / 0.5
 act        ``act`` (from scratch)       -                      4-5 / 0.5   (trainable on a CPU)
 diffusion  ``diffusion`` (from scratch) -                      4-5 / 0.5   (trainable on a CPU)
 =========  ===========================  =====================  ===============================================
+
+``diffusion`` trained with an observation history (``finetune-base --obs-steps/--obs-stride``) is the plugin's
+``dynagrasp_diffusion`` type (:mod:`lerobot_env_dynagrasp.configuration_dynagrasp_diffusion`).
 """
 
 from __future__ import annotations
