@@ -39,9 +39,6 @@ from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, check_ckpt_kind, check_policy_path, checkpoint_dir, checkpoint_hash
 
 SAMPLERS = ("DDPM", "DDIM")  # lerobot 0.6.1's Diffusion noise_scheduler_type values
-#: Diffusion predicts ``horizon`` (16) actions from the first observation step on and executes ``n_action_steps``
-#: (10) from the current one: n_obs_steps + n_action_steps - 1 <= horizon
-MAX_OBS_STEPS = 7
 
 
 @dataclass
@@ -136,17 +133,19 @@ class FinetuneConfig:
         if self.inference_steps is not None and not 1 <= self.inference_steps <= 1000:
             raise ValueError(f"--inference-steps must be in [1, 1000] (at most the training timesteps), "
                              f"got {self.inference_steps}")
-        if self.obs_steps is not None and not 1 <= self.obs_steps <= MAX_OBS_STEPS:
-            raise ValueError(f"--obs-steps must be in [1, {MAX_OBS_STEPS}] (the frames of the history the policy sees), "
-                             f"got {self.obs_steps}")
+        if self.obs_steps is not None and not 1 <= self.obs_steps <= max_obs_steps(spec):
+            raise ValueError(f"--obs-steps must be in [1, {max_obs_steps(spec)}] (the frames of the history the policy "
+                             f"sees; its chunk must still fit the horizon), got {self.obs_steps}")
         if self.obs_stride is not None and not 1 <= self.obs_stride <= 60:
             raise ValueError(f"--obs-stride must be in [1, 60] control steps (30 Hz), got {self.obs_stride}")
+        if self.obs_stride is not None and (self.obs_steps or 1) < 2:
+            raise ValueError("--obs-stride spaces the frames of a history: pass --obs-steps 2 or more with it")
         self.root, self.out = Path(self.root), Path(self.out)
 
     @property
     def history(self) -> bool:
-        """True when the policy is trained with an observation history (``--obs-steps`` / ``--obs-stride``)."""
-        return self.obs_steps is not None or self.obs_stride is not None
+        """True when the policy is trained with an observation history (``--obs-steps`` 2 or more)."""
+        return (self.obs_steps or 1) > 1
 
     @property
     def budget_epochs(self) -> float:
@@ -154,6 +153,14 @@ class FinetuneConfig:
         if self.epochs is not None:
             return self.epochs
         return spec.coarse_epochs if self.ckpt == "coarse" else spec.fine_epochs
+
+
+def max_obs_steps(spec) -> int:
+    """The longest observation history ``spec``'s training flags leave room for: Diffusion predicts ``horizon``
+    actions from the first observation step on and executes ``n_action_steps`` from the current one, so
+    n_obs_steps + n_action_steps - 1 <= horizon (7 for finetune-base's 16 and 10)."""
+    given = dict(f[2:].split("=", 1) for f in spec.train_flags if "=" in f)
+    return int(given.get("policy.horizon", 1)) - int(given.get("policy.n_action_steps", 1)) + 1
 
 
 def _content(ref) -> dict:

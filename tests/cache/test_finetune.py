@@ -211,6 +211,9 @@ def test_cost_knobs_are_refused_where_lerobot_has_none():
         FinetuneConfig(vla="diffusion", ckpt="coarse", obs_steps=8)
     with pytest.raises(ValueError, match="--obs-stride"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", obs_stride=0)
+    with pytest.raises(ValueError, match="pass --obs-steps 2 or more"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", obs_stride=10)  # a stride with no history to space
+    assert not FinetuneConfig(vla="diffusion", ckpt="coarse", obs_steps=1).history  # one frame: plain Diffusion
 
 
 def test_a_resumed_finetune_reports_the_wall_time_of_every_invocation(tiny_root, tmp_path, monkeypatch):
