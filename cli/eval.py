@@ -114,6 +114,8 @@ def eval_cmd(
                                                               "episode), fresh (per replan) or zero"),
     gripper: str = typer.Option("hysteresis", "--gripper", help="DynaWM's gripper: hysteresis (a decision, "
                                                                 "close >= 0.6, open <= 0.4) or raw"),
+    base_gripper: str = typer.Option("raw", "--base-gripper", help="the base arm's gripper: raw (its commands, the "
+                                     "paper's base) or hysteresis (DynaWM's decision: a control)"),
     max_steps: int = typer.Option(None, "--max-steps", help="override every task's step limit"),
     torch_threads: int = typer.Option(1, "--torch-threads", help="torch threads per process"),
     device: str = typer.Option("cpu", "--device", help="torch device of the base policy and DynaWM"),
@@ -132,7 +134,8 @@ def eval_cmd(
         cfg = EvalConfig(vla=vla, ckpt=ckpt, tasks=select_tasks(task), episodes=episodes, policy_path=policy_path,
                          checkpoint_root=checkpoints, dynawm=dynawm, also_base=also_base, latency_steps=latency_steps,
                          n_action_steps=n_action_steps, workers=workers, videos=videos, out=out, seed_start=seed_start,
-                         split=split, sampling=sampling, gripper=gripper, flow_steps=flow_steps,
+                         split=split, sampling=sampling, gripper=gripper, base_gripper=base_gripper,
+                         flow_steps=flow_steps,
                          max_steps=max_steps, torch_threads=torch_threads, overwrite=overwrite,
                          allow_base_mismatch=allow_base_mismatch, device=device)
         plan = prepare_eval(cfg)

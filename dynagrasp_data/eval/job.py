@@ -91,6 +91,8 @@ class EvalConfig:
     flow_steps: int | None = None  # DynaWM Euler steps (None: the checkpoint's)
     sampling: str = "episode"  # DynaWM noise-start variants: "episode" | "fresh" | "zero"
     gripper: str = "hysteresis"  # DynaWM's gripper at execution: "hysteresis" (a decision) | "raw"
+    #: the base arm's gripper at execution: "raw" (the paper's base) | "hysteresis" (DynaWM's decision, as a control)
+    base_gripper: str = "raw"
     max_steps: int | None = None  # step limit override (None: each task's own)
     torch_threads: int = 1
     device: str = "cpu"  # torch device of the base policy and DynaWM (bit-exact repeatability is a CPU property)
@@ -129,6 +131,8 @@ class EvalConfig:
             raise ValueError(f"--sampling must be one of {SAMPLING}, got {self.sampling!r}")
         if self.gripper not in GRIPPER_MODES:
             raise ValueError(f"--gripper must be one of {GRIPPER_MODES}, got {self.gripper!r}")
+        if self.base_gripper not in GRIPPER_MODES:
+            raise ValueError(f"--base-gripper must be one of {GRIPPER_MODES}, got {self.base_gripper!r}")
         seeds = SPLITS[self.split]
         if self.seed_start is None:
             self.seed_start = seeds.start
@@ -147,6 +151,7 @@ class EvalConfig:
                 tag = "dynawm-" + Path(self.dynawm).resolve().name.removeprefix(f"{self.vla}-{self.ckpt}-")
             tag += f"-k{self.latency_steps}" if self.latency_steps else ""
             tag += f"-m{self.n_action_steps}" if self.n_action_steps != DEFAULT_N_ACTION_STEPS else ""
+            tag += "-basegrip" if self.base_gripper == "hysteresis" else ""
             tag += "-val" if self.split == "val" else ""
             self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"
         self.out = Path(self.out)
@@ -181,7 +186,8 @@ class EvalPlan:
                                                "frame_stride": d.frame_stride, "sampling": d.sampling,
                                                "gripper": d.gripper},
             "arms": list(self.arms), "latency_steps": self.loop.latency_steps, "n_action_steps": self.loop.n_action_steps,
-            "horizon": self.loop.horizon, "history": self.loop.history, "max_steps": self.max_steps,
+            "horizon": self.loop.horizon, "history": self.loop.history, "base_gripper": self.loop.base_gripper,
+            "max_steps": self.max_steps,
             "torch_threads": self.torch_threads, "device": self.device,
         }
 
@@ -199,7 +205,8 @@ def prepare_eval(cfg: EvalConfig) -> EvalPlan:
             raise ValueError(f"DynaWM at {dynawm.path} was trained on the chunks of {t['name']} {t['ckpt']} "
                              f"(checkpoint {short_hash(t['hash'])}), not of {base.vla} {base.ckpt} ({short_hash(base.hash)}); "
                              "DynaWM's weights are per base policy (pass --allow-base-mismatch to evaluate it anyway)")
-    loop = LoopConfig(n_action_steps=cfg.n_action_steps, latency_steps=cfg.latency_steps)
+    loop = LoopConfig(n_action_steps=cfg.n_action_steps, latency_steps=cfg.latency_steps,
+                      base_gripper=cfg.base_gripper)
     return EvalPlan(base, dynawm, loop, cfg.arms, cfg.max_steps, cfg.torch_threads, cfg.out, cfg.device)
 
 
@@ -336,6 +343,7 @@ def _read_records(path: Path) -> list[dict]:
 def _identity(setting: dict) -> dict:
     """The setting without where the checkpoints lie (they are identified by their hashes)."""
     out = {k: v for k, v in setting.items() if k != "policy_path"}
+    out.setdefault("base_gripper", "raw")  # results written before the option existed executed the base's commands
     if out.get("dynawm"):
         out["dynawm"] = {k: v for k, v in out["dynawm"].items() if k not in ("path", "name")}
     return out

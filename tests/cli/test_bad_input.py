@@ -116,6 +116,8 @@ CASES = [
     ("eval unknown split", ["eval", "--vla", "reactive", "--task", "base-2", "--split", "test"], "test"),
     ("eval unknown sampling", ["eval", "--vla", "reactive", "--task", "base-2", "--sampling", "magic"], "magic"),
     ("eval unknown gripper", ["eval", "--vla", "reactive", "--task", "base-2", "--gripper", "magic"], "magic"),
+    ("eval unknown base gripper", ["eval", "--vla", "reactive", "--task", "base-2", "--base-gripper", "magic"],
+     "magic"),
     ("eval zero workers", ["eval", "--vla", "reactive", "--task", "base-2", "--workers", "0"], "--workers"),
     ("eval out is a file", ["eval", "--vla", "reactive", "--task", "base-2", "--out", "{file}"], "file.txt"),
     ("report missing results", ["report", "--results", "{missing}"], "missing"),

@@ -101,6 +101,21 @@ def test_resume_runs_only_what_is_missing_and_refuses_another_setting(tmp_path):
     assert len(records(tmp_path / "r")) == 1
 
 
+def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path):
+    kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
+    assert run_eval(EvalConfig(**kw, episodes=1)).ran == 1
+    cfg_file = tmp_path / "r" / "config.json"
+    meta = json.loads(cfg_file.read_text())
+    assert meta["setting"]["base_gripper"] == "raw"
+    del meta["setting"]["base_gripper"]  # as written before the option existed
+    cfg_file.write_text(json.dumps(meta))
+    assert run_eval(EvalConfig(**kw, episodes=2)).ran == 1  # resumes: those results executed the raw commands
+    with pytest.raises(ResultsMismatchError, match="base_gripper"):
+        run_eval(EvalConfig(**kw, episodes=2, base_gripper="hysteresis"))
+    grip = records(run_eval(EvalConfig(**{**kw, "out": tmp_path / "h"}, episodes=1, base_gripper="hysteresis")).out)
+    assert grip[0]["seed"] == EVAL_SEEDS.start and not grip[0]["success"]
+
+
 def test_config_validation(tmp_path):
     with pytest.raises(ValueError, match="evaluation range"):
         EvalConfig(vla="random", seed_start=0)
@@ -111,6 +126,9 @@ def test_config_validation(tmp_path):
     with pytest.raises(KeyError, match="did you mean 'reactive'"):
         EvalConfig(vla="reactiv")
     assert EvalConfig(vla="act", latency_steps=2).out.name == "act-coarse-base-k2"
+    assert EvalConfig(vla="act", base_gripper="hysteresis").out.name == "act-coarse-base-basegrip"
+    with pytest.raises(ValueError, match="--base-gripper"):
+        EvalConfig(vla="random", base_gripper="binary")
     assert EvalConfig(vla="act", dynawm=Path("runs/act-coarse-full")).out == Path("results/act-coarse-dynawm-full")
 
 

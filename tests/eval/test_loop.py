@@ -279,6 +279,25 @@ def test_loop_config_rejects_bad_values():
         LoopConfig(n_action_steps=11)
     with pytest.raises(ValueError, match="latency_steps"):
         LoopConfig(latency_steps=-1)
+    with pytest.raises(ValueError, match="base_gripper"):
+        LoopConfig(base_gripper="binary")
+
+
+@pytest.mark.parametrize("latency", [0, 2])
+def test_base_gripper_decision_changes_only_the_gripper_of_the_base_arm(env_cache, latency):
+    """The control arm (``base_gripper="hysteresis"``): the base's own chunk, its gripper a decision carried across
+    chunks (and holds); the arm moves exactly as the raw base's (a random base ignores the state)."""
+    env = env_cache("base-1", render_images=False, max_steps=40)
+    raw = run_episode(env, RandomPolicy(), SEED, LoopConfig(latency_steps=latency))
+    dec = run_episode(env, RandomPolicy(), SEED, LoopConfig(latency_steps=latency, base_gripper="hysteresis"))
+    assert raw.steps == dec.steps == 40
+    np.testing.assert_array_equal(dec.actions[:, :6], raw.actions[:, :6])
+    assert set(np.unique(dec.actions[:, 6])) <= {0.0, 1.0} and len(np.unique(raw.actions[:, 6])) > 10
+    # the holds repeat the last executed command, a decision in one arm and a raw value in the other, so the
+    # decisions are those of the executed commands, holds left out, in order
+    moving = np.abs(raw.actions[:, :6]).sum(axis=1) > 0
+    want = decide_gripper(raw.actions[moving, 6], closed=False)
+    np.testing.assert_array_equal(dec.actions[moving, 6], want)
 
 
 def test_eval_inputs_on_a_replayed_demonstration_equal_the_training_sample(tmp_path_factory):
