@@ -58,7 +58,7 @@ SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
 SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
 RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
                  "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
-                 "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
+                 "gripper", "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
 TIMING_FIELDS = ("base_ms", "dynawm_ms", "wall_s")  # differ between runs; everything else is a function of the seed
 
 
@@ -264,6 +264,7 @@ class EpisodeRunner:
             "vla": plan.base.vla, "ckpt": plan.base.ckpt, "policy_hash": plan.base.hash,
             "dynawm_variant": d.variant if d else None, "dynawm_hash": d.hash if d else None,
             "dynawm_name": d.name if d else None,
+            "gripper": d.gripper if d else plan.loop.base_gripper,  # how this arm's gripper commands were executed
             "chunks": r.chunks, "base_ms": round(r.base_ms, 3),
             "dynawm_ms": round(r.dynawm_ms, 3) if r.dynawm_ms is not None else None, "wall_s": round(r.wall_s, 4),
             "instruction": r.instruction,

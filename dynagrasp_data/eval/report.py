@@ -137,6 +137,7 @@ class System:
     variant: str | None
     dynawm_hash: str | None
     dynawm_name: str | None
+    gripper: str = "raw"  # how the arm's gripper commands were executed: "raw" | "hysteresis" (a decision)
     records: list[dict] = field(default_factory=list)
 
     @property
@@ -145,7 +146,14 @@ class System:
 
     @property
     def label(self) -> str:
-        return "frozen base" if self.arm == "base" else f"+ DynaWM ({self.variant})"
+        if self.arm == "base":
+            return "frozen base" + (" + gripper decision" if self.gripper != "raw" else "")
+        return f"+ DynaWM ({self.variant}" + (", raw gripper" if self.gripper == "raw" else "") + ")"
+
+    @property
+    def main(self) -> bool:
+        """The paper's arms: the base as its policy commands it, DynaWM with its default gripper decision."""
+        return self.gripper == ("raw" if self.arm == "base" else "hysteresis")
 
 
 def load_records(paths: Iterable[str | Path]) -> list[dict]:
@@ -165,6 +173,7 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
         raise ResultsError(f"no {RESULTS_FILE} under {', '.join(map(str, paths))}; run `dynagrasp eval` first")
     records, seen = [], {}
     for f in dict.fromkeys(files):
+        grippers = _setting_grippers(f.parent)
         for n, line in enumerate(f.read_text().splitlines(), 1):
             if not line.strip():
                 continue
@@ -175,6 +184,7 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
             missing = {"task", "family", "seed", "success", "arm", "vla", "ckpt"} - set(r)
             if missing:
                 raise ResultsError(f"{f}:{n} lacks {sorted(missing)}")
+            r.setdefault("gripper", grippers[r["arm"] == "dynawm"])
             key = (*_system_key(r), r["task"], r["seed"])
             if key in seen:
                 raise ResultsError(f"{r['task']} seed {r['seed']} of the same system is in both {seen[key]} and {f}")
@@ -186,6 +196,17 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
     return records
 
 
+def _setting_grippers(results_dir: Path) -> tuple[str, str]:
+    """The (base arm, DynaWM arm) gripper execution of records written before they carried it: from the results
+    directory's setting where it says, else the defaults of the time (the raw base, DynaWM's decision)."""
+    try:
+        setting = json.loads((results_dir / "config.json").read_text())["setting"]
+    except (OSError, ValueError, KeyError, TypeError):
+        setting = {}
+    dyn = setting.get("dynawm") if isinstance(setting.get("dynawm"), dict) else {}
+    return setting.get("base_gripper", "raw"), dyn.get("gripper", "hysteresis")
+
+
 def _setting(r: dict) -> SettingKey:
     return SettingKey(r["vla"], r["ckpt"], r.get("policy_hash", ""), int(r.get("latency_steps", 0)),
                       int(r.get("n_action_steps", 0)), r.get("max_steps"))
@@ -193,7 +214,8 @@ def _setting(r: dict) -> SettingKey:
 
 def _system_key(r: dict) -> tuple:
     dyn = r["arm"] == "dynawm"
-    return (_setting(r), r["arm"], r.get("dynawm_variant") if dyn else None, r.get("dynawm_hash") if dyn else None)
+    return (_setting(r), r["arm"], r.get("dynawm_variant") if dyn else None, r.get("dynawm_hash") if dyn else None,
+            r.get("gripper", "hysteresis" if dyn else "raw"))
 
 
 def group_systems(records: list[dict]) -> list[System]:
@@ -201,13 +223,13 @@ def group_systems(records: list[dict]) -> list[System]:
     for r in records:
         k = _system_key(r)
         if k not in systems:
-            systems[k] = System(k[0], k[1], k[2], k[3], r.get("dynawm_name") if k[1] == "dynawm" else None)
+            systems[k] = System(k[0], k[1], k[2], k[3], r.get("dynawm_name") if k[1] == "dynawm" else None, k[4])
         systems[k].records.append(r)
     order = {n: i for i, n in enumerate(_vla_order())}
     return sorted(systems.values(), key=lambda s: (
         list(CKPT_LABEL).index(s.setting.ckpt) if s.setting.ckpt in CKPT_LABEL else 9, order.get(s.setting.vla, 99),
         s.setting.vla, s.setting.latency_steps, s.setting.n_action_steps, s.arm != "base", s.variant not in MAIN_VARIANTS,
-        s.variant or "", s.dynawm_hash or ""))
+        not s.main, s.variant or "", s.dynawm_hash or ""))
 
 
 #: Variants reported as "the" DynaWM of a setting (the rest are ablations): the default, the previous default and
@@ -241,9 +263,12 @@ class Pair:
 
 
 def make_pairs(systems: list[System]) -> list[Pair]:
-    bases = {s.setting: s for s in systems if s.arm == "base"}
+    bases: dict[SettingKey, System] = {}
+    for s in sorted((s for s in systems if s.arm == "base"), key=lambda s: not s.main):
+        bases.setdefault(s.setting, s)  # the base as its policy commands it where it was run, else the control
     new = [s for s in systems if s.arm == "dynawm" and s.setting in bases]
-    main = [s for s in new if s.variant in MAIN_VARIANTS] or new
+    main = ([s for s in new if s.variant in MAIN_VARIANTS and s.main] or [s for s in new if s.variant in MAIN_VARIANTS]
+            or new)
     return [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
 
 

@@ -113,7 +113,8 @@ def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path
     with pytest.raises(ResultsMismatchError, match="base_gripper"):
         run_eval(EvalConfig(**kw, episodes=2, base_gripper="hysteresis"))
     grip = records(run_eval(EvalConfig(**{**kw, "out": tmp_path / "h"}, episodes=1, base_gripper="hysteresis")).out)
-    assert grip[0]["seed"] == EVAL_SEEDS.start and not grip[0]["success"]
+    assert grip[0]["seed"] == EVAL_SEEDS.start and not grip[0]["success"] and grip[0]["gripper"] == "hysteresis"
+    assert [r["gripper"] for r in records(tmp_path / "r")] == ["raw", "raw"]
 
 
 def test_config_validation(tmp_path):

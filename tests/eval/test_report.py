@@ -136,3 +136,19 @@ def test_bad_results(tmp_path):
     (tmp_path / "c" / "episodes.jsonl").write_text('{"task": "base-1"}\n')
     with pytest.raises(ResultsError, match="lacks"):
         build_report([tmp_path / "c"])
+
+
+def test_gripper_controls_are_their_own_systems_and_table_1_pairs_the_papers_arms(tmp_path):
+    pair_results(tmp_path)  # base (raw) 1/3 + 1/2, DynaWM (its decision, the default) 2/3 + 1/2
+    ctl = write(tmp_path / "base-decision", episodes("base-1", "base", 3, 3) + episodes("objects-1", "objects", 2, 2))
+    # written before records carried the gripper: the results directory's setting says how it was executed
+    (ctl / "config.json").write_text(json.dumps({"setting": {"base_gripper": "hysteresis", "dynawm": None}}))
+    write(tmp_path / "dynawm-raw", episodes("base-1", "base", 0, 3, arm="dynawm", variant="full", gripper="raw") +
+          episodes("objects-1", "objects", 0, 2, arm="dynawm", variant="full", gripper="raw"))
+    rep = build_report([tmp_path], plots=False)
+    (t1,) = rep.data["table1"]
+    assert t1["base_sr"] == pytest.approx(100 * (1 / 3 + 1 / 2) / 2)
+    assert t1["dynawm_sr"] == pytest.approx(100 * (2 / 3 + 1 / 2) / 2)
+    rows = {r["system"]: r["all"] for r in rep.data["ablations"][0]["rows"]}
+    assert rows == {"frozen base": pytest.approx(100 * (1 / 3 + 1 / 2) / 2), "frozen base + gripper decision": 100.0,
+                    "+ DynaWM (full)": pytest.approx(100 * (2 / 3 + 1 / 2) / 2), "+ DynaWM (full, raw gripper)": 0.0}
