@@ -184,7 +184,8 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
             missing = {"task", "family", "seed", "success", "arm", "vla", "ckpt"} - set(r)
             if missing:
                 raise ResultsError(f"{f}:{n} lacks {sorted(missing)}")
-            r.setdefault("gripper", grippers[r["arm"] == "dynawm"])
+            if r.get("gripper") is None:
+                r["gripper"] = grippers[r["arm"] == "dynawm"]
             key = (*_system_key(r), r["task"], r["seed"])
             if key in seen:
                 raise ResultsError(f"{r['task']} seed {r['seed']} of the same system is in both {seen[key]} and {f}")
