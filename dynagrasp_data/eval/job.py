@@ -58,8 +58,15 @@ SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
 SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
 RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
                  "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
-                 "gripper", "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
+                 "gripper", "gripper_partial", "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
 TIMING_FIELDS = ("base_ms", "dynawm_ms", "wall_s")  # differ between runs; everything else is a function of the seed
+
+
+def partial_gripper_share(actions: np.ndarray) -> float:
+    """The share of executed steps (``actions`` (steps, 7)) whose gripper command lies strictly between open (0)
+    and closed (1): fingers half-closed. 0 for a base whose commands are binary or executed as a decision."""
+    g = np.asarray(actions, np.float32)[:, 6]
+    return round(float(np.mean((g > 0.0) & (g < 1.0))), 4) if len(g) else 0.0
 
 
 class ResultsMismatchError(ValueError):
@@ -265,6 +272,7 @@ class EpisodeRunner:
             "dynawm_variant": d.variant if d else None, "dynawm_hash": d.hash if d else None,
             "dynawm_name": d.name if d else None,
             "gripper": d.gripper if d else plan.loop.base_gripper,  # how this arm's gripper commands were executed
+            "gripper_partial": partial_gripper_share(r.actions),
             "chunks": r.chunks, "base_ms": round(r.base_ms, 3),
             "dynawm_ms": round(r.dynawm_ms, 3) if r.dynawm_ms is not None else None, "wall_s": round(r.wall_s, 4),
             "instruction": r.instruction,

@@ -273,6 +273,28 @@ def make_pairs(systems: list[System]) -> list[Pair]:
     return [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
 
 
+#: above this share of a raw base arm's steps with a half-closed gripper command, Table 1 says the gain may be the
+#: gripper decision's (DynaWM's arm executes a decision)
+PARTIAL_GRIPPER_NOTE = 0.01
+
+
+def gripper_notes(pairs: list[Pair], show_km: bool) -> list[str]:
+    """A note under Table 1 for every pair whose base arm executed in-between gripper commands while DynaWM's arm
+    executed a decision: part of the gain can be the decision's, which ``--base-gripper hysteresis`` measures."""
+    out = []
+    for p in pairs:
+        shares = [r["gripper_partial"] for r in p.base.records if r.get("gripper_partial") is not None]
+        if p.base.gripper == "raw" and p.new.gripper != "raw" and shares:
+            share = sum(shares) / len(shares)
+            if share > PARTIAL_GRIPPER_NOTE:
+                out += [f"**Note:** the base arm of {_setting_label(p.base.setting, show_km)} {p.base.setting.ckpt} "
+                        f"commanded a half-closed gripper on {100 * share:.1f} % of its steps, executed as it is, "
+                        "while DynaWM's gripper is executed as a decision: part of the gain may be the decision's. "
+                        "The control: `dynagrasp eval --base-gripper hysteresis` (reported as \"frozen base + gripper "
+                        "decision\").", ""]
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- tables
 def _md(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
     align = align or "l" + "r" * (len(header) - 1)
@@ -520,6 +542,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
                "## Table 2: success rate per family (averaged within the family, then over base policies)", "", t2, ""]
         if not all(p.same_seeds for p in pairs):
             md += ["**Note:** some pairs were evaluated on different seeds (marked); compare with care.", ""]
+        md += gripper_notes(pairs, show_km)
     else:
         md += ["No setting has both a base arm and a DynaWM arm: Tables 1 and 2 need both "
                "(`dynagrasp eval` without and with `--dynawm`, or with `--also-base`).", ""]

@@ -115,6 +115,8 @@ def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path
     grip = records(run_eval(EvalConfig(**{**kw, "out": tmp_path / "h"}, episodes=1, base_gripper="hysteresis")).out)
     assert grip[0]["seed"] == EVAL_SEEDS.start and not grip[0]["success"] and grip[0]["gripper"] == "hysteresis"
     assert [r["gripper"] for r in records(tmp_path / "r")] == ["raw", "raw"]
+    # a uniform random gripper is half-closed on almost every step; its decision never is
+    assert records(tmp_path / "r")[1]["gripper_partial"] > 0.9 and grip[0]["gripper_partial"] == 0.0
 
 
 def test_config_validation(tmp_path):

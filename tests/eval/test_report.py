@@ -152,3 +152,12 @@ def test_gripper_controls_are_their_own_systems_and_table_1_pairs_the_papers_arm
     rows = {r["system"]: r["all"] for r in rep.data["ablations"][0]["rows"]}
     assert rows == {"frozen base": pytest.approx(100 * (1 / 3 + 1 / 2) / 2), "frozen base + gripper decision": 100.0,
                     "+ DynaWM (full)": pytest.approx(100 * (2 / 3 + 1 / 2) / 2), "+ DynaWM (full, raw gripper)": 0.0}
+
+
+@pytest.mark.parametrize("share, noted", [(0.3, True), (0.0, False), (None, False)])
+def test_table_1_notes_a_raw_base_with_half_closed_grippers(tmp_path, share, noted):
+    kw = {} if share is None else {"gripper_partial": share}
+    write(tmp_path / "b", episodes("base-1", "base", 1, 3, **kw))
+    write(tmp_path / "n", episodes("base-1", "base", 2, 3, arm="dynawm", variant="full"))
+    md = build_report([tmp_path], plots=False).markdown
+    assert ("half-closed gripper on 30.0 %" in md and "--base-gripper hysteresis" in md) == noted
