@@ -250,6 +250,9 @@ class Pair:
 
     base: System
     new: System
+    #: the base run with DynaWM's gripper execution beside the paper's base: a control row of Table 1, left out of
+    #: its means and of Table 2
+    control: bool = False
 
     def __post_init__(self) -> None:
         b, n = self.base.stats, self.new.stats
@@ -270,7 +273,11 @@ def make_pairs(systems: list[System]) -> list[Pair]:
     new = [s for s in systems if s.arm == "dynawm" and s.setting in bases]
     main = ([s for s in new if s.variant in MAIN_VARIANTS and s.main] or [s for s in new if s.variant in MAIN_VARIANTS]
             or new)
-    return [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
+    pairs = [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
+    # the gripper control: where the base was also run with DynaWM's gripper execution, that comparison too
+    controls = [Pair(b, p.new, control=True) for p in pairs for b in systems
+                if b.arm == "base" and b is not p.base and b.setting == p.base.setting and b.gripper == p.new.gripper]
+    return pairs + [p for p in controls if p.tasks]
 
 
 #: above this share of a raw base arm's steps with a half-closed gripper command, Table 1 says the gain may be the
@@ -325,22 +332,26 @@ def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
             u, t, d = p.utd
             per_task = sorted({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
             episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
-            rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", _setting_label(p.base.setting, show_km),
+            base_label = _setting_label(p.base.setting, show_km) + (" + gripper decision" if p.base.gripper != "raw" else "")
+            rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
                          *([p.new.variant or "-"] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
                          episodes + ("" if p.same_seeds else " (seeds differ)")])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
-                         "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds})
-        if len(group) > 1:
-            b = sum((p.b_rate for p in group), Fraction(0)) / len(group)
-            n = sum((p.n_rate for p in group), Fraction(0)) / len(group)
+                         "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
+                         "control": p.control})
+        mains = [p for p in group if not p.control]
+        if len(mains) > 1:
+            b = sum((p.b_rate for p in mains), Fraction(0)) / len(mains)
+            n = sum((p.n_rate for p in mains), Fraction(0)) / len(mains)
             rows.append(["", "**mean**", *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", ""])
             data.append({"ckpt": kind, "vla": "mean", "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
     return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrr"), data
 
 
 def table_families(pairs: list[Pair]) -> tuple[str, dict]:
+    pairs = [p for p in pairs if not p.control]
     kinds = [k for k in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]
              if any(p.base.setting.ckpt == k for p in pairs)]
     header = ["Family"]

@@ -146,9 +146,13 @@ def test_gripper_controls_are_their_own_systems_and_table_1_pairs_the_papers_arm
     write(tmp_path / "dynawm-raw", episodes("base-1", "base", 0, 3, arm="dynawm", variant="full", gripper="raw") +
           episodes("objects-1", "objects", 0, 2, arm="dynawm", variant="full", gripper="raw"))
     rep = build_report([tmp_path], plots=False)
-    (t1,) = rep.data["table1"]
-    assert t1["base_sr"] == pytest.approx(100 * (1 / 3 + 1 / 2) / 2)
+    t1, ctl_row = rep.data["table1"]  # the paper's pair, then the control: the same DynaWM against the base + decision
+    assert t1["base_sr"] == pytest.approx(100 * (1 / 3 + 1 / 2) / 2) and not t1["control"]
     assert t1["dynawm_sr"] == pytest.approx(100 * (2 / 3 + 1 / 2) / 2)
+    assert ctl_row["control"] and ctl_row["base_gripper"] == "hysteresis" and ctl_row["base_sr"] == 100.0
+    assert ctl_row["dynawm_sr"] == t1["dynawm_sr"] and (ctl_row["up"], ctl_row["down"]) == (0, 2)
+    assert "| act + gripper decision |" in rep.markdown
+    assert rep.data["table2"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)  # Table 2: the paper's pair only
     rows = {r["system"]: r["all"] for r in rep.data["ablations"][0]["rows"]}
     assert rows == {"frozen base": pytest.approx(100 * (1 / 3 + 1 / 2) / 2), "frozen base + gripper decision": 100.0,
                     "+ DynaWM (full)": pytest.approx(100 * (2 / 3 + 1 / 2) / 2), "+ DynaWM (full, raw gripper)": 0.0}
