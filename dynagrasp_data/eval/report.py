@@ -250,9 +250,11 @@ class Pair:
 
     base: System
     new: System
-    #: the base run with DynaWM's gripper execution beside the paper's base: a control row of Table 1, left out of
-    #: its means and of Table 2
-    control: bool = False
+    @property
+    def control(self) -> bool:
+        """The base run with DynaWM's gripper decision, not as its policy commands it: a control row of Table 1,
+        left out of its means and of Table 2 wherever a pair of the paper's arms is there to average."""
+        return not self.base.main
 
     def __post_init__(self) -> None:
         b, n = self.base.stats, self.new.stats
@@ -275,7 +277,7 @@ def make_pairs(systems: list[System]) -> list[Pair]:
             or new)
     pairs = [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
     # the gripper control: where the base was also run with DynaWM's gripper execution, that comparison too
-    controls = [Pair(b, p.new, control=True) for p in pairs for b in systems
+    controls = [Pair(b, p.new) for p in pairs for b in systems
                 if b.arm == "base" and b is not p.base and b.setting == p.base.setting and b.gripper == p.new.gripper]
     return pairs + [p for p in controls if p.tasks]
 
@@ -341,7 +343,7 @@ def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
                          "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
                          "control": p.control})
-        mains = [p for p in group if not p.control]
+        mains = [p for p in group if not p.control] or group
         if len(mains) > 1:
             b = sum((p.b_rate for p in mains), Fraction(0)) / len(mains)
             n = sum((p.n_rate for p in mains), Fraction(0)) / len(mains)
@@ -351,7 +353,7 @@ def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
 
 
 def table_families(pairs: list[Pair]) -> tuple[str, dict]:
-    pairs = [p for p in pairs if not p.control]
+    pairs = [p for p in pairs if not p.control] or pairs
     kinds = [k for k in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]
              if any(p.base.setting.ckpt == k for p in pairs)]
     header = ["Family"]

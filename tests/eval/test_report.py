@@ -165,3 +165,16 @@ def test_table_1_notes_a_raw_base_with_half_closed_grippers(tmp_path, share, not
     write(tmp_path / "n", episodes("base-1", "base", 2, 3, arm="dynawm", variant="full"))
     md = build_report([tmp_path], plots=False).markdown
     assert ("half-closed gripper on 30.0 %" in md and "--base-gripper hysteresis" in md) == noted
+
+
+def test_a_pair_with_only_the_decision_base_is_shown_but_not_averaged_with_the_papers_pairs(tmp_path):
+    pair_results(tmp_path)  # K = 0: the paper's arms
+    write(tmp_path / "k3-base", episodes("base-1", "base", 3, 3, latency_steps=3, gripper="hysteresis"))
+    write(tmp_path / "k3-dynawm", episodes("base-1", "base", 0, 3, arm="dynawm", variant="full", latency_steps=3))
+    rep = build_report([tmp_path], plots=False)
+    assert [(r["latency_steps"], r["control"]) for r in rep.data["table1"]] == [(0, False), (3, True)]
+    assert not any(r.get("vla") == "mean" for r in rep.data["table1"])  # one pair of the paper's arms: no mean
+    assert rep.data["table2"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)
+    # with the decision base alone, it is what there is to average
+    alone = build_report([tmp_path / "k3-base", tmp_path / "k3-dynawm"], plots=False)
+    assert alone.data["table2"]["base"]["coarse"]["base_sr"] == 100.0
