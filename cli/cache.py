@@ -33,6 +33,8 @@ def finetune_base(
     device: str = typer.Option("cpu", "--device"),
     policy_path: str = typer.Option(None, "--policy-path", help="register this checkpoint (dir or hub id) instead"),
     imagenet: bool = typer.Option(False, "--imagenet-backbone", help="ACT/Diffusion: ImageNet ResNet (downloads)"),
+    init_from: str = typer.Option(None, "--init-from", help="start the weights from this checkpoint (dir or hub id, "
+                                  "e.g. one pretrained on other families; it fixes the architecture)"),
     save_every: int = typer.Option(None, "--save-every", help="checkpoint every N steps; a killed run resumes from the last"),
     keep_checkpoints: int = typer.Option(None, "--keep-checkpoints", help="keep the newest N lerobot checkpoints "
                                          "whole (resumable); older ones keep only their weights (default: all whole)"),
@@ -68,7 +70,7 @@ def finetune_base(
             raise ValueError(f"--down-dims must be comma-separated integers, e.g. 128,256,512; got {down_dims!r}") from None
         cfg = FinetuneConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, batch_size=batch_size,
                              steps=steps, epochs=epochs, device=device, policy_path=policy_path,
-                             imagenet_backbone=imagenet, overwrite=overwrite, save_every=save_every,
+                             imagenet_backbone=imagenet, init_from=init_from, overwrite=overwrite, save_every=save_every,
                              keep_checkpoints=keep_checkpoints,
                              num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
                              sampler=sampler, inference_steps=inference_steps, obs_steps=obs_steps,

@@ -13,7 +13,11 @@ directory ``run/`` (its ``checkpoints/`` allow ``lerobot-train --resume``). lero
 (weights and optimiser state; 444 MB each for the 64 px Diffusion setting); ``--keep-checkpoints N`` thins all but
 the newest N to their weights while the run goes on (still evaluable with ``--policy-path``, no longer resumable).
 ``--policy-path`` registers an existing checkpoint instead of training one: a local directory is copied, a hub id
-is recorded and loaded by lerobot when used.
+is recorded and loaded by lerobot when used. ``--init-from`` trains, but starts the weights from a checkpoint (a
+local one, e.g. a from-scratch policy pretrained on other DynaGrasp families, or a hub id) instead of the policy's
+own start (its base checkpoint for a VLA, random weights for ACT and Diffusion): lerobot-train's ``--policy.path``,
+which normalises with the new datasets' statistics. The checkpoint fixes the architecture: a local one's is read and
+checked against the flags (its observation history and resolution are taken from it).
 """
 
 from __future__ import annotations
@@ -39,6 +43,9 @@ from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, check_ckpt_kind, check_policy_path, checkpoint_dir, checkpoint_hash
 
 SAMPLERS = ("DDPM", "DDIM")  # lerobot 0.6.1's Diffusion noise_scheduler_type values
+#: policy config fields of the registry's training flags that shape the weights (or what they mean): an
+#: ``--init-from`` checkpoint must have been trained with the same
+_ARCHITECTURE = ("horizon", "chunk_size", "action_mode")
 
 
 @dataclass
@@ -62,6 +69,8 @@ class FinetuneConfig:
     #: share the cores (an oversubscribed thread pool spin-waits; ``bench/bench_threads.py``).
     torch_threads: int | None = None
     policy_path: str | None = None  # register this checkpoint instead of training
+    #: train, starting the weights from this checkpoint (local pretrained model or hub id; lerobot's --policy.path)
+    init_from: str | None = None
     imagenet_backbone: bool = False  # ACT/Diffusion: start the ResNet from ImageNet weights (needs a download)
     extra_args: list[str] = field(default_factory=list)
     overwrite: bool = False
@@ -120,6 +129,8 @@ class FinetuneConfig:
                 have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
                 raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
                                  f"policies that take it: {', '.join(have)}")
+        if self.init_from is not None:
+            self._take_init_architecture(spec)
         if self.resize is not None and not 16 <= self.resize <= 256:
             raise ValueError(f"--resize must be in [16, 256] px (the views are 256 px), got {self.resize}")
         if self.down_dims is not None:
@@ -141,6 +152,53 @@ class FinetuneConfig:
         if self.obs_stride is not None and (self.obs_steps or 1) < 2:
             raise ValueError("--obs-stride spaces the frames of a history: pass --obs-steps 2 or more with it")
         self.root, self.out = Path(self.root), Path(self.out)
+
+    def _take_init_architecture(self, spec) -> None:
+        """``--init-from``: refuse what cannot start the run (registering, ImageNet weights, another policy type, an
+        architecture other than the flags'); the history and resolution knobs left unset are taken from a local
+        checkpoint's config, so that the command trains the architecture the weights belong to."""
+        if self.policy_path is not None:
+            raise ValueError("--init-from trains from a checkpoint and --policy-path registers one: pass only one")
+        if self.imagenet_backbone:
+            raise ValueError("--init-from starts every weight from its checkpoint: drop --imagenet-backbone")
+        src = check_policy_path(self.init_from, flag="--init-from")
+        if not isinstance(src, Path):
+            return  # a hub id: lerobot reads its config when it loads it (needs the Hub)
+        saved = json.loads((src / "config.json").read_text())
+        types = [t for t in (spec.lerobot_type, spec.history_type) if t]
+        if saved.get("type") not in types:
+            raise ValueError(f"--init-from {self.init_from} is a {saved.get('type')!r} checkpoint; {self.vla} trains "
+                             f"from {' or '.join(map(repr, types))} ones")
+        if saved["type"] == spec.history_type:
+            taken = {"obs_steps": saved.get("n_obs_steps"), "obs_stride": saved.get("obs_stride")}
+        else:
+            taken = {"obs_steps": saved.get("n_obs_steps", 1) if "obs_steps" in spec.cost_knobs else None,
+                     "obs_stride": None}
+        if "resize" in spec.cost_knobs:
+            shape = saved.get("resize_shape")
+            taken["resize"] = None if shape is None else int(shape[0])
+        if "down_dims" in spec.cost_knobs:
+            taken["down_dims"] = tuple(saved["down_dims"]) if saved.get("down_dims") else None
+        for name, theirs in taken.items():
+            mine = getattr(self, name)
+            mine = tuple(int(d) for d in mine) if name == "down_dims" and mine is not None else mine
+            if mine is not None and theirs is not None and mine != theirs:
+                raise ValueError(f"--{name.replace('_', '-')} {mine} differs from the --init-from checkpoint's "
+                                 f"{theirs} (it fixes the architecture): drop the flag")
+            if mine is None and not (name == "obs_steps" and theirs == 1):
+                setattr(self, name, theirs)
+        for flag in spec.train_flags:  # the flags finetune-base trains every such policy with (horizon, chunk size)
+            key, _, value = flag[len("--policy."):].partition("=")
+            if key in _ARCHITECTURE and key in saved and str(saved[key]).lower() != value.lower():
+                raise ValueError(f"--init-from {self.init_from} was trained with {key}={saved[key]}; finetune-base "
+                                 f"trains {self.vla} with {key}={value}: start from a checkpoint finetune-base made")
+
+    def init_record(self) -> dict | None:
+        """What the run started from (``--init-from``): the value as given and, for a local checkpoint, its hash."""
+        if self.init_from is None:
+            return None
+        src = check_policy_path(self.init_from, flag="--init-from")
+        return {"init_from": str(self.init_from), "hash": checkpoint_hash(src) if isinstance(src, Path) else None}
 
     @property
     def history(self) -> bool:
@@ -196,19 +254,19 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     spec = POLICIES.get(cfg.vla)
     cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
     flags = list(spec.train_flags)
-    if spec.base_checkpoint:
-        cmd.append(f"--policy.path={spec.base_checkpoint}")
-    elif cfg.history:
-        # the history type, its n_obs_steps and the frames its sampler drops at an episode's end in place of the
-        # one-frame ones: drop_n_last_frames = horizon - n_action_steps - n_obs_steps + 1 (lerobot's rule)
-        cmd.append(f"--policy.type={spec.history_type}")
+    if cfg.history:
+        # the history's n_obs_steps and the frames its sampler drops at an episode's end in place of the one-frame
+        # ones: drop_n_last_frames = horizon - n_action_steps - n_obs_steps + 1 (lerobot's rule)
         given = dict(f[2:].split("=", 1) for f in flags)
         n_obs = cfg.obs_steps or 1
         drop = int(given["policy.horizon"]) - int(given["policy.n_action_steps"]) - n_obs + 1
         flags = [f for f in flags if not f.startswith(("--policy.n_obs_steps=", "--policy.drop_n_last_frames="))]
         flags += [f"--policy.drop_n_last_frames={drop}"]
+    start = cfg.init_from or spec.base_checkpoint  # weights to start from (their config is the policy's type)
+    if start:
+        cmd.append(f"--policy.path={check_policy_path(start, flag='--init-from') if cfg.init_from else start}")
     else:
-        cmd.append(f"--policy.type={spec.lerobot_type}")
+        cmd.append(f"--policy.type={spec.history_type if cfg.history else spec.lerobot_type}")
     cmd += [
         f"--dataset.repo_id={repo_id}", f"--dataset.root={ds_root}", f"--steps={steps}",
         f"--batch_size={cfg.batch_size}", f"--output_dir={run_dir}", "--policy.push_to_hub=false",
@@ -274,8 +332,13 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     repo_id, ds_root = merged_dataset(cfg.root, tasks)
     run_dir = dest / "run"
     cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
-    setting = {"datasets": [_content(r) for r in refs],  # what a resumed run must share (trees may move)
-               "command": [a for a in cmd[3:] if not a.startswith((*_RESUME_FLAGS, "--output_dir=", "--dataset.root="))]}
+    init = cfg.init_record()
+    # what a resumed run must share (trees may move: a local --init-from counts by its hash, not its path)
+    setting = {"datasets": [_content(r) for r in refs],
+               "command": [a for a in cmd[3:] if not a.startswith((*_RESUME_FLAGS, "--output_dir=", "--dataset.root="))
+                           and not (init and init["hash"] and a.startswith("--policy.path="))]}
+    if init:
+        setting["init_from"] = init["hash"] or init["init_from"]
     setting_file = dest / SETTING_FILE
     resume = _resume_checkpoint(run_dir, setting_file, cmd, setting, steps)
     # written before lerobot-train starts, so that a run killed at any point is checked against it when resumed
@@ -322,6 +385,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         "invocation_wall_times_s": [round(s["ended"] - s["started"], 1) for s in spans],
         "last_loss": float(losses[-1]) if losses else None,
         "hash": checkpoint_hash(model_dir), "action_key": ACTION, "resumed_from_step": resumed_from,
+        "init_from": init,  # None: the policy's own start (a VLA's base checkpoint, or random weights)
     }
     write_json(dest / "training_record.json", record)
     return model_dir
@@ -436,6 +500,7 @@ def _resume_checkpoint(run_dir: Path, setting_file: Path, cmd: list[str], settin
     if setting_file.is_file():
         theirs = json.loads(setting_file.read_text())
         differ = ["datasets"] if theirs.get("datasets") != setting["datasets"] else []
+        differ += ["init-from"] if theirs.get("init_from") != setting.get("init_from") else []
         their_cmd = {a for a in theirs.get("command", []) if not a.startswith(_RESUME_FLAGS)}
         differ += sorted({a.split("=", 1)[0].lstrip("-") for a in their_cmd ^ set(setting["command"])})
     else:  # a run started before the setting was recorded: compare what lerobot saved

@@ -211,22 +211,22 @@ def resolve_policy_path(vla: str, ckpt: str, policy_path: str | Path | None = No
 _HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
-def check_policy_path(policy_path: str | Path) -> Path | str:
-    """``--policy-path``: a local LeRobot pretrained model (a directory holding ``config.json`` and
-    ``model.safetensors``, or one whose ``pretrained_model/`` does) as its Path, or a well-formed Hub id
-    (``owner/name``) as a str; :class:`MissingCheckpointError` / ValueError naming the value otherwise."""
+def check_policy_path(policy_path: str | Path, flag: str = "--policy-path") -> Path | str:
+    """``--policy-path`` (or the option ``flag``): a local LeRobot pretrained model (a directory holding
+    ``config.json`` and ``model.safetensors``, or one whose ``pretrained_model/`` does) as its Path, or a well-formed
+    Hub id (``owner/name``) as a str; :class:`MissingCheckpointError` / ValueError naming the value otherwise."""
     p = Path(policy_path)
     if p.exists():
         for d in (p / "pretrained_model", p):
             if (d / "config.json").is_file() and (d / "model.safetensors").is_file():
                 return d
-        raise ValueError(f"--policy-path {policy_path} is not a LeRobot pretrained model (no config.json + "
+        raise ValueError(f"{flag} {policy_path} is not a LeRobot pretrained model (no config.json + "
                          "model.safetensors in it or in its pretrained_model/)")
     text = str(policy_path)
     if text.startswith((".", "/", "~")) or text.count("/") != 1:
-        raise MissingCheckpointError(f"--policy-path {policy_path} does not exist (and is not a Hub id owner/name)")
+        raise MissingCheckpointError(f"{flag} {policy_path} does not exist (and is not a Hub id owner/name)")
     if not _HUB_ID.fullmatch(text):
-        raise ValueError(f"--policy-path {policy_path!r} is neither a local directory nor a well-formed Hub id "
+        raise ValueError(f"{flag} {policy_path!r} is neither a local directory nor a well-formed Hub id "
                          "(owner/name: letters, digits, '-', '_', '.')")
     return text  # a hub id: loaded by lerobot (needs network access to the Hub)
 

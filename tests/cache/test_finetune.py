@@ -304,3 +304,118 @@ def test_a_checkpoint_still_being_written_is_neither_resumed_from_nor_kept_for_i
     assert (ckpts / "000002" / "training_state").is_dir() and (ckpts / "000003" / "training_state").is_dir()
     (ckpts / "last").unlink()  # killed between lerobot's unlink and symlink: the newest is whole
     assert _last_checkpoint(tmp_path / "run")[0] == 3
+
+
+def _fake_checkpoint(path: Path, **config) -> Path:
+    """A LeRobot pretrained-model directory whose config.json is ``config`` (weights not read by the checks)."""
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(config))
+    (path / "model.safetensors").write_bytes(b"0")
+    return path
+
+
+def test_init_from_takes_the_checkpoints_architecture_and_refuses_another(tmp_path):
+    """``--init-from`` trains from the checkpoint's weights (lerobot's --policy.path in place of --policy.type): a
+    history checkpoint's frames, stride, resolution and widths become the run's; flags that disagree are refused."""
+    hist = _fake_checkpoint(tmp_path / "hist", type="dynagrasp_diffusion", n_obs_steps=2, obs_stride=10,
+                            resize_shape=[64, 64], down_dims=[64, 128, 256], horizon=16)
+    cfg = FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(tmp_path / "hist"), lr=3e-4)
+    assert (cfg.obs_steps, cfg.obs_stride, cfg.resize, cfg.down_dims) == (2, 10, 64, (64, 128, 256))
+    cmd = lerobot_train_command(cfg, "r", "/d", 5, "/run")
+    assert f"--policy.path={hist}" in cmd and not any(a.startswith("--policy.type=") for a in cmd)
+    assert {"--policy.n_obs_steps=2", "--policy.obs_stride=10", "--policy.drop_n_last_frames=5",
+            "--policy.resize_shape=[64,64]", "--policy.down_dims=[64,128,256]"} <= set(cmd)
+    assert "--policy.n_obs_steps=1" not in cmd
+    assert FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(hist), resize=64).resize == 64  # agrees
+    one = _fake_checkpoint(tmp_path / "one" / "pretrained_model", type="diffusion", n_obs_steps=1, resize_shape=None,
+                           down_dims=[64, 128], horizon=16)
+    cfg = FinetuneConfig(vla="diffusion", ckpt="fine", init_from=str(tmp_path / "one"))  # found in pretrained_model/
+    assert not cfg.history and cfg.resize is None and cfg.down_dims == (64, 128)
+    cmd = lerobot_train_command(cfg, "r", "/d", 5, "/run")
+    assert f"--policy.path={one}" in cmd and "--policy.n_obs_steps=1" in cmd
+    for bad, match in [(dict(init_from=str(hist), resize=96), "--resize 96 differs from the --init-from checkpoint's 64"),
+                       (dict(init_from=str(hist), down_dims=[64, 128]), "--down-dims .* differs"),
+                       (dict(init_from=str(one), obs_steps=2), "--obs-steps 2 differs .* 1"),
+                       (dict(init_from=str(hist), policy_path=str(hist)), "pass only one"),
+                       (dict(init_from=str(hist), imagenet_backbone=True), "drop --imagenet-backbone"),
+                       (dict(init_from=str(tmp_path)), "--init-from .* is not a LeRobot pretrained model")]:
+        with pytest.raises(ValueError, match=match):
+            FinetuneConfig(vla="diffusion", ckpt="coarse", **bad)
+    act = _fake_checkpoint(tmp_path / "act", type="act", chunk_size=10)
+    with pytest.raises(ValueError, match="is a 'act' checkpoint; diffusion trains from 'diffusion' or "
+                                         "'dynagrasp_diffusion' ones"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(act))
+    assert FinetuneConfig(vla="act", ckpt="coarse", init_from=str(act)).init_from == str(act)
+    long = _fake_checkpoint(tmp_path / "long", type="diffusion", n_obs_steps=1, horizon=64, down_dims=[64])
+    with pytest.raises(ValueError, match="trained with horizon=64; finetune-base trains diffusion with horizon=16"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(long))
+    with pytest.raises(FileNotFoundError, match="--init-from /nowhere does not exist"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", init_from="/nowhere")
+    hub = FinetuneConfig(vla="smolvla", ckpt="coarse", init_from="someone/smolvla_dynagrasp")  # lerobot loads it
+    cmd = lerobot_train_command(hub, "r", "/d", 5, "/run")
+    assert "--policy.path=someone/smolvla_dynagrasp" in cmd and "--policy.path=lerobot/smolvla_base" not in cmd
+
+
+def test_a_killed_finetune_resumes_only_from_the_same_init_checkpoint(tiny_root, tmp_path, monkeypatch):
+    """The start counts by the checkpoint's content: a moved copy resumes, another checkpoint is refused."""
+    import dynagrasp_data.cache.finetune as ft
+
+    a = _fake_checkpoint(tmp_path / "a", type="act", chunk_size=10)
+    cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path / "out", batch_size=2,
+               steps=2, save_every=1)
+    monkeypatch.setattr(ft.subprocess, "run", _FakeLerobotTrain(step=1, rc=-9))
+    with pytest.raises(RuntimeError, match="exit -9"):
+        run_finetune(FinetuneConfig(**cfg, init_from=str(a)))
+    other = _fake_checkpoint(tmp_path / "b", type="act", chunk_size=10)
+    (other / "model.safetensors").write_bytes(b"1")
+    with pytest.raises(FileExistsError, match="another setting.*init-from"):
+        run_finetune(FinetuneConfig(**cfg, init_from=str(other)))
+    with pytest.raises(FileExistsError, match="another setting.*init-from"):
+        run_finetune(FinetuneConfig(**cfg))  # nor from scratch
+    moved = tmp_path / "moved"
+    shutil.move(a, moved)
+    finish = _FakeLerobotTrain(step=2, rc=0)
+    monkeypatch.setattr(ft.subprocess, "run", finish)
+    run_finetune(FinetuneConfig(**cfg, init_from=str(moved)))
+    assert "--resume=true" in finish.commands[0]
+    record = json.loads((tmp_path / "out" / "act" / "coarse" / "training_record.json").read_text())
+    assert record["init_from"] == {"init_from": str(moved), "hash": checkpoint_hash(moved)}
+
+
+@pytest.mark.slow
+def test_finetune_diffusion_from_another_checkpoint_through_lerobot_train(tiny_root, tmp_path):
+    """A Diffusion checkpoint trained on base-2 starts a run on speed-1: the run begins from its weights (one step
+    at a vanishing learning rate leaves them), with its history, and normalises with speed-1's statistics."""
+    from safetensors.torch import load_file
+
+    tiny = ["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8"]
+    first = run_finetune(FinetuneConfig(vla="diffusion", ckpt="coarse", root=tiny_root, tasks=["base-2"],
+                                        out=tmp_path / "a", steps=2, batch_size=2, resize=32, down_dims=(16, 32),
+                                        sampler="ddim", inference_steps=2, obs_steps=2, obs_stride=5,
+                                        extra_args=[*tiny, "--seed=7"]))  # another init than lerobot's seed 1000's
+    # the tiny widths are not passed again: the checkpoint's config is the run's
+    cfg = FinetuneConfig(vla="diffusion", ckpt="fine", root=tiny_root, tasks=["speed-1"], out=tmp_path / "b", steps=1,
+                         batch_size=2, lr=1e-12, init_from=str(first))
+    second = run_finetune(cfg)
+    saved = json.loads((second / "config.json").read_text())
+    assert (saved["type"], saved["n_obs_steps"], saved["obs_stride"], saved["resize_shape"]) == (
+        "dynagrasp_diffusion", 2, 5, [32, 32])
+    w0, w1 = load_file(first / "model.safetensors"), load_file(second / "model.safetensors")
+    assert w0.keys() == w1.keys()
+    assert max((w0[k].float() - w1[k].float()).abs().max().item() for k in w0) < 1e-6
+    fresh = run_finetune(FinetuneConfig(vla="diffusion", ckpt="fine", root=tiny_root, tasks=["speed-1"],
+                                        out=tmp_path / "c", steps=1, batch_size=2, lr=1e-12, resize=32,
+                                        down_dims=(16, 32), sampler="ddim", inference_steps=2, obs_steps=2,
+                                        obs_stride=5, extra_args=tiny))
+    w2 = load_file(fresh / "model.safetensors")
+    assert max((w0[k].float() - w2[k].float()).abs().max().item() for k in w0) > 1e-3  # from scratch: not A's
+
+    def stats(model_dir):
+        (f,) = model_dir.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
+        return load_file(f)
+
+    s0, s1, s2 = stats(first), stats(second), stats(fresh)
+    key = next(k for k in s1 if k.startswith("observation.state") and k.endswith("mean"))
+    assert torch.equal(s1[key], s2[key]) and not torch.equal(s0[key], s1[key])  # speed-1's, not base-2's
+    record = json.loads((tmp_path / "b" / "diffusion" / "fine" / "training_record.json").read_text())
+    assert record["init_from"]["hash"] == checkpoint_hash(first)
