@@ -155,39 +155,45 @@ class FinetuneConfig:
 
     def _take_init_architecture(self, spec) -> None:
         """``--init-from``: refuse what cannot start the run (registering, ImageNet weights, another policy type, an
-        architecture other than the flags'); the history and resolution knobs left unset are taken from a local
-        checkpoint's config, so that the command trains the architecture the weights belong to."""
+        architecture other than the flags'); the history and resolution knobs left unset are taken from the
+        checkpoint's config (a hub id's is read through the Hub or its local cache), so that the command trains the
+        architecture the weights belong to."""
         if self.policy_path is not None:
             raise ValueError("--init-from trains from a checkpoint and --policy-path registers one: pass only one")
         if self.imagenet_backbone:
             raise ValueError("--init-from starts every weight from its checkpoint: drop --imagenet-backbone")
-        src = check_policy_path(self.init_from, flag="--init-from")
-        if not isinstance(src, Path):
-            return  # a hub id: lerobot reads its config when it loads it (needs the Hub)
-        saved = json.loads((src / "config.json").read_text())
+        saved = _init_config(self.init_from)
         types = [t for t in (spec.lerobot_type, spec.history_type) if t]
         if saved.get("type") not in types:
             raise ValueError(f"--init-from {self.init_from} is a {saved.get('type')!r} checkpoint; {self.vla} trains "
                              f"from {' or '.join(map(repr, types))} ones")
-        if saved["type"] == spec.history_type:
-            taken = {"obs_steps": saved.get("n_obs_steps"), "obs_stride": saved.get("obs_stride")}
-        else:
-            taken = {"obs_steps": saved.get("n_obs_steps", 1) if "obs_steps" in spec.cost_knobs else None,
-                     "obs_stride": None}
+        n_obs = int(saved.get("n_obs_steps") or 1)
+        if n_obs > 1 and saved["type"] != spec.history_type:
+            raise ValueError(f"--init-from {self.init_from} is a {saved['type']!r} checkpoint with n_obs_steps={n_obs}; "
+                             f"finetune-base trains an observation history as {spec.history_type!r} (--obs-steps)")
+        taken = {}  # knob -> the checkpoint's value (None where it has none: e.g. resize None = native 256 px)
+        if "obs_steps" in spec.cost_knobs:
+            if n_obs == 1 and self.obs_stride is not None and self.obs_steps is None:
+                raise ValueError(f"--obs-stride {self.obs_stride}: the --init-from checkpoint sees one frame (no "
+                                 "history to space): drop the flag")
+            taken["obs_steps"] = n_obs
+            taken["obs_stride"] = int(saved.get("obs_stride") or 1) if n_obs > 1 else None
         if "resize" in spec.cost_knobs:
-            shape = saved.get("resize_shape")
-            taken["resize"] = None if shape is None else int(shape[0])
-        if "down_dims" in spec.cost_knobs:
-            taken["down_dims"] = tuple(saved["down_dims"]) if saved.get("down_dims") else None
+            taken["resize"] = None if saved.get("resize_shape") is None else int(saved["resize_shape"][0])
+        if "down_dims" in spec.cost_knobs and saved.get("down_dims"):
+            taken["down_dims"] = tuple(int(d) for d in saved["down_dims"])
         for name, theirs in taken.items():
             mine = getattr(self, name)
             mine = tuple(int(d) for d in mine) if name == "down_dims" and mine is not None else mine
-            if mine is not None and theirs is not None and mine != theirs:
+            if mine is not None and mine != theirs:
+                shown = "none (256 px)" if name == "resize" and theirs is None else theirs
                 raise ValueError(f"--{name.replace('_', '-')} {mine} differs from the --init-from checkpoint's "
-                                 f"{theirs} (it fixes the architecture): drop the flag")
+                                 f"{shown} (it fixes the architecture): drop the flag")
             if mine is None and not (name == "obs_steps" and theirs == 1):
                 setattr(self, name, theirs)
-        for flag in spec.train_flags:  # the flags finetune-base trains every such policy with (horizon, chunk size)
+        if spec.base_checkpoint:  # a VLA: the registry's flags already adapt its published base (chunk size)
+            return
+        for flag in spec.train_flags:  # the flags finetune-base trains such a policy with (horizon, chunk size)
             key, _, value = flag[len("--policy."):].partition("=")
             if key in _ARCHITECTURE and key in saved and str(saved[key]).lower() != value.lower():
                 raise ValueError(f"--init-from {self.init_from} was trained with {key}={saved[key]}; finetune-base "
@@ -211,6 +217,21 @@ class FinetuneConfig:
         if self.epochs is not None:
             return self.epochs
         return spec.coarse_epochs if self.ckpt == "coarse" else spec.fine_epochs
+
+
+def _init_config(init_from: str) -> dict:
+    """The policy config (``config.json``) of an ``--init-from`` checkpoint: a local one's, or a hub id's through
+    the Hub or its local cache (``HF_HUB_OFFLINE=1`` reads the cache only)."""
+    src = check_policy_path(init_from, flag="--init-from")
+    if isinstance(src, Path):
+        return json.loads((src / "config.json").read_text())
+    from huggingface_hub import hf_hub_download
+
+    try:
+        return json.loads(Path(hf_hub_download(src, "config.json")).read_text())
+    except Exception as e:  # offline, unknown repo, no config.json: say which and why, in one line
+        raise ValueError(f"--init-from {init_from}: cannot read its config.json from the Hub "
+                         f"({type(e).__name__}); download the checkpoint and pass its directory") from None
 
 
 def max_obs_steps(spec) -> int:
@@ -275,8 +296,10 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
         *flags,
     ]
     if spec.lerobot_type in ("act", "diffusion") and not cfg.imagenet_backbone:
+        # no ImageNet download (an --init-from checkpoint's weights replace the backbone's anyway)
         cmd.append("--policy.pretrained_backbone_weights=null")
-        if spec.lerobot_type == "diffusion":  # BatchNorm -> GroupNorm: lerobot's advice for a ResNet from scratch
+        if spec.lerobot_type == "diffusion" and not cfg.init_from:
+            # BatchNorm -> GroupNorm: lerobot's advice for a ResNet from scratch (a checkpoint keeps its own norm)
             cmd.append("--policy.use_group_norm=true")
     knobs = spec.cost_knobs
     if cfg.history:
@@ -308,6 +331,8 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         shutil.rmtree(model_dir)  # a copy cut short before its record: made again from the run's checkpoint below
     if model_dir.exists() and not cfg.overwrite:
         raise FileExistsError(f"{model_dir} exists; pass --overwrite to replace it")
+    if cfg.init_from and dest.exists() and cfg.overwrite and Path(cfg.init_from).resolve().is_relative_to(dest.resolve()):
+        raise ValueError(f"--init-from {cfg.init_from} lies in {dest}, which --overwrite would delete: copy it elsewhere")
     if dest.exists() and cfg.overwrite:
         shutil.rmtree(dest)
     dest.mkdir(parents=True, exist_ok=True)
@@ -509,6 +534,8 @@ def _resume_checkpoint(run_dir: Path, setting_file: Path, cmd: list[str], settin
         have = {"dataset.repo_id": saved.get("dataset", {}).get("repo_id"), "batch_size": str(saved.get("batch_size")),
                 "policy.type": (saved.get("policy") or {}).get("type")}
         differ = [k for k, v in have.items() if k in wanted and wanted[k] != v]
+        if setting.get("init_from") and (saved.get("policy") or {}).get("pretrained_path") is None:
+            differ.append("init-from")  # a run from scratch, asked to go on from a checkpoint
     if differ:
         raise FileExistsError(f"{run_dir} holds an interrupted fine-tune of another setting ({', '.join(differ)}); "
                               "pass --overwrite to start over")

@@ -326,6 +326,7 @@ def test_init_from_takes_the_checkpoints_architecture_and_refuses_another(tmp_pa
     assert {"--policy.n_obs_steps=2", "--policy.obs_stride=10", "--policy.drop_n_last_frames=5",
             "--policy.resize_shape=[64,64]", "--policy.down_dims=[64,128,256]"} <= set(cmd)
     assert "--policy.n_obs_steps=1" not in cmd
+    assert "--policy.use_group_norm=true" not in cmd  # the checkpoint keeps its own norm layers (BatchNorm or not)
     assert FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(hist), resize=64).resize == 64  # agrees
     one = _fake_checkpoint(tmp_path / "one" / "pretrained_model", type="diffusion", n_obs_steps=1, resize_shape=None,
                            down_dims=[64, 128], horizon=16)
@@ -336,6 +337,9 @@ def test_init_from_takes_the_checkpoints_architecture_and_refuses_another(tmp_pa
     for bad, match in [(dict(init_from=str(hist), resize=96), "--resize 96 differs from the --init-from checkpoint's 64"),
                        (dict(init_from=str(hist), down_dims=[64, 128]), "--down-dims .* differs"),
                        (dict(init_from=str(one), obs_steps=2), "--obs-steps 2 differs .* 1"),
+                       (dict(init_from=str(one), obs_steps=2, obs_stride=5), "--obs-steps 2 differs .* 1"),
+                       (dict(init_from=str(one), obs_stride=5), "sees one frame .* drop the flag"),
+                       (dict(init_from=str(one), resize=64), r"--resize 64 differs .* none \(256 px\)"),
                        (dict(init_from=str(hist), policy_path=str(hist)), "pass only one"),
                        (dict(init_from=str(hist), imagenet_backbone=True), "drop --imagenet-backbone"),
                        (dict(init_from=str(tmp_path)), "--init-from .* is not a LeRobot pretrained model")]:
@@ -346,14 +350,46 @@ def test_init_from_takes_the_checkpoints_architecture_and_refuses_another(tmp_pa
                                          "'dynagrasp_diffusion' ones"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(act))
     assert FinetuneConfig(vla="act", ckpt="coarse", init_from=str(act)).init_from == str(act)
+    plain = _fake_checkpoint(tmp_path / "plain", type="diffusion", n_obs_steps=2, horizon=16, down_dims=[64])
+    with pytest.raises(ValueError, match="'diffusion' checkpoint with n_obs_steps=2; .* as 'dynagrasp_diffusion'"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(plain))  # lerobot's consecutive frames
+    flat = _fake_checkpoint(tmp_path / "flat", type="dynagrasp_diffusion", n_obs_steps=1, obs_stride=10, horizon=16)
+    assert not FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(flat)).history  # one frame after all
     long = _fake_checkpoint(tmp_path / "long", type="diffusion", n_obs_steps=1, horizon=64, down_dims=[64])
     with pytest.raises(ValueError, match="trained with horizon=64; finetune-base trains diffusion with horizon=16"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(long))
     with pytest.raises(FileNotFoundError, match="--init-from /nowhere does not exist"):
         FinetuneConfig(vla="diffusion", ckpt="coarse", init_from="/nowhere")
+    # a VLA's published base (chunk size 50) is adapted by the registry's flags, as without --init-from
+    base = _fake_checkpoint(tmp_path / "smolvla_base", type="smolvla", chunk_size=50, n_obs_steps=1)
+    assert FinetuneConfig(vla="smolvla", ckpt="coarse", init_from=str(base)).init_from == str(base)
+
+
+def test_init_from_a_hub_id_is_checked_by_its_config(tmp_path, monkeypatch):
+    """A hub id's config.json is read through huggingface_hub (the Hub or its cache) and checked as a local one's;
+    one that cannot be read is a one-line error."""
+    import huggingface_hub
+
+    configs = {"someone/smolvla_dynagrasp": {"type": "smolvla", "chunk_size": 10},
+               "someone/diffusion_pusht": {"type": "diffusion", "n_obs_steps": 2, "horizon": 16}}
+
+    def download(repo_id, filename):
+        if repo_id not in configs:
+            raise OSError("offline")
+        f = tmp_path / repo_id.replace("/", "_")
+        f.write_text(json.dumps(configs[repo_id]))
+        return str(f)
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", download)
     hub = FinetuneConfig(vla="smolvla", ckpt="coarse", init_from="someone/smolvla_dynagrasp")  # lerobot loads it
     cmd = lerobot_train_command(hub, "r", "/d", 5, "/run")
     assert "--policy.path=someone/smolvla_dynagrasp" in cmd and "--policy.path=lerobot/smolvla_base" not in cmd
+    with pytest.raises(ValueError, match="is a 'smolvla' checkpoint; act trains from 'act' ones"):
+        FinetuneConfig(vla="act", ckpt="coarse", init_from="someone/smolvla_dynagrasp")
+    with pytest.raises(ValueError, match="n_obs_steps=2"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", init_from="someone/diffusion_pusht")
+    with pytest.raises(ValueError, match="cannot read its config.json from the Hub .*pass its directory"):
+        FinetuneConfig(vla="act", ckpt="coarse", init_from="someone/gone")
 
 
 def test_a_killed_finetune_resumes_only_from_the_same_init_checkpoint(tiny_root, tmp_path, monkeypatch):
@@ -363,9 +399,11 @@ def test_a_killed_finetune_resumes_only_from_the_same_init_checkpoint(tiny_root,
     a = _fake_checkpoint(tmp_path / "a", type="act", chunk_size=10)
     cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path / "out", batch_size=2,
                steps=2, save_every=1)
-    monkeypatch.setattr(ft.subprocess, "run", _FakeLerobotTrain(step=1, rc=-9))
+    killed = _FakeLerobotTrain(step=1, rc=-9)
+    monkeypatch.setattr(ft.subprocess, "run", killed)
     with pytest.raises(RuntimeError, match="exit -9"):
         run_finetune(FinetuneConfig(**cfg, init_from=str(a)))
+    assert f"--policy.path={a}" in killed.commands[0]
     other = _fake_checkpoint(tmp_path / "b", type="act", chunk_size=10)
     (other / "model.safetensors").write_bytes(b"1")
     with pytest.raises(FileExistsError, match="another setting.*init-from"):
@@ -380,6 +418,18 @@ def test_a_killed_finetune_resumes_only_from_the_same_init_checkpoint(tiny_root,
     assert "--resume=true" in finish.commands[0]
     record = json.loads((tmp_path / "out" / "act" / "coarse" / "training_record.json").read_text())
     assert record["init_from"] == {"init_from": str(moved), "hash": checkpoint_hash(moved)}
+    # a run from scratch killed before runs recorded their setting is not continued from a checkpoint either
+    legacy = dict(cfg, out=tmp_path / "legacy")
+    monkeypatch.setattr(ft.subprocess, "run", _FakeLerobotTrain(step=1, rc=-9))
+    with pytest.raises(RuntimeError, match="exit -9"):
+        run_finetune(FinetuneConfig(**legacy))
+    (tmp_path / "legacy" / "act" / "coarse" / ft.SETTING_FILE).unlink()
+    with pytest.raises(FileExistsError, match="another setting.*init-from"):
+        run_finetune(FinetuneConfig(**legacy, init_from=str(moved)))
+    inside = tmp_path / "legacy" / "act" / "coarse" / "run" / "checkpoints" / "000001" / "pretrained_model"
+    (inside / "config.json").write_text(json.dumps({"type": "act", "chunk_size": 10}))
+    with pytest.raises(ValueError, match="which --overwrite would delete"):
+        run_finetune(FinetuneConfig(**legacy, init_from=str(inside), overwrite=True))
 
 
 @pytest.mark.slow
