@@ -57,7 +57,7 @@ def main() -> None:
                 valid.append(np.arange(policy.horizon) < n)
     index = np.asarray(rows, np.int64)
     targets, valid = np.stack(targets), np.stack(valid)  # (N, H, 7), (N, H)
-    src = FrameSource(refs, index)
+    src = FrameSource(refs, index, policy.frame_offsets)  # a history checkpoint reads its past frames too
     chunks = []
     for s in range(0, len(index), args.batch):
         batch = torch.utils.data.default_collate([src[i] for i in range(s, min(s + args.batch, len(index)))])
