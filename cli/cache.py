@@ -51,6 +51,9 @@ def finetune_base(
                                   "more trains it as dynagrasp_diffusion)"),
     obs_stride: int = typer.Option(None, "--obs-stride", help="Diffusion: control steps between those observations "
                                    "(default 1; e.g. 10 so that a 64 px view shows the ball move)"),
+    instruction: bool = typer.Option(False, "--instruction", help="Diffusion: condition the policy on the episode's "
+                                     "instruction (its words; without it a multi-task policy cannot tell which basket "
+                                     "is asked for)"),
     lr: float = typer.Option(None, "--lr", help="peak learning rate (lerobot's --policy.optimizer_lr; default: the "
                              "policy's own, e.g. 1e-4 for Diffusion)"),
     eval_every: int = typer.Option(0, "--eval-every", help="lerobot-train evaluates the policy on the training tasks "
@@ -74,7 +77,7 @@ def finetune_base(
                              keep_checkpoints=keep_checkpoints,
                              num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
                              sampler=sampler, inference_steps=inference_steps, obs_steps=obs_steps,
-                             obs_stride=obs_stride, lr=lr, eval_every=eval_every,
+                             obs_stride=obs_stride, instruction=instruction, lr=lr, eval_every=eval_every,
                              eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:

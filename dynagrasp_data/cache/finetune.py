@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
-from dynagrasp_data.datasets import dataset_refs, repo_id
+from dynagrasp_data.datasets import DatasetRef, dataset_refs, repo_id
 from dynagrasp_data.features import ACTION
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, check_ckpt_kind, check_policy_path, checkpoint_dir, checkpoint_hash
@@ -85,6 +85,10 @@ class FinetuneConfig:
     #: policy's ``history_type`` (Diffusion: ``dynagrasp_diffusion``); None for both: one frame
     obs_steps: int | None = None
     obs_stride: int | None = None
+    #: condition the policy on the episode's instruction (its words, ``instruction_vocab`` of the policy's
+    #: ``history_type``; Diffusion: ``dynagrasp_diffusion``): a multi-task policy that reads only images and state
+    #: cannot tell which basket an instruction asks for (docs/results.md, session 21)
+    instruction: bool = False
     lr: float | None = None  # lerobot's peak learning rate (``--policy.optimizer_lr``; None: the policy's default)
     #: closed-loop success during training, by lerobot-train itself on DynaGrasp-32 (``--env.type=dynagrasp`` of the
     #: ``lerobot_env_dynagrasp`` plugin, the training tasks): every N steps, ``eval_episodes`` per task (seeds
@@ -129,6 +133,11 @@ class FinetuneConfig:
                 have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
                 raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
                                  f"policies that take it: {', '.join(have)}")
+        if self.instruction and not spec.history_type:
+            have = [n for n in POLICIES.names() if POLICIES.get(n).history_type]
+            raise ValueError(f"--instruction is not an option of {self.vla!r} (policies that read no language and "
+                             f"that finetune-base conditions on it: {', '.join(have)})")
+        self.init_vocab: list[str] | None = None  # an --init-from checkpoint's instruction vocabulary, if it has one
         if self.init_from is not None:
             self._take_init_architecture(spec)
         if self.resize is not None and not 16 <= self.resize <= 256:
@@ -171,6 +180,11 @@ class FinetuneConfig:
         if n_obs > 1 and saved["type"] != spec.history_type:
             raise ValueError(f"--init-from {self.init_from} is a {saved['type']!r} checkpoint with n_obs_steps={n_obs}; "
                              f"finetune-base trains an observation history as {spec.history_type!r} (--obs-steps)")
+        if saved.get("instruction_vocab"):  # a conditioned checkpoint stays conditioned, on its own words
+            self.instruction, self.init_vocab = True, list(saved["instruction_vocab"])
+        elif self.instruction and saved["type"] != spec.history_type:
+            raise ValueError(f"--instruction: the --init-from checkpoint is a {saved['type']!r} one; finetune-base "
+                             f"conditions {spec.history_type!r} checkpoints (train one with --obs-steps, or drop the flag)")
         taken = {}  # knob -> the checkpoint's value (None where it has none: e.g. resize None = native 256 px)
         if "obs_steps" in spec.cost_knobs:
             if n_obs == 1 and self.obs_stride is not None and self.obs_steps is None:
@@ -271,8 +285,24 @@ def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
     return repo_id(f"merged-{key}"), target
 
 
-def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, steps: int, run_dir: Path) -> list[str]:
+def instruction_vocab(refs: list[DatasetRef]) -> list[str]:
+    """(V,) the sorted words of every instruction the datasets hold (their ``meta/tasks.parquet``)."""
+    import pandas as pd
+    from lerobot_env_dynagrasp.configuration_dynagrasp_diffusion import instruction_words
+
+    words = set()
+    for r in refs:
+        for text in pd.read_parquet(Path(r.root) / "meta" / "tasks.parquet").reset_index()["task"]:
+            words.update(instruction_words(str(text)))
+    return sorted(words)
+
+
+def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, steps: int, run_dir: Path,
+                          vocab: list[str] | None = None) -> list[str]:
+    """The lerobot-train command of ``cfg``; ``vocab``: the instruction's words (``cfg.instruction``)."""
     spec = POLICIES.get(cfg.vla)
+    if cfg.instruction and not vocab:
+        raise ValueError("--instruction: the datasets hold no instruction words to condition on")
     cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
     flags = list(spec.train_flags)
     if cfg.history:
@@ -287,7 +317,7 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     if start:
         cmd.append(f"--policy.path={check_policy_path(start, flag='--init-from') if cfg.init_from else start}")
     else:
-        cmd.append(f"--policy.type={spec.history_type if cfg.history else spec.lerobot_type}")
+        cmd.append(f"--policy.type={spec.history_type if cfg.history or cfg.instruction else spec.lerobot_type}")
     cmd += [
         f"--dataset.repo_id={repo_id}", f"--dataset.root={ds_root}", f"--steps={steps}",
         f"--batch_size={cfg.batch_size}", f"--output_dir={run_dir}", "--policy.push_to_hub=false",
@@ -311,6 +341,9 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     for name in ("sampler", "inference_steps"):
         if getattr(cfg, name) is not None:
             cmd.append(knobs[name].format(v=getattr(cfg, name)))
+    if cfg.instruction:
+        # JSON: lerobot parses overrides of a --policy.path config through draccus, which reads [a,b] only as numbers
+        cmd.append(f"--policy.instruction_vocab={json.dumps(vocab, separators=(',', ':'))}")
     if cfg.lr is not None:  # every registered lerobot policy's config has optimizer_lr
         cmd.append(f"--policy.optimizer_lr={cfg.lr}")
     if cfg.eval_every:
@@ -356,7 +389,13 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     steps = cfg.steps or max(1, math.ceil(cfg.budget_epochs * frames / cfg.batch_size))
     repo_id, ds_root = merged_dataset(cfg.root, tasks)
     run_dir = dest / "run"
-    cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir)
+    vocab = None
+    if cfg.instruction:
+        vocab = cfg.init_vocab or instruction_vocab(refs)
+        unseen = sorted(set(instruction_vocab(refs)) - set(vocab))
+        if unseen:
+            log(f"--instruction: the --init-from checkpoint's vocabulary lacks {', '.join(unseen)} (ignored)")
+    cmd = lerobot_train_command(cfg, repo_id, ds_root, steps, run_dir, vocab)
     init = cfg.init_record()
     # what a resumed run must share (trees may move: a local --init-from counts by its hash, not its path)
     setting = {"datasets": [_content(r) for r in refs],

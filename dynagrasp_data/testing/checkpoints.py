@@ -46,9 +46,9 @@ def init_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: i
     observation step, horizon 16, 10 actions per chunk). ``config`` overrides DiffusionConfig fields: the cost knobs
     (``resize_shape``, ``down_dims``, ``noise_scheduler_type``, ``num_inference_steps``) or a tiny size for tests.
     ``obs_stride`` (or ``n_obs_steps`` > 1) makes it a ``dynagrasp_diffusion`` with that history, as
-    ``--obs-steps`` / ``--obs-stride`` train it."""
+    ``--obs-steps`` / ``--obs-stride`` train it; ``instruction_vocab`` one conditioned on the instruction (``--instruction``)."""
     n_obs = config.pop("n_obs_steps", 1)
     settings = {"n_obs_steps": n_obs, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 7 - n_obs,
                 "use_group_norm": True}
-    kind = "dynagrasp_diffusion" if n_obs > 1 or "obs_stride" in config else "diffusion"
+    kind = "dynagrasp_diffusion" if n_obs > 1 or "obs_stride" in config or "instruction_vocab" in config else "diffusion"
     return _save_untrained(kind, stats, out, seed, {**settings, **config})

@@ -469,3 +469,45 @@ def test_finetune_diffusion_from_another_checkpoint_through_lerobot_train(tiny_r
     assert torch.equal(s1[key], s2[key]) and not torch.equal(s0[key], s1[key])  # speed-1's, not base-2's
     record = json.loads((tmp_path / "b" / "diffusion" / "fine" / "training_record.json").read_text())
     assert record["init_from"]["hash"] == checkpoint_hash(first)
+
+
+@pytest.mark.slow
+def test_finetune_diffusion_conditioned_on_the_instruction_through_lerobot_train(tiny_root, tmp_path):
+    """``--instruction`` trains ``dynagrasp_diffusion`` with the datasets' instruction words as its vocabulary; from an
+    unconditioned history checkpoint (``--init-from``) the run starts from its weights with the map at zero, and a
+    conditioned checkpoint passes its own vocabulary on. The map learns: after training it is no longer zero."""
+    from safetensors.torch import load_file
+
+    tiny = ["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8"]
+    knobs = dict(resize=32, down_dims=(16, 32), sampler="ddim", inference_steps=2)
+    plain = run_finetune(FinetuneConfig(vla="diffusion", ckpt="coarse", root=tiny_root, tasks=["base-2"],
+                                        out=tmp_path / "a", steps=2, batch_size=2, obs_steps=2, obs_stride=5,
+                                        extra_args=tiny, **knobs))
+    cfg = FinetuneConfig(vla="diffusion", ckpt="fine", root=tiny_root, tasks=["base-2", "speed-1"], out=tmp_path / "b",
+                         steps=3, batch_size=4, lr=1e-2, init_from=str(plain), instruction=True)
+    words = ["and", "ball", "basket", "green", "in", "it", "lift", "moving", "pick", "put", "red", "the", "up"]
+    cmd = lerobot_train_command(cfg, "r", tiny_root, 3, tmp_path / "run", words)
+    assert "--policy.instruction_vocab=" + json.dumps(words).replace(" ", "") in cmd
+    cond = run_finetune(cfg)
+    saved = json.loads((cond / "config.json").read_text())
+    assert (saved["type"], saved["n_obs_steps"], saved["instruction_vocab"]) == ("dynagrasp_diffusion", 2, words)
+    w0, w1 = load_file(plain / "model.safetensors"), load_file(cond / "model.safetensors")
+    assert set(w1) - set(w0) == {"diffusion.instruction.weight"}
+    assert w1["diffusion.instruction.weight"].shape[1] == len(words) and w1["diffusion.instruction.weight"].abs().max() > 0
+    policy = LeRobotPolicy(cond)  # dynagrasp's loader reads it as lerobot-train wrote it
+    assert policy.config.instruction_vocab == words
+    again = FinetuneConfig(vla="diffusion", ckpt="fine", root=tiny_root, tasks=["speed-1"], out=tmp_path / "c",
+                           steps=1, batch_size=2, init_from=str(cond))
+    assert again.instruction and again.init_vocab == words  # a conditioned start stays conditioned, on its words
+
+
+def test_instruction_is_refused_where_it_cannot_condition(tmp_path):
+    with pytest.raises(ValueError, match="--instruction is not an option of 'act'"):
+        FinetuneConfig(vla="act", ckpt="coarse", instruction=True)
+    _fake_checkpoint(tmp_path / "one", type="diffusion", n_obs_steps=1, horizon=16)
+    with pytest.raises(ValueError, match="--instruction: the --init-from checkpoint is a 'diffusion' one"):
+        FinetuneConfig(vla="diffusion", ckpt="coarse", init_from=str(tmp_path / "one"), instruction=True)
+    cfg = FinetuneConfig(vla="diffusion", ckpt="coarse", instruction=True)
+    assert "--policy.type=dynagrasp_diffusion" in lerobot_train_command(cfg, "r", "/d", 5, "/run", ["red"])
+    with pytest.raises(ValueError, match="no instruction words"):
+        lerobot_train_command(cfg, "r", "/d", 5, "/run", [])

@@ -175,3 +175,61 @@ def test_dynagrasp_diffusion_reads_its_observations_obs_stride_steps_apart(tiny_
         torch.manual_seed(7)
         offline = post(policy.predict_action_chunk(pre({**stacked, "task": frame(10)["task"]})))
     torch.testing.assert_close(online, offline[:, 0])
+
+
+def test_dynagrasp_diffusion_conditioned_on_the_instruction(tiny_root, tmp_path):
+    """``instruction_vocab``: the instruction's words reach the U-Net through lerobot's processors, offline and in a
+    rollout; the map starts at zero, so a conditioned policy computes what the same weights without it compute (an
+    ``--init-from`` start is unchanged), and once trained another basket's instruction gives another chunk. A batch
+    without the instruction is refused, not read as an empty one."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot_env_dynagrasp.modeling_dynagrasp_diffusion import bag_of_words
+
+    from dynagrasp_data.features import CAMERAS, OBS_IMAGES, OBS_STATE
+    from dynagrasp_data.testing.checkpoints import init_diffusion_checkpoint
+
+    vocab = ["basket", "blue", "green", "red"]
+    assert bag_of_words(["Put the red ball in the GREEN basket", "lift it"], vocab).tolist() == [[1, 0, 1, 1], [0] * 4]
+    kw = dict(resize_shape=(32, 32), down_dims=(16, 32), diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=8,
+              num_inference_steps=2, noise_scheduler_type="DDIM", obs_stride=1)
+    plain_ckpt = init_diffusion_checkpoint(tiny_root / "speed-1", tmp_path / "plain", **kw)
+    cond_ckpt = init_diffusion_checkpoint(tiny_root / "speed-1", tmp_path / "cond", instruction_vocab=vocab, **kw)
+    cls = get_policy_class("dynagrasp_diffusion")
+    plain = cls.from_pretrained(plain_ckpt).eval()
+    policy = cls.from_pretrained(cond_ckpt).eval()
+    assert policy.config.instruction_vocab == vocab and not hasattr(plain.diffusion, "instruction")
+    # the weights a checkpoint without the map starts it from (lerobot loads non-strictly: the map stays zero)
+    missing = policy.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing == ["diffusion.instruction.weight"] and not policy.diffusion.instruction.weight.any()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(cond_ckpt))
+    it = LeRobotDataset("dynagrasp/speed-1", root=tiny_root / "speed-1")[5]
+    obs = {**{OBS_IMAGES[c]: it[OBS_IMAGES[c]][None] for c in CAMERAS}, OBS_STATE: it[OBS_STATE][None]}
+    green, blue = "put the red ball in the green basket", "put the red ball in the blue basket"
+
+    def offline(batch):  # lerobot's offline path stacks the images' observation step, not the state's
+        b = pre(batch)
+        return {**b, OBS_STATE: b[OBS_STATE].unsqueeze(1)}
+
+    def chunk(p, task):
+        torch.manual_seed(3)
+        with torch.inference_mode():
+            p.reset()
+            return post(p.predict_action_chunk(offline({**obs, "task": [task]})))
+
+    torch.testing.assert_close(chunk(policy, green), chunk(plain, green))  # zero map: the start is unchanged
+    with torch.no_grad():
+        policy.diffusion.instruction.weight.normal_()
+    assert not torch.allclose(chunk(policy, green), chunk(policy, blue))
+    torch.testing.assert_close(chunk(policy, green), chunk(policy, "PUT the red ball in the green basket!"))
+    with torch.inference_mode():  # a rollout: the queue path hands the model the current instruction
+        policy.reset()
+        torch.manual_seed(3)
+        online = post(policy.select_action(pre({**obs, "task": [blue]})))
+    torch.testing.assert_close(online, chunk(policy, blue)[:, 0])
+    with pytest.raises(KeyError, match="conditioned on the instruction"), torch.inference_mode():
+        policy.reset()
+        policy.predict_action_chunk(offline(dict(obs)))
+    with pytest.raises(ValueError, match="instruction_vocab"):
+        type(policy.config)(instruction_vocab=["Green"])
