@@ -287,12 +287,12 @@ def merged_dataset(root: Path, tasks: list[str]) -> tuple[str, Path]:
 
 def instruction_vocab(refs: list[DatasetRef]) -> list[str]:
     """(V,) the sorted words of every instruction the datasets hold (their ``meta/tasks.parquet``)."""
-    import pandas as pd
+    from lerobot.datasets.io_utils import load_tasks
     from lerobot_env_dynagrasp.configuration_dynagrasp_diffusion import instruction_words
 
     words = set()
     for r in refs:
-        for text in pd.read_parquet(Path(r.root) / "meta" / "tasks.parquet").reset_index()["task"]:
+        for text in load_tasks(Path(r.root)).index:  # indexed by the instruction, as lerobot reads it
             words.update(instruction_words(str(text)))
     return sorted(words)
 
