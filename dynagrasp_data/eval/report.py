@@ -287,7 +287,7 @@ def make_pairs(systems: list[System]) -> list[Pair]:
 PARTIAL_GRIPPER_NOTE = 0.01
 
 
-def gripper_notes(pairs: list[Pair], show_km: bool) -> list[str]:
+def gripper_notes(pairs: list[Pair], labels: Labels) -> list[str]:
     """A note under Table 1 for every pair whose base arm executed in-between gripper commands while DynaWM's arm
     executed a decision: part of the gain can be the decision's, which ``--base-gripper hysteresis`` measures."""
     out = []
@@ -296,7 +296,7 @@ def gripper_notes(pairs: list[Pair], show_km: bool) -> list[str]:
         if p.base.gripper == "raw" and p.new.gripper != "raw" and shares:
             share = sum(shares) / len(shares)
             if share > PARTIAL_GRIPPER_NOTE:
-                out += [f"**Note:** the base arm of {_setting_label(p.base.setting, show_km)} {p.base.setting.ckpt} "
+                out += [f"**Note:** the base arm of {labels.setting(p.base.setting)} {p.base.setting.ckpt} "
                         f"commanded a half-closed gripper on {100 * share:.1f} % of its steps, executed as it is, "
                         "while DynaWM's gripper is executed as a decision: part of the gain may be the decision's. "
                         "The control: `dynagrasp eval --base-gripper hysteresis` (reported as \"frozen base + gripper "
@@ -311,19 +311,33 @@ def _md(header: list[str], rows: list[list[str]], align: str | None = None) -> s
     return "\n".join("| " + " | ".join(r) + " |" for r in [header, sep, *rows])
 
 
-def _setting_label(k: SettingKey, show_km: bool) -> str:
-    if not show_km:
-        return k.vla
-    limit = f", {k.max_steps} steps" if k.max_steps is not None else ""
-    return f"{k.vla} (K={k.latency_steps}, M={k.n_action_steps}{limit})"
+@dataclass(frozen=True)
+class Labels:
+    """How the report names a setting: the policy, its loop settings (K, M, step limit) where those differ between
+    systems, and its checkpoint's short hash where two checkpoints of one policy and budget would read the same
+    (e.g. a from-scratch and a pretrained-start Diffusion coarse checkpoint)."""
+
+    show_km: bool = False
+    hashed: frozenset = frozenset()  # of SettingKey
+
+    @classmethod
+    def of(cls, systems: list[System]) -> Labels:
+        settings = {s.setting for s in systems}
+        show_km = len({(k.latency_steps, k.n_action_steps, k.max_steps) for k in settings}) > 1
+        hashes: dict[tuple, set[str]] = {}
+        for k in settings:
+            hashes.setdefault((k.vla, k.ckpt), set()).add(k.policy_hash)
+        return cls(show_km, frozenset(k for k in settings if len(hashes[(k.vla, k.ckpt)]) > 1))
+
+    def setting(self, k: SettingKey, with_hash: bool = True) -> str:
+        name = k.vla + (f" `{short_hash(k.policy_hash)}`" if with_hash and k in self.hashed else "")
+        if not self.show_km:
+            return name
+        limit = f", {k.max_steps} steps" if k.max_steps is not None else ""
+        return f"{name} (K={k.latency_steps}, M={k.n_action_steps}{limit})"
 
 
-def _show_km(systems: list[System]) -> bool:
-    """Whether the loop settings (K, M, step limit) differ between systems, so labels must show them."""
-    return len({(s.setting.latency_steps, s.setting.n_action_steps, s.setting.max_steps) for s in systems}) > 1
-
-
-def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
+def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
     show_variant = len({p.new.variant for p in pairs}) > 1 or any(p.new.variant not in MAIN_VARIANTS for p in pairs)
     header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Base SR (%)", "+ DynaWM (%)",
               "Gain (%)", "Up/Tie/Down", "Tasks", "Episodes/task"]
@@ -334,7 +348,7 @@ def table_main(pairs: list[Pair], show_km: bool) -> tuple[str, list[dict]]:
             u, t, d = p.utd
             per_task = sorted({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
             episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
-            base_label = _setting_label(p.base.setting, show_km) + (" + gripper decision" if p.base.gripper != "raw" else "")
+            base_label = labels.setting(p.base.setting) + (" + gripper decision" if p.base.gripper != "raw" else "")
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
                          *([p.new.variant or "-"] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
@@ -451,13 +465,13 @@ def _key_json(k: SettingKey) -> dict:
             "n_action_steps": k.n_action_steps, "max_steps": k.max_steps}
 
 
-def _system_name(s: System, show_km: bool) -> str:
+def _system_name(s: System, labels: Labels) -> str:
     k = s.setting
-    return f"{_setting_label(k, show_km)} {k.ckpt} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}")
+    return f"{labels.setting(k)} {k.ckpt} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}")
 
 
 # ---------------------------------------------------------------------------------------------- plots
-def plot_families(systems: list[System], path: Path, show_km: bool) -> Path | None:
+def plot_families(systems: list[System], path: Path, labels: Labels) -> Path | None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -483,7 +497,7 @@ def plot_families(systems: list[System], path: Path, show_km: bool) -> Path | No
         ax.set_xticks(x, [f.capitalize() for f in fams])
         ax.set_ylim(0, 100)
         ax.set_ylabel("success rate (%)")
-        ax.set_title(f"{_setting_label(k, show_km)} {k.ckpt}")
+        ax.set_title(f"{labels.setting(k)} {k.ckpt}")
         ax.legend(fontsize=8)
     for ax in list(axes.flat)[len(settings):]:
         ax.axis("off")
@@ -493,7 +507,7 @@ def plot_families(systems: list[System], path: Path, show_km: bool) -> Path | No
     return path
 
 
-def plot_speed(systems: list[System], edges: list[float], path: Path, show_km: bool) -> Path | None:
+def plot_speed(systems: list[System], edges: list[float], path: Path, labels: Labels) -> Path | None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -511,7 +525,7 @@ def plot_speed(systems: list[System], edges: list[float], path: Path, show_km: b
         variants = [v.variant for v in systems if v.setting == s.setting and v.arm == "dynawm"]
         marker = "o" if s.arm == "base" else "so^vD"[variants.index(s.variant) % 5]
         ax.plot(xs, ys, marker=marker, linestyle="--" if s.arm == "base" else "-",
-                color=colors[settings.index(s.setting) % len(colors)], label=_system_name(s, show_km))
+                color=colors[settings.index(s.setting) % len(colors)], label=_system_name(s, labels))
     ax.set_xlabel("first target's drawn speed (m/s)")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-2, 102)
@@ -538,7 +552,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
     records = load_records(paths)
     systems = group_systems(records)
     pairs = make_pairs(systems)
-    show_km = _show_km(systems)
+    labels = Labels.of(systems)
     settings = list(dict.fromkeys(s.setting for s in systems))
     md = ["# DynaGrasp-32 evaluation report", "",
           f"{len(records)} episodes, {len(systems)} systems, from: " + ", ".join(f"`{p}`" for p in paths), "",
@@ -549,13 +563,13 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
                                 "dynawm_name": s.dynawm_name, **summarize(s.records),
                                 "sources": sorted({r["source"] for r in s.records})})
     if pairs:
-        t1, data["table1"] = table_main(pairs, show_km)
+        t1, data["table1"] = table_main(pairs, labels)
         t2, data["table2"] = table_families(pairs)
         md += ["## Table 1: success rate, base policy vs + DynaWM", "", t1, "",
                "## Table 2: success rate per family (averaged within the family, then over base policies)", "", t2, ""]
         if not all(p.same_seeds for p in pairs):
             md += ["**Note:** some pairs were evaluated on different seeds (marked); compare with care.", ""]
-        md += gripper_notes(pairs, show_km)
+        md += gripper_notes(pairs, labels)
     else:
         md += ["No setting has both a base arm and a DynaWM arm: Tables 1 and 2 need both "
                "(`dynagrasp eval` without and with `--dynawm`, or with `--also-base`).", ""]
@@ -563,12 +577,12 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
     for k in settings:
         t, d = table_ablation(systems, k)
         h = short_hash(k.policy_hash)
-        md += [f"### {_setting_label(k, show_km)}, {k.ckpt} (`{h}`)", "", t, ""]
+        md += [f"### {labels.setting(k, with_hash=False)}, {k.ckpt} (`{h}`)", "", t, ""]
         data["ablations"].append({**_key_json(k), "rows": d})
     md += ["## Per task", ""]
     for k in settings:
         t, d = table_tasks(systems, k)
-        md += [f"### {_setting_label(k, show_km)}, {k.ckpt}", "", t, ""]
+        md += [f"### {labels.setting(k)}, {k.ckpt}", "", t, ""]
         data["tasks"].append({**_key_json(k), "rates": d})
     edges = speed_bins(records, speed_bins_n)
     if edges:
@@ -577,17 +591,17 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
         data["speed"] = {"edges": edges, "systems": []}
         for s in systems:
             curve = speed_curve(s.records, edges)
-            rows.append([_system_name(s, show_km), *[("-" if c["success_rate"] is None else
+            rows.append([_system_name(s, labels), *[("-" if c["success_rate"] is None else
                                                       f"{c['success_rate']:.1f} ({c['episodes']})") for c in curve]])
-            data["speed"]["systems"].append({"system": _system_name(s, show_km), "bins": curve})
+            data["speed"]["systems"].append({"system": _system_name(s, labels), "bins": curve})
         md += ["## Success against the first target's drawn speed (m/s; episodes in brackets)", "", _md(header, rows), ""]
     files: list[Path] = []
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         if plots:
-            for f in (plot_families(systems, out / "family_bars.png", show_km),
-                      plot_speed(systems, edges, out / "success_vs_speed.png", show_km)):
+            for f in (plot_families(systems, out / "family_bars.png", labels),
+                      plot_speed(systems, edges, out / "success_vs_speed.png", labels)):
                 if f is not None:
                     files.append(f)
                     md += [f"![]({f.name})", ""]

@@ -178,3 +178,18 @@ def test_a_pair_with_only_the_decision_base_is_shown_but_not_averaged_with_the_p
     # with the decision base alone, it is what there is to average
     alone = build_report([tmp_path / "k3-base", tmp_path / "k3-dynawm"], plots=False)
     assert alone.data["table2"]["base"]["coarse"]["base_sr"] == 100.0
+
+
+def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(tmp_path):
+    # a from-scratch and a pretrained-start coarse checkpoint of one policy: without the hash both rows read "act"
+    scratch, pre = "a" * 64, "b" * 64
+    for name, h, wins in (("scratch", scratch, 0), ("pre", pre, 2)):
+        write(tmp_path / f"{name}-b", episodes("base-1", "base", wins, 3, policy_hash=h))
+        write(tmp_path / f"{name}-n", episodes("base-1", "base", wins + 1, 3, policy_hash=h, arm="dynawm", variant="full"))
+    md = build_report([tmp_path], plots=False).markdown
+    assert f"| act `{scratch[:12]}` | 0.00 | 33.33 | +33.33 |" in md
+    assert f"| act `{pre[:12]}` | 66.67 | 100.00 | +33.33 |" in md
+    assert f"### act `{scratch[:12]}`, coarse\n" in md and f"### act `{pre[:12]}`, coarse\n" in md  # per task
+    # one checkpoint per policy and budget: named by the policy alone
+    one = build_report([tmp_path / "pre-b", tmp_path / "pre-n"], plots=False).markdown
+    assert "| Coarse-tuned | act | 66.67 |" in one and pre[:12] not in one.split("## Ablations")[0]
