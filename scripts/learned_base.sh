@@ -1,0 +1,107 @@
+#!/usr/bin/env bash
+# Issue 18's learned, vision-only base on Base + Speed, end to end, stage by stage (docs/results.md, sessions 14-23):
+#   collect 50 demos per task -> finetune-base Diffusion at the CPU setting (64 px, U-Net 64/128/256, 2 observation
+#   steps 10 apart, DDIM 5, batch 16; the instruction as a bag of words) -> where it fails a placing task
+#   (scripts/diag_base_place.py, validation seeds) -> the base alone, 50 per task, gripper as a decision and raw ->
+#   its chunks cached -> DynaWM (the recipe of the DynaWM issue: size cpu, direct-start, 1,500 of 4,500 steps x 32)
+#   -> base vs base + DynaWM at every latency (both arms with the decision) -> report.
+# Every stage resumes: run the script again after an interruption and it continues where it stopped (lerobot-train
+# from its last whole checkpoint, eval from its episodes.jsonl, cache-chunks from its last shard); a finished stage
+# costs seconds. The weights of every KEEP_EVERY-th fine-tune step are copied to $W/keep/$NAME/ (lerobot keeps only
+# the newest checkpoints), for a success curve on validation seeds along the run.
+# Cost on the 2-core CPU machine, measured: fine (4.5 epochs, 13,429 steps) ~0.75-1.0 s a step alone, i.e. 2.8-3.7 h;
+# coarse (0.5 epoch, 1,493 steps) ~25 min; each 400-episode evaluation ~25 min; chunks ~27 min; DynaWM ~20 min.
+# Settings (environment variables):
+#   W=outputs/learned  CKPT=fine|coarse  NAME=diffusion-$CKPT (names the checkpoint, cache, run and results dirs)
+#   INIT= (a pretrained start for finetune-base --init-from; empty: from scratch)  INSTRUCTION=1 (0: blind to it)
+#   EPISODES=50 (per task)  LATENCIES="0 3"  WORKERS=$(nproc)  KEEP_EVERY=2000  NICE=10  STOP_AFTER_FINETUNE=0
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+W=${W:-outputs/learned}
+CKPT=${CKPT:-fine}
+NAME=${NAME:-diffusion-$CKPT}
+INIT=${INIT:-}
+INSTRUCTION=${INSTRUCTION:-1}
+EPISODES=${EPISODES:-50}
+LATENCIES=${LATENCIES:-"0 3"}
+WORKERS=${WORKERS:-$(nproc)}
+KEEP_EVERY=${KEEP_EVERY:-2000}
+NICE=${NICE:-10}
+STOP_AFTER_FINETUNE=${STOP_AFTER_FINETUNE:-0}
+TASKS=base,speed
+PLACING=speed-1,speed-2,speed-3,speed-4,speed-5,speed-6
+[ -x .venv/bin/dynagrasp ] || scripts/setup.sh
+dg() { nice -n "$NICE" .venv/bin/dynagrasp "$@"; }
+stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
+ckpts="$W/checkpoints-$NAME"
+model="$ckpts/diffusion/$CKPT/pretrained_model"
+run="$W/runs/d$NAME"
+res="$W/results"
+
+stage "collect 50 demonstrations per task of $TASKS"
+dg collect --task "$TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
+
+keep_checkpoints() {  # copy every KEEP_EVERY-th whole checkpoint's weights aside while lerobot-train runs
+  local d step
+  for d in "$ckpts/diffusion/$CKPT/run/checkpoints"/[0-9]*; do
+    [ -f "$d/pretrained_model/model.safetensors" ] || continue
+    step=$((10#$(basename "$d")))
+    if ((step % KEEP_EVERY == 0)) && [ ! -d "$W/keep/$NAME/$(basename "$d")" ]; then
+      mkdir -p "$W/keep/$NAME" && cp -r "$d/pretrained_model" "$W/keep/$NAME/.tmp" \
+        && mv "$W/keep/$NAME/.tmp" "$W/keep/$NAME/$(basename "$d")"
+    fi
+  done
+}
+if [ ! -f "$ckpts/diffusion/$CKPT/training_record.json" ]; then  # written last, after the model
+  stage "finetune-base diffusion ($CKPT budget) -> $ckpts"
+  flags=(--resize 64 --down-dims 64,128,256 --obs-steps 2 --obs-stride 10 --sampler ddim --inference-steps 5)
+  [ "$INSTRUCTION" = 1 ] && flags+=(--instruction)
+  [ -n "$INIT" ] && flags+=(--init-from "$INIT")
+  dg finetune-base --vla diffusion --ckpt "$CKPT" --task "$TASKS" --root "$W/data" "${flags[@]}" --batch-size 16 \
+    --num-workers 1 --torch-threads 2 --keep-checkpoints 2 --save-every 200 --out "$ckpts" &
+  ft=$!
+  while kill -0 "$ft" 2>/dev/null; do keep_checkpoints; sleep 30; done
+  wait "$ft"
+  keep_checkpoints
+fi
+[ "$STOP_AFTER_FINETUNE" = 1 ] && { stage "stopped after the fine-tune (STOP_AFTER_FINETUNE=1)"; exit 0; }
+
+log="$W/diag-place-$NAME.log"
+if [ ! -s "$log" ]; then
+  stage "where it fails a placing task: 3 validation seeds per Speed task -> $log"
+  nice -n "$NICE" .venv/bin/python -u scripts/diag_base_place.py "$model" "$PLACING" --episodes 3 > "$log.tmp"
+  mv "$log.tmp" "$log"
+fi
+evalb() { dg eval --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --episodes "$EPISODES" \
+  --workers "$WORKERS" "$@"; }
+stage "the base alone, latency 0: gripper as a decision, then raw (the paper's base arm)"
+evalb --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
+evalb --latency-steps 0 --out "$res/$NAME-K0"
+
+stage "cache-chunks -> $W/caches-$NAME"
+dg cache-chunks --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
+  --out "$W/caches-$NAME" --batch-size 16 --num-workers 1
+stage "cache-frames 128 px (DynaWM's training reads them instead of decoding video)"
+dg cache-frames --size 128 --root "$W/data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS"
+
+stage "train DynaWM (cpu, direct-start, 1,500 of 4,500 steps x 32) -> $run"
+resume=""
+if [ -f "$run/run.json" ] && [ -f "$run/checkpoints/last/training_state.pt" ]; then
+  resume=--resume
+elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
+  rm -rf "$run"  # killed before its first checkpoint: nothing in it to keep
+fi
+if [ ! -d "$run/checkpoints/step-0001500" ]; then
+  dg train --vla diffusion --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --cache "$W/caches-$NAME/diffusion-$CKPT.zarr" \
+    --frames "$W/caches/frames-128px.zarr" --size cpu --variant direct-start --frame-stride 3 --steps 4500 \
+    --stop-after 1500 --batch-size 32 --lr 3e-4 --warmup-steps 200 --val-every 750 --val-samples 512 \
+    --save-every 750 --keep-checkpoints 6 --num-workers 0 --torch-threads 1 --out "$run" ${resume:+"$resume"}
+fi
+for K in $LATENCIES; do
+  stage "base + DynaWM vs the base, both with the gripper decision, latency $K"
+  evalb --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --out "$res/d$NAME-K$K"
+  [ "$K" = 0 ] || evalb --latency-steps "$K" --base-gripper hysteresis --out "$res/$NAME-basegrip-K$K"
+done
+dg report --results "$res" --out "$W/report-$NAME"
+stage "done: $W/report-$NAME/report.md"
