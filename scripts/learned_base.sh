@@ -55,11 +55,10 @@ keep_checkpoints() {  # copy every KEEP_EVERY-th whole checkpoint's weights asid
 }
 if [ ! -f "$ckpts/diffusion/$CKPT/training_record.json" ]; then  # written last, after the model
   stage "finetune-base diffusion ($CKPT budget) -> $ckpts"
-  flags=(--resize 64 --down-dims 64,128,256 --obs-steps 2 --obs-stride 10 --sampler ddim --inference-steps 5)
-  [ "$INSTRUCTION" = 1 ] && flags+=(--instruction)
-  [ -n "$INIT" ] && flags+=(--init-from "$INIT")
-  dg finetune-base --vla diffusion --ckpt "$CKPT" --task "$TASKS" --root "$W/data" "${flags[@]}" --batch-size 16 \
-    --num-workers 1 --torch-threads 2 --keep-checkpoints 2 --save-every 200 --out "$ckpts" &
+  instr=""; [ "$INSTRUCTION" = 1 ] && instr=--instruction
+  dg finetune-base --vla diffusion --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --resize 64 --down-dims 64,128,256 \
+    --obs-steps 2 --obs-stride 10 --sampler ddim --inference-steps 5 ${instr:+"$instr"} ${INIT:+--init-from "$INIT"} \
+    --batch-size 16 --num-workers 1 --torch-threads 2 --keep-checkpoints 2 --save-every 200 --out "$ckpts" &
   ft=$!
   while kill -0 "$ft" 2>/dev/null; do keep_checkpoints; sleep 30; done
   wait "$ft"

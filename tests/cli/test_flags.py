@@ -63,3 +63,57 @@ def test_every_field_has_its_flag_with_the_same_default(command):
         if have is ... or (want == [] and have in ("all", None)):
             continue  # a required flag, or a task selector whose default selects every task
         assert have == want or (have is None and want is None), f"{command} --{f.name}: CLI {have!r}, config {want!r}"
+
+
+def _script_calls(text: str) -> list[tuple[str, list[str]]]:
+    """The ``dynagrasp COMMAND --flag ...`` calls of a shell script: through ``dynagrasp``, ``$dg`` or ``dg``, and
+    through one-line wrapper functions (``evalb() { dg eval ... "$@"; }`` makes ``evalb --out`` an ``eval`` call)."""
+    import re
+
+    lines = re.sub(r"\\\n", " ", text).splitlines()  # one logical line per continued command
+    call = re.compile(r"(?:^|[\s;{(&|])(?:\S*/)?(?:dynagrasp|\$dg|dg)\s+([a-z][a-z-]*)((?:\s+[^;&|]*)?)")
+    wrappers = {}
+    for line in lines:
+        m = re.match(r"\s*([A-Za-z_]\w*)\(\)\s*\{(.*)\}", line)
+        if m and m.group(1) != "dg":
+            inner = call.search(m.group(2))
+            if inner:
+                wrappers[m.group(1)] = inner.group(1)
+    calls = []
+    for line in lines:
+        code = line.split(" #")[0]
+        if code.lstrip().startswith(("#", "echo", "stage")) or re.match(r"\s*dg\(\)", code):
+            continue
+        for m in call.finditer(code):
+            calls.append((m.group(1), re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", m.group(2))))
+        for name, cmd in wrappers.items():
+            for m in re.finditer(rf"(?:^|[\s;&|]){name}\s+([^;&|]*)", code):
+                if not re.match(rf"\s*{name}\(\)", code):
+                    calls.append((cmd, re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", m.group(1))))
+    return calls
+
+
+def test_script_calls_are_parsed_through_wrappers():
+    text = ('dg() { nice .venv/bin/dynagrasp "$@"; }\nevalb() { dg eval --vla x \\\n  --task y "$@"; }\n'
+            'evalb --out a --latency-steps 3\n$dg collect --task t --root "$W/data"  # --not-a-flag\n'
+            'echo "dynagrasp demo --x"\n')
+    assert sorted(_script_calls(text)) == [("collect", ["--task", "--root"]), ("eval", ["--out", "--latency-steps"]),
+                                           ("eval", ["--vla", "--task"])]
+
+
+@pytest.mark.parametrize("script", ["demo.sh", "measured.sh", "learned_base.sh"])
+def test_the_scripts_call_commands_and_flags_that_exist(script):
+    """The README's chains (``scripts/*.sh``) run hours before a renamed flag would stop them: every command they call
+    exists and every flag they pass is one of its options."""
+    from pathlib import Path
+
+    import typer
+
+    group = typer.main.get_command(app)
+    calls = _script_calls((Path(__file__).parents[2] / "scripts" / script).read_text())
+    assert calls, f"{script}: no dynagrasp call found"
+    for cmd, flags in calls:
+        assert cmd in group.commands, f"{script}: `dynagrasp {cmd}` is not a command"
+        opts = {o for p in group.commands[cmd].params for o in (*p.opts, *p.secondary_opts)}
+        unknown = [f for f in flags if f not in opts]
+        assert not unknown, f"{script}: `dynagrasp {cmd}` has no option {unknown}"
