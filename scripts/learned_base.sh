@@ -15,6 +15,10 @@
 #   W=outputs/learned  CKPT=fine|coarse  NAME=diffusion-$CKPT (names the checkpoint, cache, run and results dirs)
 #   INIT= (a pretrained start for finetune-base --init-from; empty: from scratch)  INSTRUCTION=1 (0: blind to it)
 #   EPISODES=50 (per task)  LATENCIES="0 3"  WORKERS=$(nproc)  KEEP_EVERY=2000  NICE=10  STOP_AFTER_FINETUNE=0
+#   PRETRAIN_STEPS=0 (> 0: first pretrain the same setting, blind to the instruction, for that many steps on the
+#     other four families (objects, obstacle, amount, environment: 1,200 demos, none of Base + Speed) and start from
+#     it, as the paper's coarse and fine checkpoints share one pretrained model; sets INIT. Measured: collection 41
+#     min, lerobot's aggregate of the 24 datasets 10 min, ~1.05 s a step; session 20 started from step 3,000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -29,6 +33,7 @@ WORKERS=${WORKERS:-$(nproc)}
 KEEP_EVERY=${KEEP_EVERY:-2000}
 NICE=${NICE:-10}
 STOP_AFTER_FINETUNE=${STOP_AFTER_FINETUNE:-0}
+PRETRAIN_STEPS=${PRETRAIN_STEPS:-0}
 TASKS=base,speed
 PLACING=speed-1,speed-2,speed-3,speed-4,speed-5,speed-6
 [ -x .venv/bin/dynagrasp ] || scripts/setup.sh
@@ -41,6 +46,20 @@ res="$W/results"
 
 stage "collect 50 demonstrations per task of $TASKS"
 dg collect --task "$TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
+
+setting=(--resize 64 --down-dims 64,128,256 --obs-steps 2 --obs-stride 10 --sampler ddim --inference-steps 5)
+if ((PRETRAIN_STEPS > 0)); then
+  pre="$W/checkpoints-pretrain-$PRETRAIN_STEPS"
+  OTHER=objects,obstacle,amount,environment
+  stage "pretraining: collect 50 per task of $OTHER, then $PRETRAIN_STEPS steps of the same setting -> $pre"
+  dg collect --task "$OTHER" --episodes 50 --workers "$WORKERS" --root "$W/data"
+  if [ ! -f "$pre/diffusion/fine/training_record.json" ]; then
+    dg finetune-base --vla diffusion --ckpt fine --task "$OTHER" --root "$W/data" "${setting[@]}" \
+      --steps "$PRETRAIN_STEPS" --batch-size 16 --num-workers 1 --torch-threads 2 --keep-checkpoints 2 \
+      --save-every 500 --out "$pre"
+  fi
+  INIT="$pre/diffusion/fine/pretrained_model"
+fi
 
 keep_checkpoints() {  # copy every KEEP_EVERY-th whole checkpoint's weights aside while lerobot-train runs
   local d step
@@ -56,9 +75,9 @@ keep_checkpoints() {  # copy every KEEP_EVERY-th whole checkpoint's weights asid
 if [ ! -f "$ckpts/diffusion/$CKPT/training_record.json" ]; then  # written last, after the model
   stage "finetune-base diffusion ($CKPT budget) -> $ckpts"
   instr=""; [ "$INSTRUCTION" = 1 ] && instr=--instruction
-  dg finetune-base --vla diffusion --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --resize 64 --down-dims 64,128,256 \
-    --obs-steps 2 --obs-stride 10 --sampler ddim --inference-steps 5 ${instr:+"$instr"} ${INIT:+--init-from "$INIT"} \
-    --batch-size 16 --num-workers 1 --torch-threads 2 --keep-checkpoints 2 --save-every 200 --out "$ckpts" &
+  dg finetune-base --vla diffusion --ckpt "$CKPT" --task "$TASKS" --root "$W/data" "${setting[@]}" \
+    ${instr:+"$instr"} ${INIT:+--init-from "$INIT"} --batch-size 16 --num-workers 1 --torch-threads 2 \
+    --keep-checkpoints 2 --save-every 200 --out "$ckpts" &
   ft=$!
   while kill -0 "$ft" 2>/dev/null; do keep_checkpoints; sleep 30; done
   wait "$ft"

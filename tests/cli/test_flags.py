@@ -67,10 +67,14 @@ def test_every_field_has_its_flag_with_the_same_default(command):
 
 def _script_calls(text: str) -> list[tuple[str, list[str]]]:
     """The ``dynagrasp COMMAND --flag ...`` calls of a shell script: through ``dynagrasp``, ``$dg`` or ``dg``, and
-    through one-line wrapper functions (``evalb() { dg eval ... "$@"; }`` makes ``evalb --out`` an ``eval`` call)."""
+    through one-line wrapper functions (``evalb() { dg eval ... "$@"; }`` makes ``evalb --out`` an ``eval`` call),
+    with bash arrays expanded (``setting=(--resize 64)`` then ``dg finetune-base "${setting[@]}"``)."""
     import re
 
-    lines = re.sub(r"\\\n", " ", text).splitlines()  # one logical line per continued command
+    text = re.sub(r"\\\n", " ", text)  # one logical line per continued command
+    for name, words in re.findall(r"(?m)^\s*(\w+)=\(([^)]*)\)", text):  # bash arrays: flags=(--a 1 --b)
+        text = re.sub(rf'"?\$\{{{name}\[@\]\}}"?', lambda _, w=words: w, text)
+    lines = text.splitlines()
     call = re.compile(r"(?:^|[\s;{(&|])(?:\S*/)?(?:dynagrasp|\$dg|dg)\s+([a-z][a-z-]*)((?:\s+[^;&|]*)?)")
     wrappers = {}
     for line in lines:
@@ -96,8 +100,9 @@ def _script_calls(text: str) -> list[tuple[str, list[str]]]:
 def test_script_calls_are_parsed_through_wrappers():
     text = ('dg() { nice .venv/bin/dynagrasp "$@"; }\nevalb() { dg eval --vla x \\\n  --task y "$@"; }\n'
             'evalb --out a --latency-steps 3\n$dg collect --task t --root "$W/data"  # --not-a-flag\n'
-            'echo "dynagrasp demo --x"\n')
-    assert sorted(_script_calls(text)) == [("collect", ["--task", "--root"]), ("eval", ["--out", "--latency-steps"]),
+            'echo "dynagrasp demo --x"\nset=(--size 128 --workers 2)\ndg cache-frames "${set[@]}" --out o\n')
+    assert sorted(_script_calls(text)) == [("cache-frames", ["--size", "--workers", "--out"]),
+                                           ("collect", ["--task", "--root"]), ("eval", ["--out", "--latency-steps"]),
                                            ("eval", ["--vla", "--task"])]
 
 
