@@ -273,8 +273,11 @@ def make_pairs(systems: list[System]) -> list[Pair]:
     for s in sorted((s for s in systems if s.arm == "base"), key=lambda s: not s.main):
         bases.setdefault(s.setting, s)  # the base as its policy commands it where it was run, else the control
     new = [s for s in systems if s.arm == "dynawm" and s.setting in bases]
-    main = ([s for s in new if s.variant in MAIN_VARIANTS and s.main] or [s for s in new if s.variant in MAIN_VARIANTS]
-            or new)
+    main = []  # per setting (one checkpoint's may be all ablations, another's a main run): none left out
+    for key in dict.fromkeys(s.setting for s in new):
+        mine = [s for s in new if s.setting == key]
+        main += ([s for s in mine if s.variant in MAIN_VARIANTS and s.main]
+                 or [s for s in mine if s.variant in MAIN_VARIANTS] or mine)
     pairs = [p for p in (Pair(bases[s.setting], s) for s in main) if p.tasks]
     # the gripper control: where the base was also run with DynaWM's gripper execution, that comparison too
     controls = [Pair(b, p.new) for p in pairs for b in systems

@@ -190,6 +190,12 @@ def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(t
     assert f"| act `{scratch[:12]}` | 0.00 | 33.33 | +33.33 |" in md
     assert f"| act `{pre[:12]}` | 66.67 | 100.00 | +33.33 |" in md
     assert f"### act `{scratch[:12]}`, coarse\n" in md and f"### act `{pre[:12]}`, coarse\n" in md  # per task
+    # the second checkpoint has only a DynaWM arm with its raw gripper (not a main arm): its row is still there
+    write(tmp_path / "pre-n", episodes("base-1", "base", 3, 3, policy_hash=pre, arm="dynawm", variant="full",
+                                       gripper="raw"))
+    md = build_report([tmp_path], plots=False).markdown
+    assert f"| act `{scratch[:12]}` | 0.00 | 33.33 | +33.33 |" in md and f"| act `{pre[:12]}` | 66.67 | 100.00 |" in md
+    write(tmp_path / "pre-n", episodes("base-1", "base", wins + 1, 3, policy_hash=pre, arm="dynawm", variant="full"))
     # one checkpoint per policy and budget: named by the policy alone
     one = build_report([tmp_path / "pre-b", tmp_path / "pre-n"], plots=False).markdown
     assert "| Coarse-tuned | act | 66.67 |" in one and pre[:12] not in one.split("## Ablations")[0]
