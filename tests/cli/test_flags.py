@@ -68,12 +68,15 @@ def test_every_field_has_its_flag_with_the_same_default(command):
 def _script_calls(text: str) -> list[tuple[str, list[str]]]:
     """The ``dynagrasp COMMAND --flag ...`` calls of a shell script: through ``dynagrasp``, ``$dg`` or ``dg``, and
     through one-line wrapper functions (``evalb() { dg eval ... "$@"; }`` makes ``evalb --out`` an ``eval`` call),
-    with bash arrays expanded (``setting=(--resize 64)`` then ``dg finetune-base "${setting[@]}"``)."""
+    with bash arrays expanded (``setting=(--resize 64)`` then ``dg finetune-base "${setting[@]}"``) and flags held in
+    a variable (``r=--resume`` then ``dg train ${r:+"$r"}``)."""
     import re
 
     text = re.sub(r"\\\n", " ", text)  # one logical line per continued command
     for name, words in re.findall(r"(?m)^\s*(\w+)=\(([^)]*)\)", text):  # bash arrays: flags=(--a 1 --b)
         text = re.sub(rf'"?\$\{{{name}\[@\]\}}"?', lambda _, w=words: w, text)
+    for name, flag in re.findall(r"(?:^|[\s;])(\w+)=(--[a-z][a-z0-9-]*)", text):  # resume=--resume, ${resume:+..}
+        text = re.sub(rf'\$\{{{name}:\+"?\${name}"?\}}', flag, text)
     lines = text.splitlines()
     call = re.compile(r"(?:^|[\s;{(&|])(?:\S*/)?(?:dynagrasp|\$dg|dg)\s+([a-z][a-z-]*)((?:\s+[^;&|]*)?)")
     wrappers = {}
@@ -100,8 +103,9 @@ def _script_calls(text: str) -> list[tuple[str, list[str]]]:
 def test_script_calls_are_parsed_through_wrappers():
     text = ('dg() { nice .venv/bin/dynagrasp "$@"; }\nevalb() { dg eval --vla x \\\n  --task y "$@"; }\n'
             'evalb --out a --latency-steps 3\n$dg collect --task t --root "$W/data"  # --not-a-flag\n'
-            'echo "dynagrasp demo --x"\nset=(--size 128 --workers 2)\ndg cache-frames "${set[@]}" --out o\n')
-    assert sorted(_script_calls(text)) == [("cache-frames", ["--size", "--workers", "--out"]),
+            'echo "dynagrasp demo --x"\nset=(--size 128 --workers 2)\nr=""; [ -f x ] && r=--overwrite\n'
+            'dg cache-frames "${set[@]}" --out o ${r:+"$r"}\n')
+    assert sorted(_script_calls(text)) == [("cache-frames", ["--size", "--workers", "--out", "--overwrite"]),
                                            ("collect", ["--task", "--root"]), ("eval", ["--out", "--latency-steps"]),
                                            ("eval", ["--vla", "--task"])]
 
