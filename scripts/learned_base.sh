@@ -15,6 +15,8 @@
 #   W=outputs/learned  CKPT=fine|coarse  NAME=diffusion-$CKPT (names the checkpoint, cache, run and results dirs)
 #   INIT= (a pretrained start for finetune-base --init-from; empty: from scratch)  INSTRUCTION=1 (0: blind to it)
 #   EPISODES=50 (per task)  LATENCIES="0 3"  WORKERS=$(nproc)  KEEP_EVERY=2000  NICE=10  STOP_AFTER_FINETUNE=0
+#   CURVE=1 (the kept steps on validation seeds, 10 per task with the decision, and diag_base_place.py: when success
+#     appears along the run; informational: the checkpoint is the budget's last step, nothing is chosen on it)
 #   PRETRAIN_STEPS=0 (> 0: first pretrain the same setting, blind to the instruction, for that many steps on the
 #     other four families (objects, obstacle, amount, environment: 1,200 demos, none of Base + Speed) and start from
 #     it, as the paper's coarse and fine checkpoints share one pretrained model; sets INIT. Measured: collection 41
@@ -34,6 +36,7 @@ KEEP_EVERY=${KEEP_EVERY:-2000}
 NICE=${NICE:-10}
 STOP_AFTER_FINETUNE=${STOP_AFTER_FINETUNE:-0}
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-0}
+CURVE=${CURVE:-1}
 TASKS=base,speed
 PLACING=speed-1,speed-2,speed-3,speed-4,speed-5,speed-6
 [ -x .venv/bin/dynagrasp ] || scripts/setup.sh
@@ -91,11 +94,25 @@ if [ ! -s "$log" ]; then
   nice -n "$NICE" .venv/bin/python -u scripts/diag_base_place.py "$model" "$PLACING" --episodes 3 > "$log.tmp"
   mv "$log.tmp" "$log"
 fi
-evalb() { dg eval --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --episodes "$EPISODES" \
-  --workers "$WORKERS" "$@"; }
+evalb() { dg eval --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
 stage "the base alone, latency 0: gripper as a decision, then raw (the paper's base arm)"
-evalb --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
-evalb --latency-steps 0 --out "$res/$NAME-K0"
+evalb --episodes "$EPISODES" --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
+evalb --episodes "$EPISODES" --latency-steps 0 --out "$res/$NAME-K0"
+
+if [ "$CURVE" = 1 ]; then
+  for d in "$W/keep/$NAME"/[0-9]*; do
+    [ -d "$d" ] || continue
+    step=$(basename "$d")
+    stage "success curve: step $step on validation seeds (10 per task, decision) and where it fails to place"
+    evalb --policy-path "$d" --split val --episodes 10 --latency-steps 0 --base-gripper hysteresis \
+      --out "$W/results-val/$NAME-$step"
+    log="$W/diag-place-$NAME-$step.log"
+    if [ ! -s "$log" ]; then
+      nice -n "$NICE" .venv/bin/python -u scripts/diag_base_place.py "$d" "$PLACING" --episodes 3 > "$log.tmp"
+      mv "$log.tmp" "$log"
+    fi
+  done
+fi
 
 stage "cache-chunks -> $W/caches-$NAME"
 dg cache-chunks --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
@@ -111,15 +128,16 @@ elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
   rm -rf "$run"  # killed before its first checkpoint: nothing in it to keep
 fi
 if [ ! -d "$run/checkpoints/step-0001500" ]; then
-  dg train --vla diffusion --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --cache "$W/caches-$NAME/diffusion-$CKPT.zarr" \
-    --frames "$W/caches/frames-128px.zarr" --size cpu --variant direct-start --frame-stride 3 --steps 4500 \
+  dg train --vla diffusion --ckpt "$CKPT" --root "$W/data" --task "$TASKS" \
+    --cache "$W/caches-$NAME/diffusion-$CKPT.zarr" --frames "$W/caches/frames-128px.zarr" --size cpu --variant direct-start --frame-stride 3 --steps 4500 \
     --stop-after 1500 --batch-size 32 --lr 3e-4 --warmup-steps 200 --val-every 750 --val-samples 512 \
     --save-every 750 --keep-checkpoints 6 --num-workers 0 --torch-threads 1 --out "$run" ${resume:+"$resume"}
 fi
 for K in $LATENCIES; do
   stage "base + DynaWM vs the base, both with the gripper decision, latency $K"
-  evalb --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --out "$res/d$NAME-K$K"
-  [ "$K" = 0 ] || evalb --latency-steps "$K" --base-gripper hysteresis --out "$res/$NAME-basegrip-K$K"
+  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --out "$res/d$NAME-K$K"
+  [ "$K" = 0 ] || evalb --episodes "$EPISODES" --latency-steps "$K" --base-gripper hysteresis \
+    --out "$res/$NAME-basegrip-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"
 stage "done: $W/report-$NAME/report.md"
