@@ -129,7 +129,8 @@ elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
 fi
 if [ ! -d "$run/checkpoints/step-0001500" ]; then
   dg train --vla diffusion --ckpt "$CKPT" --root "$W/data" --task "$TASKS" \
-    --cache "$W/caches-$NAME/diffusion-$CKPT.zarr" --frames "$W/caches/frames-128px.zarr" --size cpu --variant direct-start --frame-stride 3 --steps 4500 \
+    --cache "$W/caches-$NAME/diffusion-$CKPT.zarr" --frames "$W/caches/frames-128px.zarr" --size cpu \
+    --variant direct-start --frame-stride 3 --steps 4500 \
     --stop-after 1500 --batch-size 32 --lr 3e-4 --warmup-steps 200 --val-every 750 --val-samples 512 \
     --save-every 750 --keep-checkpoints 6 --num-workers 0 --torch-threads 1 --out "$run" ${resume:+"$resume"}
 fi
