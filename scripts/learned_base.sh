@@ -14,7 +14,7 @@
 # Settings (environment variables):
 #   W=outputs/learned  CKPT=fine|coarse  NAME=diffusion-$CKPT (names the checkpoint, cache, run and results dirs)
 #   INIT= (a pretrained start for finetune-base --init-from; empty: from scratch)  INSTRUCTION=1 (0: blind to it)
-#   EPISODES=50 (per task)  LATENCIES="0 3"  WORKERS=$(nproc)  KEEP_EVERY=2000  NICE=10  STOP_AFTER_FINETUNE=0
+#   EPISODES=50 (per task)  LATENCIES="0 3"  WORKERS=(the cores)  KEEP_EVERY=2000  NICE=10  STOP_AFTER_FINETUNE=0
 #   CURVE=1 (the kept steps on validation seeds, 10 per task with the decision, and diag_base_place.py: when success
 #     appears along the run; informational: the checkpoint is the budget's last step, nothing is chosen on it)
 #   PRETRAIN_STEPS=0 (> 0: first pretrain the same setting, blind to the instruction, for that many steps on the
@@ -31,7 +31,7 @@ INIT=${INIT:-}
 INSTRUCTION=${INSTRUCTION:-1}
 EPISODES=${EPISODES:-50}
 LATENCIES=${LATENCIES:-"0 3"}
-WORKERS=${WORKERS:-$(nproc)}
+WORKERS=${WORKERS:-$(getconf _NPROCESSORS_ONLN)}  # not nproc: it obeys OMP_NUM_THREADS=1
 KEEP_EVERY=${KEEP_EVERY:-2000}
 NICE=${NICE:-10}
 STOP_AFTER_FINETUNE=${STOP_AFTER_FINETUNE:-0}

@@ -9,7 +9,7 @@
 # on one core, a fine-tune step of 8 samples 3 s); on one GPU both take well under an hour. Settings (environment variables):
 #   VLA=reactive|act|smolvla|...  CKPT=coarse|fine  TASKS=base,speed  DEMOS=50 (per task)  EPISODES=50 (per task)
 #   LATENCIES="0 3"  SIZE=cpu  VARIANT=residual  STRIDE=3 (history frame stride; 1 = the paper)  STEPS=4500
-#   BATCH=32  LR=3e-4  WORKERS=$(nproc)  DEVICE=cpu|cuda  W=outputs/measured
+#   BATCH=32  LR=3e-4  WORKERS=(the cores)  DEVICE=cpu|cuda  W=outputs/measured
 #   FT_SAVE_EVERY=300 (fine-tune checkpoint interval: an ACT checkpoint with its optimiser state is ~0.6 GB)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,7 +26,7 @@ LR=${LR:-3e-4}
 SIZE=${SIZE:-cpu}
 VARIANT=${VARIANT:-residual}
 STRIDE=${STRIDE:-3}
-WORKERS=${WORKERS:-$(nproc)}
+WORKERS=${WORKERS:-$(getconf _NPROCESSORS_ONLN)}  # not nproc: it obeys OMP_NUM_THREADS=1
 FT_SAVE_EVERY=${FT_SAVE_EVERY:-300}
 DEVICE=${DEVICE:-cpu}
 W=${W:-outputs/measured}
