@@ -13,12 +13,14 @@ setup:
 demo: setup
 	OUT=$(OUT) bash scripts/demo.sh
 
-## The test suite (slow end-to-end checks included; `make test-fast` skips them).
+## The test suite (slow end-to-end checks included; `make test-fast` skips them), one pytest-xdist worker per core
+## (TEST_JOBS=0: one process); a test file stays on one worker, so its module fixtures are built once.
+TEST_JOBS ?= auto
 test: setup
-	$(VENV)/python -m pytest -q
+	$(VENV)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 test-fast: setup
-	$(VENV)/python -m pytest -q -m "not slow"
+	$(VENV)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow"
 
 lint: setup
 	$(VENV)/ruff check .
