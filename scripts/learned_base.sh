@@ -4,7 +4,8 @@
 #   steps 10 apart, DDIM 5, batch 16; the instruction as a bag of words) -> where it fails a placing task
 #   (scripts/diag_base_place.py, validation seeds) -> the base alone, 50 per task, gripper as a decision and raw ->
 #   its chunks cached -> DynaWM (the recipe of the DynaWM issue: size cpu, direct-start, 1,500 of 4,500 steps x 32)
-#   -> base vs base + DynaWM at every latency (both arms with the decision) -> report.
+#   -> base vs base + DynaWM at every latency (both arms with the decision) -> report -> the success curve (last: it
+#   informs, the issue's rows do not depend on it).
 # Every stage resumes: run the script again after an interruption and it continues where it stopped (lerobot-train
 # from its last whole checkpoint, eval from its episodes.jsonl, cache-chunks from its last shard); a finished stage
 # costs seconds. The weights of every KEEP_EVERY-th fine-tune step are copied to $W/keep/$NAME/ (lerobot keeps only
@@ -99,21 +100,6 @@ stage "the base alone, latency 0: gripper as a decision, then raw (the paper's b
 evalb --episodes "$EPISODES" --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
 evalb --episodes "$EPISODES" --latency-steps 0 --out "$res/$NAME-K0"
 
-if [ "$CURVE" = 1 ]; then
-  for d in "$W/keep/$NAME"/[0-9]*; do
-    [ -d "$d" ] || continue
-    step=$(basename "$d")
-    stage "success curve: step $step on validation seeds (10 per task, decision) and where it fails to place"
-    evalb --policy-path "$d" --split val --episodes 10 --latency-steps 0 --base-gripper hysteresis \
-      --out "$W/results-val/$NAME-$step"
-    log="$W/diag-place-$NAME-$step.log"
-    if [ ! -s "$log" ]; then
-      nice -n "$NICE" .venv/bin/python -u scripts/diag_base_place.py "$d" "$PLACING" --episodes 3 > "$log.tmp"
-      mv "$log.tmp" "$log"
-    fi
-  done
-fi
-
 stage "cache-chunks -> $W/caches-$NAME"
 dg cache-chunks --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
   --out "$W/caches-$NAME" --batch-size 16 --num-workers 1
@@ -141,4 +127,18 @@ for K in $LATENCIES; do
     --out "$res/$NAME-basegrip-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"
+if [ "$CURVE" = 1 ]; then
+  for d in "$W/keep/$NAME"/[0-9]*; do
+    [ -d "$d" ] || continue
+    step=$(basename "$d")
+    stage "success curve: step $step on validation seeds (10 per task, decision) and where it fails to place"
+    evalb --policy-path "$d" --split val --episodes 10 --latency-steps 0 --base-gripper hysteresis \
+      --out "$W/results-val/$NAME-$step"
+    log="$W/diag-place-$NAME-$step.log"
+    if [ ! -s "$log" ]; then
+      nice -n "$NICE" .venv/bin/python -u scripts/diag_base_place.py "$d" "$PLACING" --episodes 3 > "$log.tmp"
+      mv "$log.tmp" "$log"
+    fi
+  done
+fi
 stage "done: $W/report-$NAME/report.md"
