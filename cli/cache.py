@@ -118,7 +118,7 @@ def cache_chunks(
         except (MissingCheckpointError, StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError) as e:
             raise bad_input(str(e)) from None
         except ChunkShapeError as e:
-            console.print(f"[red]error:[/red] {e}")
+            console.print(f"[red]error:[/red] {e}", soft_wrap=True)
             raise typer.Exit(code=1) from None
     if result.status == "up-to-date":
         console.print(f"{result.store} is up to date ({result.rows} chunks); nothing to do")

@@ -75,7 +75,7 @@ def collect(
     except DatasetError as e:
         raise bad_input(str(e)) from None
     except RuntimeError as e:  # a busy root, a worker that kept dying, an expert that cannot solve the task
-        err.print(f"[red]error:[/red] {e}")
+        err.print(f"[red]error:[/red] {e}", soft_wrap=True)
         raise typer.Exit(code=1) from None
     table = Table(title=f"collected into {root} in {report.seconds:.0f} s")
     for col in ("task", "episodes", "new", "attempts", "failed", "failed total", "seeds", "steps"):

@@ -146,7 +146,7 @@ def eval_cmd(
     except ResultsMismatchError as e:
         raise bad_input(str(e)) from None
     except ChunkShapeError as e:
-        console.print(f"[red]error:[/red] {e}")
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
         raise typer.Exit(code=1) from None
     s = outcome.summary
     for arm, a in s["arms"].items():

@@ -16,7 +16,7 @@ err = Console(stderr=True)
 
 
 def bad_input(message: str) -> typer.Exit:
-    err.print(f"[red]error:[/red] {message}")
+    err.print(f"[red]error:[/red] {message}", soft_wrap=True)  # one line, whatever the width
     return typer.Exit(code=2)
 
 

@@ -1,6 +1,9 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# rich wraps the CLI's output at 80 columns when it is not a terminal: a message with a temporary path in it would
+# break where the path's length says (xdist workers' paths are longer), so the tests' consoles are wide
+os.environ.setdefault("COLUMNS", "240")
 if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):  # `make test` runs one xdist worker per core: share the cores out
     os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
 

@@ -150,3 +150,13 @@ def test_bad_input_exits_2_naming_it(env, argv, names):
 
 def test_the_table_is_large():
     assert len(CASES) >= 60
+
+
+def test_a_long_message_stays_on_one_line(env):
+    """The error is printed unwrapped (rich would break it at the terminal's width), so the fix it names, a path or a
+    command, can be copied whole."""
+    root = env["tmp"] + "/" + "/".join(["deep" * 10] * 8)  # longer than the tests' 240 columns (conftest.py)
+    r = runner.invoke(app, ["cache-frames", "--size", "16", "--root", root, "--task", "base-2"])
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert root in lines[0] and "`dynagrasp collect --task base-2`" in lines[0]
