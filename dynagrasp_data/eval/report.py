@@ -340,8 +340,18 @@ class Labels:
         return f"{name} (K={k.latency_steps}, M={k.n_action_steps}{limit})"
 
 
+def _variant_label(p: Pair, pairs: list[Pair]) -> str:
+    """The DynaWM of a Table 1 row: its variant, and its run's name and hash where two DynaWM checkpoints of that
+    variant are paired with the same base arm (two trainings of one recipe would otherwise print alike)."""
+    twins = [q for q in pairs if q.base is p.base and q.new.variant == p.new.variant]
+    if len(twins) == 1:
+        return p.new.variant or "-"
+    return f"{p.new.variant or '-'} `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
+
+
 def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
-    show_variant = len({p.new.variant for p in pairs}) > 1 or any(p.new.variant not in MAIN_VARIANTS for p in pairs)
+    show_variant = (len({p.new.variant for p in pairs}) > 1 or any(p.new.variant not in MAIN_VARIANTS for p in pairs)
+                    or any(_variant_label(p, pairs) != (p.new.variant or "-") for p in pairs))
     header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Base SR (%)", "+ DynaWM (%)",
               "Gain (%)", "Up/Tie/Down", "Tasks", "Episodes/task"]
     rows, data = [], []
@@ -353,7 +363,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
             episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
             base_label = labels.setting(p.base.setting) + (" + gripper decision" if p.base.gripper != "raw" else "")
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
-                         *([p.new.variant or "-"] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
+                         *([_variant_label(p, pairs)] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
                          episodes + ("" if p.same_seeds else " (seeds differ)")])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,

@@ -199,3 +199,18 @@ def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(t
     # one checkpoint per policy and budget: named by the policy alone
     one = build_report([tmp_path / "pre-b", tmp_path / "pre-n"], plots=False).markdown
     assert "| Coarse-tuned | act | 66.67 |" in one and pre[:12] not in one.split("## Ablations")[0]
+
+
+def test_two_dynawm_checkpoints_of_one_variant_on_one_base_are_told_apart(tmp_path):
+    # two trainings of one recipe evaluated against the same base arm: without their names both rows read "full"
+    write(tmp_path / "b", episodes("base-1", "base", 1, 3))
+    for name, h, wins in (("first", "c" * 64, 1), ("second", "d" * 64, 3)):
+        write(tmp_path / name, episodes("base-1", "base", wins, 3, arm="dynawm", variant="full", dyn_hash=h,
+                                        dynawm_name=name))
+    md = build_report([tmp_path], plots=False).markdown
+    table_1 = md.split("## Ablations")[0]
+    assert "| act | full `first` `cccccccc` | 33.33 | 33.33 | +0.00 |" in table_1
+    assert "| act | full `second` `dddddddd` | 33.33 | 100.00 | +66.67 |" in table_1
+    # one DynaWM per base arm: the variant column is not needed
+    one = build_report([tmp_path / "b", tmp_path / "second"], plots=False).markdown.split("## Ablations")[0]
+    assert "| Coarse-tuned | act | 33.33 | 100.00 | +66.67 |" in one and "`second`" not in one
