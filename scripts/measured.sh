@@ -26,7 +26,7 @@ LR=${LR:-3e-4}
 SIZE=${SIZE:-cpu}
 VARIANT=${VARIANT:-residual}
 STRIDE=${STRIDE:-3}
-WORKERS=${WORKERS:-$(getconf _NPROCESSORS_ONLN)}  # not nproc: it obeys OMP_NUM_THREADS=1
+WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}  # the cores (nproc alone obeys OMP_NUM_THREADS=1)
 FT_SAVE_EVERY=${FT_SAVE_EVERY:-300}
 DEVICE=${DEVICE:-cpu}
 W=${W:-outputs/measured}

@@ -4,8 +4,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # rich wraps the CLI's output at 80 columns when it is not a terminal: a message with a temporary path in it would
 # break where the path's length says (xdist workers' paths are longer), so the tests' consoles are wide
 os.environ.setdefault("COLUMNS", "240")
-if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):  # `make test` runs one xdist worker per core: share the cores out
-    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
 
 import pytest  # noqa: E402
 
@@ -38,3 +36,12 @@ def tiny_root(tmp_path_factory):
     collect(CollectConfig(tasks=["base-2"], episodes=2, root=root))
     collect(CollectConfig(tasks=["speed-1"], episodes=1, root=root))
     return root
+
+
+def pytest_configure(config):
+    """`make test` runs one xdist worker per core: share the cores out among them. Set in the controller, before the
+    workers start (they inherit it), because a plugin (zarr's) has loaded numpy, and with it OpenBLAS's pool, before
+    any worker reads this file."""
+    workers = getattr(config.option, "numprocesses", None)
+    if isinstance(workers, int) and workers > 0 and not os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ.setdefault("OMP_NUM_THREADS", str(max(1, len(os.sched_getaffinity(0)) // workers)))

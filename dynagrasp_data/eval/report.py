@@ -342,11 +342,15 @@ class Labels:
 
 def _variant_label(p: Pair, pairs: list[Pair]) -> str:
     """The DynaWM of a Table 1 row: its variant, and its run's name and hash where two DynaWM checkpoints of that
-    variant are paired with the same base arm (two trainings of one recipe would otherwise print alike)."""
-    twins = [q for q in pairs if q.base is p.base and q.new.variant == p.new.variant]
-    if len(twins) == 1:
-        return p.new.variant or "-"
-    return f"{p.new.variant or '-'} `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
+    variant are paired with the same base arm (two trainings of one recipe would otherwise print alike), and its
+    gripper execution where one checkpoint's arm was run both ways."""
+    twins = [q.new for q in pairs if q.base is p.base and q.new.variant == p.new.variant and q.new is not p.new]
+    label = p.new.variant or "-"
+    if any(t.dynawm_hash != p.new.dynawm_hash for t in twins):
+        label += f" `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
+    if any(t.gripper != p.new.gripper for t in twins):  # one checkpoint, its gripper executed both ways
+        label += ", raw gripper" if p.new.gripper == "raw" else ", gripper decision"
+    return label
 
 
 def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
@@ -367,6 +371,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
                          episodes + ("" if p.same_seeds else " (seeds differ)")])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,
+                         "dynawm_name": p.new.dynawm_name, "dynawm_gripper": p.new.gripper,
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
                          "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
                          "control": p.control})

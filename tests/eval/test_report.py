@@ -214,3 +214,11 @@ def test_two_dynawm_checkpoints_of_one_variant_on_one_base_are_told_apart(tmp_pa
     # one DynaWM per base arm: the variant column is not needed
     one = build_report([tmp_path / "b", tmp_path / "second"], plots=False).markdown.split("## Ablations")[0]
     assert "| Coarse-tuned | act | 33.33 | 100.00 | +66.67 |" in one and "`second`" not in one
+    # a setting with only an ablation, its arm run with the raw gripper and with the decision: both rows, told apart
+    write(tmp_path / "ab", episodes("base-1", "base", 2, 3, vla="smolvla", arm="dynawm", variant="no-video"))
+    write(tmp_path / "ab-raw", episodes("base-1", "base", 0, 3, vla="smolvla", arm="dynawm", variant="no-video",
+                                        gripper="raw"))
+    write(tmp_path / "ab-b", episodes("base-1", "base", 1, 3, vla="smolvla"))
+    md = build_report([tmp_path / "ab", tmp_path / "ab-raw", tmp_path / "ab-b"], plots=False).markdown
+    assert "| smolvla | no-video, gripper decision | 33.33 | 66.67 |" in md
+    assert "| smolvla | no-video, raw gripper | 33.33 | 0.00 |" in md
