@@ -69,6 +69,9 @@ def dataset_refs(root: Path, tasks: list[str]) -> list[DatasetRef]:
             raise FileNotFoundError(f"no dataset for task {t!r} at {d}; collect it with `dynagrasp collect --task {t}`")
         raise_if(check_dataset(d, open_videos=False))
         meta = LeRobotDatasetMetadata(repo_id(t), root=d)
+        if meta.total_episodes == 0 or meta.episodes is None:  # a collection stopped before its first episode
+            raise FileNotFoundError(f"the dataset for task {t!r} at {d} has no episodes yet; collect them with "
+                                    f"`dynagrasp collect --task {t} --root {root}`")
         lengths = tuple(int(x) for x in meta.episodes["length"])
         refs.append(DatasetRef(t, str(d.resolve()), dataset_fingerprint(d), lengths))
     return refs

@@ -303,7 +303,7 @@ def lerobot_train_command(cfg: FinetuneConfig, repo_id: str, ds_root: Path, step
     spec = POLICIES.get(cfg.vla)
     if cfg.instruction and not vocab:
         raise ValueError("--instruction: the datasets hold no instruction words to condition on")
-    cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+    cmd = [sys.executable, "-m", "dynagrasp_data.cache.resumable_train"]  # lerobot-train, exact on --resume
     flags = list(spec.train_flags)
     if cfg.history:
         # the history's n_obs_steps and the frames its sampler drops at an episode's end in place of the one-frame

@@ -87,6 +87,62 @@ def test_interrupted_finetune_resumes_from_its_last_checkpoint(tiny_root, tmp_pa
     assert (dest / "run" / "checkpoints" / "000003").is_dir()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("vla", ["act", "diffusion"])
+def test_a_resumed_finetune_ends_at_the_weights_of_an_uninterrupted_one(tiny_root, tmp_path, vla):
+    """Killed after its step-2 checkpoint and resumed to step 4, a fine-tune is bit-identical to one run straight to
+    step 4 (lerobot-train alone drifts: its loader draws a seed from the global RNG after the restore; measured
+    max |weight difference| 3e-5 for ACT, 1.6e-6 for Diffusion, see ``resumable_train``)."""
+    from safetensors.torch import load_file
+
+    tiny = {"act": ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+                    "--policy.n_decoder_layers=1"],
+            "diffusion": ["--policy.diffusion_step_embed_dim=16", "--policy.spatial_softmax_num_keypoints=8"]}[vla]
+    knobs = {} if vla == "act" else dict(resize=32, down_dims=(16, 32), sampler="ddim", inference_steps=2,
+                                         obs_steps=2, obs_stride=5)
+
+    def cfg(out, steps):
+        return FinetuneConfig(vla=vla, ckpt="coarse", root=tiny_root, tasks=["base-2"], out=out, batch_size=2,
+                              steps=steps, save_every=2, extra_args=tiny, **knobs)
+
+    straight = run_finetune(cfg(tmp_path / "straight", 4))
+    run_finetune(cfg(tmp_path / "resumed", 2))
+    dest = tmp_path / "resumed" / vla / "coarse"  # as if a 4-step run had been killed after its step-2 checkpoint
+    shutil.rmtree(dest / "pretrained_model")
+    (dest / "training_record.json").unlink()
+    lines = []
+    resumed = run_finetune(cfg(tmp_path / "resumed", 4), log=lines.append)
+    assert "resuming the interrupted run at step 2" in lines[-1]
+    a, b = load_file(straight / "model.safetensors"), load_file(resumed / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_private_loader_generators_leave_the_global_rng_to_the_policy():
+    """Creating a loader's iterator draws its base seed from the loader's generator; with the entry point's patch a
+    loader without one no longer touches the global RNG."""
+    from dynagrasp_data.cache.resumable_train import use_private_loader_generators
+
+    data = torch.utils.data.TensorDataset(torch.arange(4.0))
+    torch.manual_seed(0)
+    iter(torch.utils.data.DataLoader(data))
+    drawn = torch.rand(1)
+    torch.manual_seed(0)
+    assert not torch.equal(drawn, torch.rand(1))  # the plain loader moved the global RNG on
+    init = torch.utils.data.DataLoader.__init__
+    try:
+        use_private_loader_generators()
+        use_private_loader_generators()  # idempotent
+        torch.manual_seed(0)
+        iter(torch.utils.data.DataLoader(data))
+        drawn = torch.rand(1)
+        torch.manual_seed(0)
+        assert torch.equal(drawn, torch.rand(1))
+        g = torch.Generator().manual_seed(5)  # a generator given explicitly is kept
+        assert torch.utils.data.DataLoader(data, generator=g).generator is g
+    finally:
+        torch.utils.data.DataLoader.__init__ = init
+
+
 class _FakeLerobotTrain:
     """Stands in for the lerobot-train subprocess: writes the checkpoint of step ``step`` and exits ``rc``
     (-9: killed by SIGKILL, as when a session or an OOM killer stops a multi-hour fine-tune)."""

@@ -1,6 +1,8 @@
 """Bad input over every command: exit 2, a one-line message that names the bad value, no traceback, and the
 collection root the command was pointed at left exactly as it was."""
 
+import json
+
 import pytest
 from typer.testing import CliRunner
 
@@ -21,8 +23,16 @@ def env(tmp_path_factory):
     (tmp / "empty.jsonl").write_text("")
     (tmp / "folder").mkdir()
     (tmp / "folder" / "x.txt").write_text("x")
+    # what a collection killed before its first episode leaves: the metadata of a dataset with no episodes
+    (tmp / "unborn" / "base-2" / "meta").mkdir(parents=True)
+    info = json.loads((root / "base-2" / "meta" / "info.json").read_text())
+    info.update(total_episodes=0, total_frames=0, total_tasks=0)
+    (tmp / "unborn" / "base-2" / "meta" / "info.json").write_text(json.dumps(info))
+    side = json.loads((root / "base-2" / "meta" / "dynagrasp.json").read_text())
+    (tmp / "unborn" / "base-2" / "meta" / "dynagrasp.json").write_text(json.dumps({**side, "episodes": []}))
     return {"root": str(root), "file": str(tmp / "file.txt"), "empty": str(tmp / "empty.jsonl"),
-            "folder": str(tmp / "folder"), "missing": str(tmp / "missing"), "tmp": str(tmp)}
+            "folder": str(tmp / "folder"), "missing": str(tmp / "missing"), "tmp": str(tmp),
+            "unborn": str(tmp / "unborn")}
 
 
 R = ["--root", "{root}", "--task", "base-2"]
@@ -128,6 +138,13 @@ CASES = [
     ("report empty results", ["report", "--results", "{empty}", "--out", "{tmp}/rep"], "empty.jsonl"),
     ("report out is a file", ["report", "--results", "{empty}", "--out", "{file}"], "file.txt"),
     ("probe missing run", ["probe", "--dynawm", "{missing}", "--root", "{root}", "--task", "base-2"], "missing"),
+    # a dataset whose collection stopped before its first episode (it was a TypeError traceback)
+    ("cache-frames no episodes", ["cache-frames", "--size", "16", "--root", "{unborn}", "--task", "base-2",
+                                  "--out", "{tmp}/f"], "no episodes yet"),
+    ("cache-chunks no episodes", ["cache-chunks", "--vla", "reactive", "--root", "{unborn}", "--task", "base-2",
+                                  "--out", "{tmp}/c"], "dynagrasp collect --task base-2"),
+    ("finetune-base no episodes", ["finetune-base", "--vla", "act", "--root", "{unborn}", "--task", "base-2",
+                                   "--out", "{tmp}/ft"], "no episodes yet"),
 ]
 
 
