@@ -16,8 +16,9 @@ base policy, checkpoint, K, M and step limit form a *setting*; within a setting 
 DynaWM arm over the tasks both evaluated. Tables:
 
 * Table 1 (main results): per checkpoint kind and base policy, base SR, +DynaWM SR, gain, Up/Tie/Down, for the
-  ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean per
-  checkpoint kind;
+  ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean over
+  the base policies of each checkpoint kind (a base arm paired with two DynaWM checkpoints counts once, their rates
+  averaged);
 * Table 2 (families): per family, averaged within the family and then over the base policies of Table 1, fine vs
   coarse side by side where both exist;
 * ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
@@ -285,6 +286,19 @@ def make_pairs(systems: list[System]) -> list[Pair]:
     return pairs + [p for p in controls if p.tasks]
 
 
+def by_base_arm(pairs: list[Pair]) -> list[list[Pair]]:
+    """The pairs grouped by their base arm, in order: one group per base policy run (two DynaWM checkpoints
+    evaluated against one base arm are one group)."""
+    groups: dict[int, list[Pair]] = {}
+    for p in pairs:
+        groups.setdefault(id(p.base), []).append(p)
+    return list(groups.values())
+
+
+def _mean(xs: list[Fraction]) -> Fraction:
+    return sum(xs, Fraction(0)) / len(xs)
+
+
 #: above this share of a raw base arm's steps with a half-closed gripper command, Table 1 says the gain may be the
 #: gripper decision's (DynaWM's arm executes a decision)
 PARTIAL_GRIPPER_NOTE = 0.01
@@ -375,10 +389,10 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
                          "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
                          "control": p.control})
-        mains = [p for p in group if not p.control] or group
-        if len(mains) > 1:
-            b = sum((p.b_rate for p in mains), Fraction(0)) / len(mains)
-            n = sum((p.n_rate for p in mains), Fraction(0)) / len(mains)
+        arms = by_base_arm([p for p in group if not p.control] or group)
+        if len(arms) > 1:  # the paper's mean is over base policies: a base arm with twin DynaWMs counts once
+            b = _mean([_mean([p.b_rate for p in arm]) for arm in arms])
+            n = _mean([_mean([p.n_rate for p in arm]) for arm in arms])
             rows.append(["", "**mean**", *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", ""])
             data.append({"ckpt": kind, "vla": "mean", "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
     return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrr"), data
@@ -395,16 +409,15 @@ def table_families(pairs: list[Pair]) -> tuple[str, dict]:
     for fam in FAMILIES:
         row, any_value = [fam.capitalize()], False
         for k in kinds:
-            b, n = [], []
-            for p in pairs:
-                if p.base.setting.ckpt != k:
-                    continue
-                fb, fn = family_rates(p.b_stats, p.tasks), family_rates(p.n_stats, p.tasks)
-                if fam in fb:
-                    b.append(fb[fam])
-                    n.append(fn[fam])
+            b, n = [], []  # per base arm (its twin DynaWMs averaged first): the mean is over base policies
+            for arm in by_base_arm([p for p in pairs if p.base.setting.ckpt == k]):
+                rates = [(family_rates(p.b_stats, p.tasks), family_rates(p.n_stats, p.tasks)) for p in arm]
+                rates = [(fb[fam], fn[fam]) for fb, fn in rates if fam in fb]
+                if rates:
+                    b.append(_mean([r[0] for r in rates]))
+                    n.append(_mean([r[1] for r in rates]))
             if b:
-                mb, mn = sum(b, Fraction(0)) / len(b), sum(n, Fraction(0)) / len(n)
+                mb, mn = _mean(b), _mean(n)
                 row += [fmt(mb), fmt(mn), fmt(mn - mb, sign=True)]
                 data.setdefault(fam, {})[k] = {"base_sr": pct(mb), "dynawm_sr": pct(mn), "gain": pct(mn - mb),
                                                "base_policies": len(b)}

@@ -222,3 +222,24 @@ def test_two_dynawm_checkpoints_of_one_variant_on_one_base_are_told_apart(tmp_pa
     md = build_report([tmp_path / "ab", tmp_path / "ab-raw", tmp_path / "ab-b"], plots=False).markdown
     assert "| smolvla | no-video, gripper decision | 33.33 | 66.67 |" in md
     assert "| smolvla | no-video, raw gripper | 33.33 | 0.00 |" in md
+
+
+def test_the_means_count_a_base_arm_with_twin_dynawms_once(tmp_path):
+    # act: base 1/3 with two DynaWM trainings (1/3, 3/3); reactive: base 3/3 with one DynaWM (0/3). The mean is over
+    # the two base policies: base (1/3 + 1) / 2, DynaWM ((1/3 + 1) / 2 + 0) / 2; counting rows would give base 5/9
+    write(tmp_path / "b", episodes("base-1", "base", 1, 3))
+    for name, h, wins in (("first", "c" * 64, 1), ("second", "d" * 64, 3)):
+        write(tmp_path / name, episodes("base-1", "base", wins, 3, arm="dynawm", variant="full", dyn_hash=h,
+                                        dynawm_name=name))
+    write(tmp_path / "rb", episodes("base-1", "base", 3, 3, vla="reactive"))
+    write(tmp_path / "rn", episodes("base-1", "base", 0, 3, vla="reactive", arm="dynawm", variant="full"))
+    rep = build_report([tmp_path], plots=False)
+    mean = next(r for r in rep.data["table1"] if r["vla"] == "mean")
+    assert mean["base_sr"] == pytest.approx(100 * 2 / 3) and mean["dynawm_sr"] == pytest.approx(100 * 1 / 3)
+    fam = rep.data["table2"]["base"]["coarse"]
+    assert fam["base_policies"] == 2
+    assert fam["base_sr"] == pytest.approx(100 * 2 / 3) and fam["dynawm_sr"] == pytest.approx(100 * 1 / 3)
+    # one base arm with twin DynaWMs is one base policy: no mean row
+    one = build_report([tmp_path / "b", tmp_path / "first", tmp_path / "second"], plots=False)
+    assert not any(r["vla"] == "mean" for r in one.data["table1"])
+    assert one.data["table2"]["base"]["coarse"]["base_policies"] == 1
