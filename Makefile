@@ -14,8 +14,9 @@ demo: setup
 	OUT=$(OUT) bash scripts/demo.sh
 
 ## The test suite (slow end-to-end checks included; `make test-fast` skips them), one pytest-xdist worker per core
-## (TEST_JOBS=0: one process); a test file stays on one worker, so its module fixtures are built once.
-TEST_JOBS ?= auto
+## (TEST_JOBS=0: one process); a test file stays on one worker, so its module fixtures are built once. The cores are
+## the ones this process may run on (nproc: cpusets and taskset count; OMP_NUM_THREADS, which nproc also obeys, not).
+TEST_JOBS ?= $(shell env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo auto)
 test: setup
 	$(VENV)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
