@@ -11,6 +11,10 @@ CAMERAS = ("front", "side", "wrist")
 OBS_IMAGE_PREFIX = "observation.images"
 OBS_IMAGES = {cam: f"{OBS_IMAGE_PREFIX}.{cam}" for cam in CAMERAS}
 OBS_STATE = "observation.state"
+#: privileged (the recordings do not hold it): the task target's world x, y (m) and vx, vy (m/s), as
+#: ``cache-targets`` labels it (:data:`dynagrasp_data.cache.targets.FIELDS`); a lerobot checkpoint trained with it
+#: (``scripts/diag_state_base.py``) is fed it from the simulator in evaluation
+OBS_TARGET = "observation.environment_state"
 ACTION = "action"
 
 #: 9-D state: the seven arm joint angles (rad) and the two finger slide positions (m, 0 = closed, 0.04 = open).

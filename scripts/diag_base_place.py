@@ -53,7 +53,7 @@ def main() -> None:
     cfg = LoopConfig(base_gripper="raw" if args.raw else "hysteresis")
     totals = {"episodes": 0, "lifted": 0, "goal": 0, "other": 0, "neither": 0, "success": 0}
     for task in args.tasks.split(","):
-        env = make_env(task)
+        env = make_env(task, render_images=pol.needs_images)
         spec = env.spec_task
         if spec.success.kind != "place":
             raise SystemExit(f"{task} is a {spec.success.kind} task: this diagnosis is for placing tasks")

@@ -103,6 +103,23 @@ def save_tiny_history_diffusion(out, stride: int):
                                      num_inference_steps=2, noise_scheduler_type="DDIM")
 
 
+def save_tiny_target_diffusion(out, stride: int):
+    """A randomly initialised tiny ``dynagrasp_diffusion`` on the state and the target's state, no images (two
+    observation steps ``stride`` apart, DDIM 2 steps), with hand-made normalisation stats."""
+    import numpy as np
+
+    from dynagrasp_data.testing.checkpoints import init_target_diffusion_checkpoint
+
+    def box(n, lo, hi):
+        return {"mean": np.full(n, (lo + hi) / 2, np.float32), "std": np.full(n, (hi - lo) / 4, np.float32),
+                "min": np.full(n, lo, np.float32), "max": np.full(n, hi, np.float32)}
+
+    stats = {"observation.state": box(9, -1.0, 1.0), "action": box(7, -0.02, 0.02)}
+    return init_target_diffusion_checkpoint(stats, out, n_obs_steps=2, obs_stride=stride, down_dims=(16, 32),
+                                            diffusion_step_embed_dim=16, num_inference_steps=2,
+                                            noise_scheduler_type="DDIM")
+
+
 def check_progress(events: list[dict], job: str) -> dict:
     """``events`` follow the progress protocol (:mod:`dynagrasp_data.progress`): one ``start`` of ``job`` first, one
     ``stop`` last, ``done`` never falling and never above ``total``; returns the start event."""

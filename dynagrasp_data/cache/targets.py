@@ -57,6 +57,11 @@ STORE_NAME = "target-state.zarr"
 REPLAY_TOLERANCE = 1e-4
 
 
+def target_fields(obj: dict) -> np.ndarray:
+    """(4,) float32 FIELDS of one object of the env's ``info["objects"]`` (or ``env.object_states()``)."""
+    return np.array([obj["pos"][0], obj["pos"][1], obj["linvel"][0], obj["linvel"][1]], np.float32)
+
+
 def default_targets_path(cache_dir: str | Path) -> Path:
     """Where ``cache-targets`` writes, and ``train --aux-target`` looks for, the target-state store."""
     return Path(cache_dir) / STORE_NAME
@@ -184,8 +189,7 @@ def replay_dataset(ref: DatasetRef, tolerance: float = REPLAY_TOLERANCE) -> tupl
             for t in range(n):
                 i = start + t
                 worst = max(worst, float(np.abs(obs["agent_pos"] - states[i]).max()))
-                o = info["objects"][k]
-                labels[i] = (o["pos"][0], o["pos"][1], o["linvel"][0], o["linvel"][1])
+                labels[i] = target_fields(info["objects"][k])
                 if t + 1 < n:
                     obs, _, _, _, info = env.step(actions[i])
             if worst > tolerance:

@@ -335,7 +335,7 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
                 if sparse:
                     env.render_images = wanted(env.steps + 1)  # a chunk is planned from (or reads) this observation
                 obs, _, terminated, truncated, info = env.step(a)
-                if observes and env.render_images:
+                if observes and (env.render_images or not base.needs_images):
                     base.observe(env.steps, obs)
                 executed.append(a)
                 gripper = float(np.clip(a[6], 0.0, 1.0))

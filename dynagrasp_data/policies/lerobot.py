@@ -30,25 +30,39 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data.datasets import DatasetRef, repo_id
-from dynagrasp_data.features import CAMERAS, HORIZON, OBS_IMAGES, OBS_STATE
+from dynagrasp_data.features import CAMERAS, HORIZON, OBS_IMAGES, OBS_STATE, OBS_TARGET
 from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, check_chunk, checkpoint_hash
 
 
-def lerobot_batch(obs: dict | list[dict], instruction: str) -> dict:
-    """The lerobot batch of one env observation: ``observation.images.<cam>`` float (1, 3, H, W) in [0, 1],
-    ``observation.state`` (1, 9) float32, ``task`` [instruction] — what a ``LeRobotDataset`` frame holds. A list of
-    observations (a policy's history, oldest first) stacks them: (1, T, 3, H, W) and (1, T, 9)."""
+def lerobot_batch(obs: dict | list[dict], instruction: str, images: bool = True) -> dict:
+    """The lerobot batch of one env observation: ``observation.images.<cam>`` float (1, 3, H, W) in [0, 1] (unless
+    ``images`` is off), ``observation.state`` (1, 9) float32, ``observation.environment_state`` (1, 4) where the
+    observation holds the target's state (``obs["target"]``: :func:`with_target`), ``task`` [instruction] — what a
+    ``LeRobotDataset`` frame holds. A list of observations (a policy's history, oldest first) stacks them:
+    (1, T, 3, H, W), (1, T, 9) and (1, T, 4)."""
     import torch
 
     if isinstance(obs, list):
-        one = [lerobot_batch(o, instruction) for o in obs]
-        batch = {k: torch.stack([b[k][0] for b in one])[None] for k in (*(OBS_IMAGES[c] for c in CAMERAS), OBS_STATE)}
+        one = [lerobot_batch(o, instruction, images) for o in obs]
+        batch = {k: torch.stack([b[k][0] for b in one])[None] for k in one[0] if k != "task"}
         batch["task"] = [instruction]
         return batch
-    batch = {OBS_IMAGES[c]: torch.from_numpy(obs["pixels"][c]).permute(2, 0, 1)[None].float() / 255.0 for c in CAMERAS}
+    batch = {}
+    if images:
+        batch = {OBS_IMAGES[c]: torch.from_numpy(obs["pixels"][c]).permute(2, 0, 1)[None].float() / 255.0
+                 for c in CAMERAS}
     batch[OBS_STATE] = torch.from_numpy(np.asarray(obs["agent_pos"], np.float32))[None]
+    if "target" in obs:
+        batch[OBS_TARGET] = torch.from_numpy(np.asarray(obs["target"], np.float32))[None]
     batch["task"] = [instruction]
     return batch
+
+
+def with_target(obs: dict, env) -> dict:
+    """``obs`` with ``"target"``: (4,) the task target's x, y, vx, vy now (privileged; ``cache-targets``' fields)."""
+    from dynagrasp_data.cache.targets import target_fields
+
+    return {**obs, "target": target_fields(env.object_states()[env.spec_task.targets[0]])}
 
 
 def history_frames(frame: int, offsets: tuple[int, ...]) -> list[int]:
@@ -104,9 +118,12 @@ class LeRobotPolicy:
     A checkpoint with an observation history (``n_obs_steps`` > 1: ``dynagrasp_diffusion``'s frames ``obs_stride``
     steps apart, or lerobot Diffusion's consecutive ones) reads the frames at ``frame_offsets``: caching stacks them
     from the recording (:class:`FrameSource`), evaluation from the rendered observations the loop hands to
-    :meth:`observe`."""
+    :meth:`observe`.
 
-    needs_images = True
+    A checkpoint trained on the target's state (``observation.environment_state``, privileged:
+    ``scripts/diag_state_base.py``) is fed it from the simulator in evaluation; one without image features renders
+    nothing (``needs_images`` False). Neither can be cached from the recordings, which hold no target state."""
+
     #: lerobot types whose offline ``predict_action_chunk`` takes a stacked history (B, T, ...)
     HISTORY_TYPES = ("diffusion", "dynagrasp_diffusion")
 
@@ -129,6 +146,9 @@ class LeRobotPolicy:
         #: (T,) control-step offsets of the observations a chunk reads, oldest first; (0,): the current one only
         self.frame_offsets = tuple(int(o) for o in cfg.observation_delta_indices) if n_obs != 1 else (0,)
         self._frames: dict[int, dict] = {}  # evaluation: control step -> rendered observation (the history)
+        self.needs_images = bool(cfg.image_features)
+        self.reads_target = cfg.env_state_feature is not None
+        self._env = None  # evaluation: the episode's env (a policy that reads the target's state reads it there)
         self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
         self.policy.eval()
         self.policy.requires_grad_(False)
@@ -162,17 +182,19 @@ class LeRobotPolicy:
     def reset(self, env, seed: int) -> None:
         self._torch.manual_seed(seed)
         self._frames = {}
+        self._env = env
 
     def observe(self, step: int, obs: dict) -> None:
         """A rendered observation at control step ``step`` (the reset's is 0); only the frames a later chunk reads
         are kept. The loop calls it for policies whose ``frame_offsets`` reach back (:func:`reads_history`)."""
-        self._frames[step] = obs
+        self._frames[step] = with_target(obs, self._env) if self.reads_target else obs
         for s in [s for s in self._frames if s < step + self.frame_offsets[0]]:
             del self._frames[s]
 
     def chunk(self, env, obs: dict, info: dict) -> np.ndarray:
         if self.frame_offsets == (0,):
-            return self.chunk_batch(lerobot_batch(obs, info["instruction"]))
+            obs = with_target(obs, env) if self.reads_target else obs
+            return self.chunk_batch(lerobot_batch(obs, info["instruction"], self.needs_images))
         t = int(env.steps)
         self.observe(t, obs)
         want = history_frames(t, self.frame_offsets)
@@ -180,7 +202,7 @@ class LeRobotPolicy:
         if missing:
             raise RuntimeError(f"{self.type} policy at {self.path} reads the observations of steps {want}; steps "
                                f"{missing} were not observed (the loop must render them and call observe)")
-        return self.chunk_batch(lerobot_batch([self._frames[s] for s in want], info["instruction"]))
+        return self.chunk_batch(lerobot_batch([self._frames[s] for s in want], info["instruction"], self.needs_images))
 
     def advance(self, n: int) -> None:
         pass
@@ -192,6 +214,9 @@ class LeRobotPolicy:
         when ``num_workers`` > 0); each shard is yielded as soon as its last row is done."""
         import torch
 
+        if self.reads_target:
+            raise ValueError(f"{self.type} policy at {self.path} reads the target's state (observation."
+                             "environment_state), which the recordings do not hold: it can be evaluated, not cached")
         spans = [store.shard_rows(s) for s in shards]
         if not spans:
             return

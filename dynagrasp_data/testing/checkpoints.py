@@ -8,9 +8,12 @@ from dynagrasp_data.datasets import repo_id
 from dynagrasp_data.features import ACTION
 
 
-def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: int, settings: dict) -> Path:
+def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: int, settings: dict,
+                    target: bool = False) -> Path:
     """Build lerobot policy ``kind`` ("act", "diffusion" or "dynagrasp_diffusion") with random weights on DynaGrasp's
-    features (three 256 px cameras, 9-D state, 7-D action) and save it with its pre/post-processors to ``out``."""
+    features (three 256 px cameras, 9-D state, 7-D action) and save it with its pre/post-processors to ``out``.
+    ``target``: the target's state (``observation.environment_state``, min-max normalised over the table's reach)
+    in place of the cameras."""
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
@@ -24,6 +27,18 @@ def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: 
         stats = LeRobotDatasetMetadata(repo_id(Path(stats).name), root=Path(stats)).stats
     feats = {OBS_IMAGES[c]: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)) for c in CAMERAS}
     feats[OBS_STATE] = PolicyFeature(FeatureType.STATE, (STATE_DIM,))
+    if target:
+        import numpy as np
+        from lerobot.configs.types import NormalizationMode
+
+        from dynagrasp_data.cache.targets import FIELDS
+        from dynagrasp_data.features import OBS_TARGET
+
+        feats = {OBS_STATE: feats[OBS_STATE], OBS_TARGET: PolicyFeature(FeatureType.ENV, (len(FIELDS),))}
+        reach = np.array([1.0, 1.0, 0.5, 0.5], np.float32)  # m, m, m/s, m/s
+        stats = {**stats, OBS_TARGET: {"min": -reach, "max": reach, "mean": 0 * reach, "std": reach}}
+        settings = {"normalization_mapping": {"STATE": NormalizationMode.MIN_MAX, "ENV": NormalizationMode.MIN_MAX,
+                                              "ACTION": NormalizationMode.MIN_MAX}, **settings}
     cfg = make_policy_config(kind, input_features=feats, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (7,))},
                              **{"pretrained_backbone_weights": None, "device": "cpu", **settings})
     torch.manual_seed(seed)
@@ -52,3 +67,11 @@ def init_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: i
                 "use_group_norm": True}
     kind = "dynagrasp_diffusion" if n_obs > 1 or "obs_stride" in config or "instruction_vocab" in config else "diffusion"
     return _save_untrained(kind, stats, out, seed, {**settings, **config})
+
+
+def init_target_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
+    """:func:`init_diffusion_checkpoint`'s policy on the robot state and the target's state, without images: the
+    privileged setting ``scripts/diag_state_base.py`` trains."""
+    n_obs = config.pop("n_obs_steps", 1)
+    settings = {"n_obs_steps": n_obs, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 7 - n_obs}
+    return _save_untrained("dynagrasp_diffusion", stats, out, seed, {**settings, **config}, target=True)
