@@ -11,8 +11,8 @@ CAMERAS = ("front", "side", "wrist")
 OBS_IMAGE_PREFIX = "observation.images"
 OBS_IMAGES = {cam: f"{OBS_IMAGE_PREFIX}.{cam}" for cam in CAMERAS}
 OBS_STATE = "observation.state"
-#: privileged (the recordings do not hold it): the task target's world x, y (m) and vx, vy (m/s), as
-#: ``cache-targets`` labels it (:data:`dynagrasp_data.cache.targets.FIELDS`); a lerobot checkpoint trained with it
+#: privileged (the recordings do not hold it): the task target's world x, y (m) and vx, vy (m/s) and its basket's x, y
+#: (:data:`dynagrasp_data.policies.lerobot.TASK_STATE_FIELDS`); a lerobot checkpoint trained with it
 #: (``scripts/diag_state_base.py``) is fed it from the simulator in evaluation
 OBS_TARGET = "observation.environment_state"
 ACTION = "action"

@@ -1,13 +1,15 @@
-"""Is perception the wall? The learned base's setting, trained on the target's state instead of images (issue 18).
+"""Is perception the wall? The learned base's setting, trained on the task state instead of images (issue 18).
 
-Every Diffusion base trained here from 64 px views gets 0 on Speed: it does not grasp the moving ball. This trains
+Every Diffusion base trained here from 64 px views gets 0 on Speed: it rarely grasps the moving ball. This trains
 the *same* policy (``dynagrasp_diffusion``: U-Net 64/128/256, horizon 16, 2 observation steps 10 apart, the
 instruction as a bag of words, DDIM 5, batch 16, lerobot's optimiser and schedule, the fine budget of 4.5 epochs)
-on the robot state plus the target's x, y, vx, vy (privileged: ``observation.environment_state``, labelled by
-``cache-targets``' replay), with no images. Evaluated closed loop (``dynagrasp eval --policy-path OUT/pretrained_model``;
-the simulator feeds it the target's state), it tells the two walls apart:
-- it grasps the moving ball on Speed: the policy class and the 400 demonstrations suffice, perception (a from-scratch
-  CNN at 64 px) is what fails;
+on the robot state plus the task state, with no images: the target's x, y, vx, vy (labelled by ``cache-targets``'
+replay) and the x, y of the basket it goes to (drawn at each episode's reset), ``observation.environment_state``
+(:data:`~dynagrasp_data.policies.lerobot.TASK_STATE_FIELDS`; privileged: what perfect perception would give).
+Evaluated closed loop (``dynagrasp eval --policy-path OUT/pretrained_model``; the simulator feeds it the task state),
+it tells the two walls apart:
+- it grasps and places the moving ball on Speed: the policy class and the 400 demonstrations suffice, perception (a
+  from-scratch CNN at 64 px) is what fails;
 - it does not: the data or the policy class is the wall, and no visual change would fix it.
 
 Without a ResNet or video decoding a step costs milliseconds, so the loop is written here over arrays held in
@@ -32,9 +34,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dynagrasp_data.cache.targets import FIELDS, TargetsConfig, TargetStore, run_cache_targets
-from dynagrasp_data.datasets import dataset_refs, repo_id
+from dynagrasp_data.cache.targets import TargetsConfig, TargetStore, run_cache_targets
+from dynagrasp_data.datasets import dataset_refs, episode_seeds, repo_id
 from dynagrasp_data.features import ACTION, ACTION_DIM, OBS_STATE, OBS_TARGET, STATE_DIM
+from dynagrasp_data.policies.lerobot import TASK_STATE_FIELDS, goal_basket_xy
+from dynagrasp_data.sim.env import make_env
 from dynagrasp_data.sim.tasks import select_tasks
 
 HORIZON, N_ACTION, N_OBS, STRIDE = 16, 10, 2, 10  # finetune-base's Diffusion setting (scripts/learned_base.sh)
@@ -42,7 +46,7 @@ DROP = HORIZON - N_ACTION - N_OBS + 1  # frames at each episode's end lerobot-tr
 
 
 def load(root: Path, tasks: list[str], cache: Path, workers: int) -> dict:
-    """Every frame of the datasets: state (N, 9), target (N, 4), action (N, 7), instruction, episode bounds."""
+    """Every frame of the datasets: state (N, 9), task state (N, 6), action (N, 7), instruction, episode bounds."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     run_cache_targets(TargetsConfig(root=root, tasks=tasks, out=cache, workers=workers))
@@ -57,7 +61,13 @@ def load(root: Path, tasks: list[str], cache: Path, workers: int) -> dict:
         words = {int(i): t for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"], strict=True)}
         state.append(s.astype(np.float32))
         action.append(a.astype(np.float32))
-        target.append(store.read(r.name))
+        env = make_env(r.name, render_images=False)
+        baskets = []
+        for seed, length in zip(episode_seeds(Path(r.root)), r.episode_lengths, strict=True):
+            env.reset(seed=seed)
+            baskets.append(np.repeat(goal_basket_xy(env)[None], length, axis=0))
+        env.close()
+        target.append(np.concatenate([store.read(r.name), np.concatenate(baskets)], axis=1))
         text += [words[int(i)] for i in table["task_index"]]
         for length in r.episode_lengths:
             start += [n] * length
@@ -86,7 +96,7 @@ def batch_of(data: dict, idx: np.ndarray) -> dict:
     act = np.clip(want, start, end - 1)
     return {
         OBS_STATE: torch.from_numpy(data["state"][obs]),  # (B, 2, 9)
-        OBS_TARGET: torch.from_numpy(data["target"][obs]),  # (B, 2, 4)
+        OBS_TARGET: torch.from_numpy(data["target"][obs]),  # (B, 2, 6)
         ACTION: torch.from_numpy(data["action"][act]),  # (B, 16, 7)
         "action_is_pad": torch.from_numpy((want < start) | (want >= end)),  # (B, 16)
         "task": list(data["text"][idx]),
@@ -101,7 +111,7 @@ def make_policy(vocab: list[str], data_stats: dict):
 
     cfg = DynagraspDiffusionConfig(
         input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
-                        OBS_TARGET: PolicyFeature(FeatureType.ENV, (len(FIELDS),))},
+                        OBS_TARGET: PolicyFeature(FeatureType.ENV, (len(TASK_STATE_FIELDS),))},
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
         n_obs_steps=N_OBS, obs_stride=STRIDE, horizon=HORIZON, n_action_steps=N_ACTION, drop_n_last_frames=DROP,
         down_dims=(64, 128, 256), noise_scheduler_type="DDIM", num_inference_steps=5, instruction_vocab=vocab,

@@ -36,10 +36,10 @@ from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, check_
 
 def lerobot_batch(obs: dict | list[dict], instruction: str, images: bool = True) -> dict:
     """The lerobot batch of one env observation: ``observation.images.<cam>`` float (1, 3, H, W) in [0, 1] (unless
-    ``images`` is off), ``observation.state`` (1, 9) float32, ``observation.environment_state`` (1, 4) where the
-    observation holds the target's state (``obs["target"]``: :func:`with_target`), ``task`` [instruction] — what a
+    ``images`` is off), ``observation.state`` (1, 9) float32, ``observation.environment_state`` (1, 6) where the
+    observation holds the task state (``obs["target"]``: :func:`with_target`), ``task`` [instruction] — what a
     ``LeRobotDataset`` frame holds. A list of observations (a policy's history, oldest first) stacks them:
-    (1, T, 3, H, W), (1, T, 9) and (1, T, 4)."""
+    (1, T, 3, H, W), (1, T, 9) and (1, T, 6)."""
     import torch
 
     if isinstance(obs, list):
@@ -58,11 +58,26 @@ def lerobot_batch(obs: dict | list[dict], instruction: str, images: bool = True)
     return batch
 
 
+#: the privileged task state a checkpoint trained on ``observation.environment_state`` reads: the target's x, y (m)
+#: and vx, vy (m/s) (``cache-targets``' fields) and the centre x, y (m) of the basket it goes to (0, 0 in a lift task)
+TASK_STATE_FIELDS = ("x", "y", "vx", "vy", "basket_x", "basket_y")
+
+
+def goal_basket_xy(env) -> np.ndarray:
+    """(2,) float32 the world x, y of the basket the task's first goal puts its target in; (0, 0) in a lift task (the
+    baskets are fixed for an episode: their slots are drawn at reset)."""
+    rule = env.spec_task.success
+    if rule.kind != "place":
+        return np.zeros(2, np.float32)
+    return env.data.xpos[env.ids.basket_bodies[rule.goals[0].basket]][:2].astype(np.float32)
+
+
 def with_target(obs: dict, env) -> dict:
-    """``obs`` with ``"target"``: (4,) the task target's x, y, vx, vy now (privileged; ``cache-targets``' fields)."""
+    """``obs`` with ``"target"``: (6,) :data:`TASK_STATE_FIELDS` now (privileged, from the simulator)."""
     from dynagrasp_data.cache.targets import target_fields
 
-    return {**obs, "target": target_fields(env.object_states()[env.spec_task.targets[0]])}
+    target = target_fields(env.object_states()[env.spec_task.targets[0]])
+    return {**obs, "target": np.concatenate([target, goal_basket_xy(env)])}
 
 
 def history_frames(frame: int, offsets: tuple[int, ...]) -> list[int]:
@@ -120,9 +135,10 @@ class LeRobotPolicy:
     from the recording (:class:`FrameSource`), evaluation from the rendered observations the loop hands to
     :meth:`observe`.
 
-    A checkpoint trained on the target's state (``observation.environment_state``, privileged:
-    ``scripts/diag_state_base.py``) is fed it from the simulator in evaluation; one without image features renders
-    nothing (``needs_images`` False). Neither can be cached from the recordings, which hold no target state."""
+    A checkpoint trained on the task state (``observation.environment_state``: the target's position and velocity
+    and its basket's position, :data:`TASK_STATE_FIELDS`; privileged: ``scripts/diag_state_base.py``) is fed it from
+    the simulator in evaluation; one without image features renders nothing (``needs_images`` False). Neither can be
+    cached from the recordings, which hold no task state."""
 
     #: lerobot types whose offline ``predict_action_chunk`` takes a stacked history (B, T, ...)
     HISTORY_TYPES = ("diffusion", "dynagrasp_diffusion")

@@ -12,7 +12,7 @@ def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: 
                     target: bool = False) -> Path:
     """Build lerobot policy ``kind`` ("act", "diffusion" or "dynagrasp_diffusion") with random weights on DynaGrasp's
     features (three 256 px cameras, 9-D state, 7-D action) and save it with its pre/post-processors to ``out``.
-    ``target``: the target's state (``observation.environment_state``, min-max normalised over the table's reach)
+    ``target``: the task state (``observation.environment_state``, min-max normalised over the table's reach)
     in place of the cameras."""
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -31,11 +31,11 @@ def _save_untrained(kind: str, stats: str | Path | dict, out: str | Path, seed: 
         import numpy as np
         from lerobot.configs.types import NormalizationMode
 
-        from dynagrasp_data.cache.targets import FIELDS
         from dynagrasp_data.features import OBS_TARGET
+        from dynagrasp_data.policies.lerobot import TASK_STATE_FIELDS
 
-        feats = {OBS_STATE: feats[OBS_STATE], OBS_TARGET: PolicyFeature(FeatureType.ENV, (len(FIELDS),))}
-        reach = np.array([1.0, 1.0, 0.5, 0.5], np.float32)  # m, m, m/s, m/s
+        feats = {OBS_STATE: feats[OBS_STATE], OBS_TARGET: PolicyFeature(FeatureType.ENV, (len(TASK_STATE_FIELDS),))}
+        reach = np.array([1.0, 1.0, 0.5, 0.5, 1.0, 1.0], np.float32)  # m, m, m/s, m/s, m, m
         stats = {**stats, OBS_TARGET: {"min": -reach, "max": reach, "mean": 0 * reach, "std": reach}}
         settings = {"normalization_mapping": {"STATE": NormalizationMode.MIN_MAX, "ENV": NormalizationMode.MIN_MAX,
                                               "ACTION": NormalizationMode.MIN_MAX}, **settings}

@@ -268,9 +268,10 @@ def test_a_base_with_a_history_is_shown_the_frames_it_reads_and_only_those_are_r
 
 def test_a_base_on_the_target_state_reads_it_at_the_frames_of_its_history_and_renders_nothing(env_cache, tmp_path,
                                                                                               monkeypatch):
-    """A lerobot checkpoint trained on the target's state (``observation.environment_state``, no images;
+    """A lerobot checkpoint trained on the task state (``observation.environment_state``, no images;
     ``scripts/diag_state_base.py``): every chunk is fed the target's x, y, vx, vy at the steps its history reads
-    (3 back and now), taken from the simulator, and no view is rendered. It cannot be cached from recordings."""
+    (3 back and now) and its basket's x, y, taken from the simulator, and no view is rendered. It cannot be cached
+    from recordings."""
     from dynagrasp_data.cache.targets import target_fields
     from dynagrasp_data.features import OBS_TARGET
     from dynagrasp_data.policies import resolve_policy
@@ -279,16 +280,22 @@ def test_a_base_on_the_target_state_reads_it_at_the_frames_of_its_history_and_re
     assert base.frame_offsets == (-3, 0) and not base.needs_images and base.reads_target
     env = env_cache("speed-2", render_images=False, max_steps=23)
     fed, seen = [], []
+    goal = env.spec_task.success.goals[0].basket
+
+    def follow(obs, info):
+        target = target_fields(info["objects"][env.spec_task.targets[0]])
+        seen.append(np.concatenate([target, info["baskets"][goal]["pos"][:2]]).astype(np.float32))
+
     chunk_batch = base.chunk_batch
     monkeypatch.setattr(base, "chunk_batch", lambda b, seed=None: fed.append(b[OBS_TARGET][0].numpy()) or chunk_batch(b))
     monkeypatch.setattr(type(env), "render_camera", lambda self, cam: pytest.fail("rendered a view"))
-    out = run_episode(env, base, SEED, LoopConfig(n_action_steps=4),
-                      on_frame=lambda obs, info: seen.append(target_fields(info["objects"][env.spec_task.targets[0]])))
+    out = run_episode(env, base, SEED, LoopConfig(n_action_steps=4), on_frame=follow)
     assert out.chunks == len(fed) == 6 and out.steps == 23
     for k, batch in enumerate(fed):  # planned at steps 0, 4, ..., 20
         t = 4 * k
         np.testing.assert_array_equal(batch, np.stack([seen[max(0, t - 3)], seen[t]]))
     assert np.abs(np.diff(np.stack(seen)[:, :2], axis=0)).max() > 0  # the ball moves: the frames differ
+    assert np.abs(np.stack(seen)[:, 4:]).min() > 0  # a placing task: its basket's centre, not the lift tasks' 0, 0
     with pytest.raises(ValueError, match="environment_state"):
         next(base.cache_shards([], None, [0], batch_size=1, num_workers=0, on_rows=lambda n: None))
 
