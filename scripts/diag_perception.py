@@ -149,7 +149,25 @@ def train(args) -> None:
         tmp.replace(ckpt)
     torch.save({"model": net.state_dict(), "mean": mean, "std": std, "s_mean": s_mean, "s_std": s_std,
                 "size": int(frames.shape[-1])}, args.out / "perception.pt")
-    (args.out / "perception.json").write_text(json.dumps({"epochs": args.epochs, "held_out_mm": held_out_error().tolist()}))
+    # the velocity the evaluation feeds: the finite difference of the perceived position over LAG steps
+    net.eval()
+    with torch.no_grad():
+        pred = np.concatenate([net(*batch(val_idx[a:a + 256])[:2]).numpy() for a in range(0, len(val_idx), 256)])
+    pred = pred * std + mean
+    at = {int(f): k for k, f in enumerate(val_idx)}
+    pairs = [(at[f], at[f - LAG]) for f in val_idx if f - LAG in at and data["start"][f] <= f - LAG]
+    now, before = np.array(pairs).T
+    fd = (pred[now, :2] - pred[before, :2]) * 30.0 / LAG
+    true_v = data["target"][val_idx[now], 2:4]
+    v_err = np.hypot(*(fd - true_v).T)
+    speed = np.hypot(*true_v.T)
+    report = {"epochs": args.epochs, "held_out_mm": held_out_error().tolist(),
+              "velocity_err_mm_s": [float(np.median(v_err) * 1e3), float(np.percentile(v_err, 90) * 1e3)],
+              "true_speed_mm_s": [float(np.median(speed) * 1e3), float(np.percentile(speed, 90) * 1e3)]}
+    print(f"held out: finite-difference velocity error {report['velocity_err_mm_s'][0]:.0f} mm/s median, "
+          f"{report['velocity_err_mm_s'][1]:.0f} 90th percentile; the target's speed {report['true_speed_mm_s'][0]:.0f} "
+          f"mm/s median", flush=True)
+    (args.out / "perception.json").write_text(json.dumps(report, indent=2))
 
 
 class PerceivedStateBase:
