@@ -42,7 +42,8 @@ def finetune_base(
     torch_threads: int = typer.Option(None, "--torch-threads", help="lerobot-train's torch threads (default: one per "
                                       "core; 1 when other jobs share the cores)"),
     resize: int = typer.Option(None, "--resize", help="Diffusion: input resolution in px (e.g. 96; the policy resizes "
-                                                       "its 256 px views, recorded in the checkpoint)"),
+                                                       "its 256 px views, recorded in the checkpoint); perceived: the "
+                                                       "perception net's (default 96)"),
     down_dims: str = typer.Option(None, "--down-dims", help="Diffusion: U-Net widths, e.g. 128,256,512"),
     sampler: str = typer.Option(None, "--sampler", help="Diffusion: ddpm or ddim at inference (recorded in the "
                                 "checkpoint; ddim with --inference-steps 10 is ~6x cheaper a chunk than ddpm's 100)"),
@@ -60,6 +61,8 @@ def finetune_base(
                                    "every N steps (--env.type=dynagrasp; 0: never)"),
     eval_episodes: int = typer.Option(2, "--eval-episodes", help="episodes per task of those evaluations"),
     eval_max_steps: int = typer.Option(None, "--eval-max-steps", help="their episode length (default: the task's)"),
+    perception_epochs: int = typer.Option(None, "--perception-epochs", help="perceived: the perception net's epochs "
+                                          "(default 8 at the fine budget, 1 at coarse)"),
     overwrite: bool = typer.Option(False, "--overwrite"),
 ) -> None:
     """Fine-tune a base policy with lerobot's training pipeline (paper budgets: coarse 0.5 epoch, fine 2-5)."""
@@ -78,7 +81,8 @@ def finetune_base(
                              num_workers=num_workers, torch_threads=torch_threads, resize=resize, down_dims=dims,
                              sampler=sampler, inference_steps=inference_steps, obs_steps=obs_steps,
                              obs_stride=obs_stride, instruction=instruction, lr=lr, eval_every=eval_every,
-                             eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
+                             eval_episodes=eval_episodes, eval_max_steps=eval_max_steps,
+                             perception_epochs=perception_epochs)
         path = run_finetune(cfg, log=console.print)
     except (UnknownNameError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None

@@ -13,7 +13,8 @@ OBS_IMAGES = {cam: f"{OBS_IMAGE_PREFIX}.{cam}" for cam in CAMERAS}
 OBS_STATE = "observation.state"
 #: privileged (the recordings do not hold it): the task target's world x, y (m) and vx, vy (m/s) and its basket's x, y
 #: (:data:`dynagrasp_data.policies.lerobot.TASK_STATE_FIELDS`); a lerobot checkpoint trained with it
-#: (``scripts/diag_state_base.py``) is fed it from the simulator in evaluation
+#: (the ``perceived`` base's state policy, :mod:`dynagrasp_data.cache.perceived`) is fed it from the simulator in
+#: evaluation
 OBS_TARGET = "observation.environment_state"
 ACTION = "action"
 

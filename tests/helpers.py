@@ -120,6 +120,21 @@ def save_tiny_target_diffusion(out, stride: int):
                                             noise_scheduler_type="DDIM")
 
 
+def save_tiny_perceived(out, lag: int, size: int = 32):
+    """An untrained ``perceived`` checkpoint: :func:`save_tiny_target_diffusion`'s state policy (observations ``lag``
+    steps apart) and a randomly initialised small perception net at ``size`` px."""
+    import torch
+
+    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception, PerceptionNet
+
+    path = save_tiny_target_diffusion(out, lag)
+    torch.manual_seed(0)
+    config = {"format": PERCEPTION_FORMAT, "size": size, "keypoints": 4, "width": 8, "lag": lag,
+              "mean": [0.5, 0.0, 0.5, 0.2], "std": [0.1] * 4, "state_mean": [0.0] * 9, "state_std": [1.0] * 9}
+    Perception(PerceptionNet(keypoints=4, width=8), config).save(path)
+    return path
+
+
 def check_progress(events: list[dict], job: str) -> dict:
     """``events`` follow the progress protocol (:mod:`dynagrasp_data.progress`): one ``start`` of ``job`` first, one
     ``stop`` last, ``done`` never falling and never above ``total``; returns the start event."""

@@ -96,6 +96,8 @@ class FinetuneConfig:
     eval_every: int = 0
     eval_episodes: int = 2
     eval_max_steps: int | None = None  # episode length of those evaluations (None: each task's own)
+    #: ``perceived``: the perception net's epochs (None: 8 at the fine budget, the same fraction of it at others)
+    perception_epochs: int | None = None
 
     def __post_init__(self) -> None:
         spec = POLICIES.get(self.vla)
@@ -128,11 +130,18 @@ class FinetuneConfig:
         check_device(self.device)
         if self.policy_path is not None:
             check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
-        for name in ("resize", "down_dims", "sampler", "inference_steps", "obs_steps", "obs_stride"):
+        for name in ("resize", "down_dims", "sampler", "inference_steps", "obs_steps", "obs_stride", "perception_epochs"):
             if getattr(self, name) is not None and name not in spec.cost_knobs:
                 have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
                 raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r} in lerobot 0.6.1; "
                                  f"policies that take it: {', '.join(have)}")
+        if self.perception_epochs is not None and self.perception_epochs < 1:
+            raise ValueError(f"--perception-epochs must be >= 1, got {self.perception_epochs}")
+        if spec.trainer is not None:
+            for name in ("init_from", "imagenet_backbone", "instruction", "lr", "eval_every", "extra_args"):
+                if getattr(self, name):
+                    raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r}: finetune-base "
+                                     "trains it with dynagrasp's own loop, in a fixed setting (cache/perceived.py)")
         if self.instruction and not spec.history_type:
             have = [n for n in POLICIES.names() if POLICIES.get(n).history_type]
             raise ValueError(f"--instruction is not an option of {self.vla!r} (policies that read no language and "
@@ -382,6 +391,9 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         record.update({"vla": cfg.vla, "ckpt": cfg.ckpt, "hash": checkpoint_hash(model_dir)})
         write_json(dest / "training_record.json", record)
         return model_dir
+    spec = POLICIES.get(cfg.vla)
+    if spec.trainer is not None:  # a policy dynagrasp trains itself (perceived)
+        return spec.trainer(cfg, dest, log)
 
     tasks = cfg.tasks or select_tasks("all")
     refs = dataset_refs(cfg.root, tasks)

@@ -5,6 +5,8 @@
 =========================  ===============================================================  ======================
 smolvla, xvla, pi0, pi05,  a frozen lerobot checkpoint per ``fine`` / ``coarse``            :mod:`.lerobot`
 act, diffusion
+perceived                  a perception net (views -> target and basket positions) in      :mod:`.perceived`
+                           front of a Diffusion policy on the task state, both learned
 reactive                   privileged diagnostic: the target's current position (coarse:    :mod:`.reactive`
                            1 cm observation noise)
 expert                     the scripted expert's next H actions (evaluation only)           :mod:`.expert`
@@ -19,7 +21,7 @@ and registering its spec; importing this package registers the built-in ones.
 
 # isort: off
 # importing the policy modules registers the built-in policies, in this order (the CLI's and the reports' order)
-from dynagrasp_data.policies import lerobot, reactive, expert, uniform  # noqa: F401
+from dynagrasp_data.policies import lerobot, perceived, reactive, expert, uniform  # noqa: F401
 # isort: on
 from dynagrasp_data.policies.base import (
     CHECKPOINT_KINDS,

@@ -95,6 +95,9 @@ class PolicySpec:
     #: lerobot type trained instead when ``--obs-steps`` / ``--obs-stride`` ask for an observation history (its
     #: ``n_obs_steps`` frames ``obs_stride`` control steps apart); None: the policy sees one frame
     history_type: str | None = None
+    #: trains the checkpoint instead of lerobot-train: trainer(cfg: FinetuneConfig, dest: Path, log) -> its
+    #: pretrained_model directory (a module-level callable); None: ``lerobot-train`` with the fields above
+    trainer: Callable[..., Path] | None = None
     note: str = ""
 
     def setting(self, ckpt: str) -> Any:

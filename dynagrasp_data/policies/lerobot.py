@@ -136,9 +136,10 @@ class LeRobotPolicy:
     :meth:`observe`.
 
     A checkpoint trained on the task state (``observation.environment_state``: the target's position and velocity
-    and its basket's position, :data:`TASK_STATE_FIELDS`; privileged: ``scripts/diag_state_base.py``) is fed it from
-    the simulator in evaluation; one without image features renders nothing (``needs_images`` False). Neither can be
-    cached from the recordings, which hold no task state."""
+    and its basket's position, :data:`TASK_STATE_FIELDS`; privileged: the state policy of the ``perceived`` base,
+    :mod:`dynagrasp_data.cache.perceived`) is fed it from the simulator in evaluation; one without image features
+    renders nothing (``needs_images`` False). Neither can be cached from the recordings, which hold no task state
+    (the ``perceived`` base, :mod:`.perceived`, feeds the same policy a state perceived from the views instead)."""
 
     #: lerobot types whose offline ``predict_action_chunk`` takes a stacked history (B, T, ...)
     HISTORY_TYPES = ("diffusion", "dynagrasp_diffusion")
@@ -228,40 +229,50 @@ class LeRobotPolicy:
                      on_rows: Callable[[int], None]) -> Iterator[tuple[int, np.ndarray]]:
         """The recorded frames of ``shards`` through :meth:`chunk_batch` with one loader (decoding overlaps compute
         when ``num_workers`` > 0); each shard is yielded as soon as its last row is done."""
-        import torch
-
         if self.reads_target:
             raise ValueError(f"{self.type} policy at {self.path} reads the target's state (observation."
                              "environment_state), which the recordings do not hold: it can be evaluated, not cached")
-        spans = [store.shard_rows(s) for s in shards]
-        if not spans:
-            return
-        index = np.concatenate([store.index(slice(lo, hi)) for lo, hi in spans])
-        # batches never cross a shard boundary: each starts at its shard's start + k * batch_size whichever shards are
-        # pending, so the seed below (the batch's first row) is the same in a clean, a resumed and a multi-rank run
-        batches, pos = [], 0
-        for lo, hi in spans:
-            batches += [list(range(pos + a, pos + min(a + batch_size, hi - lo))) for a in range(0, hi - lo, batch_size)]
-            pos += hi - lo
-        loader = torch.utils.data.DataLoader(
-            FrameSource(refs, index, self.frame_offsets), batch_sampler=batches, num_workers=num_workers,
-            multiprocessing_context="spawn" if num_workers else None,
-        )
-        rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
-        pending: list[np.ndarray] = []
-        have = k = offset = 0
-        for batch in loader:
-            # seeded by the batch's first row (see above): a resumed or multi-rank run draws a single run's noise
-            chunks = self.chunk_batch(batch, seed=int(rows[offset]))
-            offset += len(chunks)
-            pending.append(chunks)
-            have += len(chunks)
-            on_rows(len(chunks))
-            while k < len(shards) and have >= spans[k][1] - spans[k][0]:
-                done = np.concatenate(pending)
-                n = spans[k][1] - spans[k][0]
-                yield shards[k], done[:n]
-                pending, have, k = [done[n:]], have - n, k + 1
+        yield from iter_shard_chunks(refs, store, shards, self.frame_offsets, self.chunk_batch, batch_size=batch_size,
+                                     num_workers=num_workers, on_rows=on_rows)
+
+
+def iter_shard_chunks(refs: list[DatasetRef], store, shards: list[int], offsets: tuple[int, ...],
+                      chunk_fn: Callable[[dict, int], np.ndarray], *, batch_size: int, num_workers: int,
+                      on_rows: Callable[[int], None]) -> Iterator[tuple[int, np.ndarray]]:
+    """(shard, its chunks (rows, H, 7)) for each of ``shards``: the recorded frames at ``offsets`` of every row
+    (:class:`FrameSource`) through ``chunk_fn(batch, seed)`` with one loader (decoding overlaps compute when
+    ``num_workers`` > 0); each shard is yielded as soon as its last row is done."""
+    import torch
+
+    spans = [store.shard_rows(s) for s in shards]
+    if not spans:
+        return
+    index = np.concatenate([store.index(slice(lo, hi)) for lo, hi in spans])
+    # batches never cross a shard boundary: each starts at its shard's start + k * batch_size whichever shards are
+    # pending, so the seed below (the batch's first row) is the same in a clean, a resumed and a multi-rank run
+    batches, pos = [], 0
+    for lo, hi in spans:
+        batches += [list(range(pos + a, pos + min(a + batch_size, hi - lo))) for a in range(0, hi - lo, batch_size)]
+        pos += hi - lo
+    loader = torch.utils.data.DataLoader(
+        FrameSource(refs, index, offsets), batch_sampler=batches, num_workers=num_workers,
+        multiprocessing_context="spawn" if num_workers else None,
+    )
+    rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
+    pending: list[np.ndarray] = []
+    have = k = offset = 0
+    for batch in loader:
+        # seeded by the batch's first row (see above): a resumed or multi-rank run draws a single run's noise
+        chunks = chunk_fn(batch, int(rows[offset]))
+        offset += len(chunks)
+        pending.append(chunks)
+        have += len(chunks)
+        on_rows(len(chunks))
+        while k < len(shards) and have >= spans[k][1] - spans[k][0]:
+            done = np.concatenate(pending)
+            n = spans[k][1] - spans[k][0]
+            yield shards[k], done[:n]
+            pending, have, k = [done[n:]], have - n, k + 1
 
 
 # ---------------------------------------------------------------------------------------------- the registry

@@ -71,7 +71,7 @@ def init_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: i
 
 def init_target_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, seed: int = 0, **config) -> Path:
     """:func:`init_diffusion_checkpoint`'s policy on the robot state and the target's state, without images: the
-    privileged setting ``scripts/diag_state_base.py`` trains."""
+    setting of the ``perceived`` base's state policy (:mod:`dynagrasp_data.cache.perceived`)."""
     n_obs = config.pop("n_obs_steps", 1)
     settings = {"n_obs_steps": n_obs, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 7 - n_obs}
     return _save_untrained("dynagrasp_diffusion", stats, out, seed, {**settings, **config}, target=True)

@@ -19,7 +19,13 @@ from dynagrasp_data.policies.expert import ExpertPolicy
 from dynagrasp_data.policies.lerobot import lerobot_batch
 from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.policies.uniform import RandomPolicy
-from tests.helpers import save_tiny_act, save_tiny_dynawm, save_tiny_history_diffusion, save_tiny_target_diffusion
+from tests.helpers import (
+    save_tiny_act,
+    save_tiny_dynawm,
+    save_tiny_history_diffusion,
+    save_tiny_perceived,
+    save_tiny_target_diffusion,
+)
 
 SEED = 1_000_000
 
@@ -268,8 +274,8 @@ def test_a_base_with_a_history_is_shown_the_frames_it_reads_and_only_those_are_r
 
 def test_a_base_on_the_target_state_reads_it_at_the_frames_of_its_history_and_renders_nothing(env_cache, tmp_path,
                                                                                               monkeypatch):
-    """A lerobot checkpoint trained on the task state (``observation.environment_state``, no images;
-    ``scripts/diag_state_base.py``): every chunk is fed the target's x, y, vx, vy at the steps its history reads
+    """A lerobot checkpoint trained on the task state (``observation.environment_state``, no images; the state
+    policy of the ``perceived`` base): every chunk is fed the target's x, y, vx, vy at the steps its history reads
     (3 back and now) and its basket's x, y, taken from the simulator, and no view is rendered. It cannot be cached
     from recordings."""
     from dynagrasp_data.cache.targets import target_fields
@@ -298,6 +304,29 @@ def test_a_base_on_the_target_state_reads_it_at_the_frames_of_its_history_and_re
     assert np.abs(np.stack(seen)[:, 4:]).min() > 0  # a placing task: its basket's centre, not the lift tasks' 0, 0
     with pytest.raises(ValueError, match="environment_state"):
         next(base.cache_shards([], None, [0], batch_size=1, num_workers=0, on_rows=lambda n: None))
+
+
+def test_a_perceived_base_sees_only_the_views_of_its_history_and_perceives_each_once(env_cache, tmp_path,
+                                                                                  monkeypatch):
+    """The ``perceived`` base (perception net + state policy, lag 3): the loop renders and shows it the steps t - 6,
+    t - 3 and t of every chunk; each shown step is perceived once, from its views, and the simulator's task state is
+    never read."""
+    from dynagrasp_data.policies import resolve_policy
+    from dynagrasp_data.policies.perceived import Perception
+
+    base = resolve_policy("perceived", "fine", policy_path=save_tiny_perceived(tmp_path / "p", 3)).build()
+    env = env_cache("speed-2", max_steps=23)
+    perceived = []
+    call = Perception.__call__
+    monkeypatch.setattr(Perception, "__call__", lambda self, v, s: perceived.append(int(env.steps)) or call(self, v, s))
+    monkeypatch.setattr("dynagrasp_data.policies.lerobot.with_target", lambda *a: pytest.fail("read the task state"))
+    out = run_episode(env, base, SEED, LoopConfig(n_action_steps=4))
+    assert out.chunks == 6 and out.steps == 23
+    reads = {max(0, t + o) for t in range(0, 23, 4) for o in (-6, -3, 0)}  # what the 6 chunks read
+    assert set(perceived) >= reads and len(set(perceived)) == len(perceived)  # each once
+    # rendered: the steps 0, 3 or 6 before a multiple of 4 (planned_frames), 17 of the 23, not all
+    assert perceived == [t for t in range(23) if t % 4 in (0, 1, 2)]
+    assert base.needs_images
 
 
 def test_lerobot_batch_layout():

@@ -333,7 +333,7 @@ def test_every_registered_lerobot_policy_type_imports():
 
     from dynagrasp_data.policies import POLICIES
 
-    types = [POLICIES.get(n).lerobot_type for n in POLICIES.names() if POLICIES.get(n).weights]
+    types = [POLICIES.get(n).lerobot_type for n in POLICIES.names() if POLICIES.get(n).weights and not POLICIES.get(n).trainer]
     assert {"act", "diffusion", "smolvla", "pi0", "pi05", "xvla"} <= set(types)
     for t in types:
         assert get_policy_class(t).name == t  # ImportError here: a missing extra in pyproject.toml

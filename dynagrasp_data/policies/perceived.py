@@ -1,0 +1,238 @@
+"""``perceived``: a learned, vision-only base in two parts, a perception net in front of a state policy (issue 18).
+
+End to end, a from-scratch Diffusion Policy on 64-96 px views trained on these cores rarely grasps the moving ball
+(docs/results.md, sessions 19-26). The same policy class handed the task state (the target's position and velocity
+and its basket's position) succeeds on Speed: perception is the wall, and it can be learned on its own, with direct
+supervision, in a fraction of the time. This base is the two learned parts together; at inference it reads only what
+a deployed policy reads, the three views and the robot state:
+
+1. :class:`PerceptionNet` reads the three views (resized to ``size`` px) and the robot state and regresses the
+   target's x, y and its basket's x, y (:data:`PERCEIVED`, metres). It is trained on the recordings with the labels
+   ``cache-targets`` extracts and the episodes' basket slots (privileged in training only, as a simulator's labels
+   are).
+2. The state policy, a lerobot ``dynagrasp_diffusion`` checkpoint trained on the robot state plus the task state
+   (``observation.environment_state``, :data:`~dynagrasp_data.policies.lerobot.TASK_STATE_FIELDS`) with 2
+   observation steps ``lag`` control steps apart, is fed the *perceived* task state: the positions at t - lag and t,
+   the velocities as finite differences over ``lag`` steps (so the net runs at t - 2 lag, t - lag and t).
+
+Checkpoint layout (``checkpoints/perceived/<fine|coarse>/pretrained_model/``, made by ``dynagrasp finetune-base
+--vla perceived``, :mod:`dynagrasp_data.cache.perceived`): the state policy's lerobot files (``config.json``,
+``model.safetensors``, the processors) plus ``perception.safetensors`` (the net's weights) and ``perception.json``
+(:data:`PERCEPTION_FORMAT`: its architecture, input size, lag and the standardisation of its inputs and outputs).
+The checkpoint hash covers both parts.
+
+Caching reads the recorded frames t - 2 lag, t - lag and t (clamped to the episode, as lerobot's delta indices are)
+through the same per-frame code evaluation runs on the rendered ones, so ``cache-chunks`` and DynaWM take this base
+like any other.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from dynagrasp_data.features import CAMERAS, OBS_IMAGES, OBS_STATE, OBS_TARGET, STATE_DIM
+from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec
+from dynagrasp_data.policies.lerobot import TASK_STATE_FIELDS, LeRobotPolicy, history_frames, iter_shard_chunks
+
+#: of :data:`TASK_STATE_FIELDS`, what the perception net regresses (the rest, vx and vy, are finite differences)
+PERCEIVED = ("x", "y", "basket_x", "basket_y")
+PERCEIVED_INDEX = [TASK_STATE_FIELDS.index(f) for f in PERCEIVED]
+PERCEPTION_WEIGHTS = "perception.safetensors"
+PERCEPTION_CONFIG = "perception.json"
+PERCEPTION_FORMAT = "dynagrasp-perception/1"
+CONTROL_HZ = 30.0
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, K, H, W) -> (B, K, 2): the expected x, y in [-1, 1] of each channel's softmax over the image."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, k, h, w = x.shape
+        p = torch.softmax(x.flatten(2), dim=-1).view(b, k, h, w)
+        ys = torch.linspace(-1, 1, h, device=x.device)
+        xs = torch.linspace(-1, 1, w, device=x.device)
+        return torch.stack([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], dim=-1)
+
+
+class PerceptionNet(nn.Module):
+    """(B, V, 3, S, S) uint8 views + (B, 9) standardised state -> (B, 4) standardised :data:`PERCEIVED`.
+
+    One trunk shared by the views (4 convolutions, GroupNorm, ``keypoints`` spatial-softmax keypoints a view), an MLP
+    over the V x K x 2 keypoint coordinates and the state."""
+
+    def __init__(self, keypoints: int = 32, width: int = 32, views: int = len(CAMERAS)):
+        super().__init__()
+
+        def block(i, o, k, s):
+            return [nn.Conv2d(i, o, k, s, k // 2), nn.GroupNorm(8, o), nn.ReLU()]
+
+        # at 96 px: 5x5/2 -> 48 px, 3x3 -> 48, 3x3/2 -> 24, 3x3 -> 24, then one keypoint map a channel
+        self.trunk = nn.Sequential(*block(3, 16, 5, 2), *block(16, width, 3, 1), *block(width, width, 3, 2),
+                                   *block(width, width, 3, 1), nn.Conv2d(width, keypoints, 1), SpatialSoftmax())
+        self.views = views
+        self.head = nn.Sequential(nn.Linear(views * keypoints * 2 + STATE_DIM, 256), nn.ReLU(),
+                                  nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, len(PERCEIVED)))
+
+    def forward(self, views: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        b = views.shape[0]
+        x = views.flatten(0, 1).float() / 255.0  # (B * V, 3, S, S)
+        kp = self.trunk(x).reshape(b, -1)  # (B, V * K * 2)
+        return self.head(torch.cat([kp, state], dim=-1))  # (B, 4)
+
+
+class Perception:
+    """A trained :class:`PerceptionNet` with its input size and standardisation: views + state -> metres."""
+
+    def __init__(self, net: PerceptionNet, config: dict):
+        self.net = net.eval().requires_grad_(False)
+        self.config = config
+        self.size = int(config["size"])
+        self.lag = int(config["lag"])
+        self._mean, self._std = (np.asarray(config[k], np.float32) for k in ("mean", "std"))
+        self._s_mean, self._s_std = (np.asarray(config[k], np.float32) for k in ("state_mean", "state_std"))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Perception:
+        """From a ``perceived`` checkpoint directory (``perception.json`` + ``perception.safetensors``)."""
+        from safetensors.torch import load_file
+
+        p = Path(path)
+        if not (p / PERCEPTION_CONFIG).is_file() or not (p / PERCEPTION_WEIGHTS).is_file():
+            raise FileNotFoundError(f"{p} is not a perceived checkpoint: it lacks {PERCEPTION_CONFIG} or "
+                                    f"{PERCEPTION_WEIGHTS} (make one with `dynagrasp finetune-base --vla perceived`)")
+        config = json.loads((p / PERCEPTION_CONFIG).read_text())
+        if config.get("format") != PERCEPTION_FORMAT:
+            raise ValueError(f"{p / PERCEPTION_CONFIG}: format {config.get('format')!r}, expected {PERCEPTION_FORMAT!r}")
+        net = PerceptionNet(keypoints=int(config["keypoints"]), width=int(config["width"]))
+        net.load_state_dict(load_file(str(p / PERCEPTION_WEIGHTS)))
+        return cls(net, config)
+
+    def save(self, path: str | Path) -> None:
+        from safetensors.torch import save_file
+
+        p = Path(path)
+        save_file({k: v.contiguous() for k, v in self.net.state_dict().items()}, str(p / PERCEPTION_WEIGHTS))
+        (p / PERCEPTION_CONFIG).write_text(json.dumps(self.config, indent=2))
+
+    def standardise_state(self, state: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(((np.asarray(state, np.float32) - self._s_mean) / self._s_std).astype(np.float32))
+
+    def __call__(self, views: torch.Tensor, state: np.ndarray) -> np.ndarray:
+        """(N, V, 3, H, W) uint8 views at any resolution + (N, 9) state -> (N, 4) :data:`PERCEIVED` in metres."""
+        from dynagrasp_data.model.video import resize_uint8
+
+        n = views.shape[0]
+        small = resize_uint8(views.flatten(0, 1), self.size).view(n, views.shape[1], 3, self.size, self.size)
+        with torch.inference_mode():
+            out = self.net(small, self.standardise_state(state)).numpy()
+        return out * self._std + self._mean
+
+
+def task_state(now: np.ndarray, before: np.ndarray, lag: int) -> np.ndarray:
+    """(..., 6) :data:`TASK_STATE_FIELDS` from the perceived positions (..., 4) at t and t - lag: x, y, the finite
+    difference velocity over ``lag`` control steps, the basket's x, y."""
+    v = (now[..., :2] - before[..., :2]) * CONTROL_HZ / lag
+    return np.concatenate([now[..., :2], v, now[..., 2:]], axis=-1).astype(np.float32)
+
+
+class PerceivedStateBase:
+    """The ``perceived`` base (see the module docstring): :class:`Perception` at t - 2 lag, t - lag and t, the
+    frozen state policy on what it perceives. Nothing privileged is read."""
+
+    type = "perceived"
+    needs_images = True
+
+    def __init__(self, path: str | Path, device: str = "cpu"):
+        self.path = str(path)
+        self.perception = Perception.load(path)
+        self.policy = LeRobotPolicy(path, device=device)
+        lag = self.perception.lag
+        if not self.policy.reads_target or self.policy.needs_images or self.policy.frame_offsets != (-lag, 0):
+            raise ValueError(f"{path}: the state policy must read the state and the task state (no views) at t - {lag} "
+                             f"and t; it reads offsets {self.policy.frame_offsets}, views {self.policy.needs_images}")
+        self.frame_offsets = (-2 * lag, -lag, 0)
+        self.hash = self.policy.hash  # over the whole directory: both parts
+        self._pos: dict[int, np.ndarray] = {}  # evaluation: control step -> perceived positions (4,)
+        self._state: dict[int, np.ndarray] = {}  # evaluation: control step -> robot state (9,)
+
+    @classmethod
+    def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> PerceivedStateBase:
+        return cls(ref.path, device=device)
+
+    def chunks(self, positions: np.ndarray, states: np.ndarray, tasks: list[str], seed: int | None = None) -> np.ndarray:
+        """(B, 3, 4) perceived positions and (B, 3, 9) states at t - 2 lag, t - lag, t -> (B, H, 7) chunks."""
+        lag = self.perception.lag
+        target = np.stack([task_state(positions[:, 1], positions[:, 0], lag),
+                           task_state(positions[:, 2], positions[:, 1], lag)], axis=1)  # (B, 2, 6)
+        batch = {OBS_STATE: torch.from_numpy(np.ascontiguousarray(states[:, 1:], np.float32)),  # (B, 2, 9)
+                 OBS_TARGET: torch.from_numpy(target), "task": list(tasks)}
+        return self.policy.chunk_batch(batch, seed=seed)
+
+    # ------------------------------------------------------------------------------------------- evaluation
+    def reset(self, env, seed: int) -> None:
+        self.policy.reset(env, seed)  # seeds the sampler's noise from the episode's seed
+        self._pos, self._state = {}, {}
+
+    def observe(self, step: int, obs: dict) -> None:
+        """A rendered observation at control step ``step``: perceived once, kept while a later chunk reads it."""
+        if step not in self._pos:
+            views = torch.stack([torch.from_numpy(obs["pixels"][c]).permute(2, 0, 1) for c in CAMERAS])[None]
+            state = np.asarray(obs["agent_pos"], np.float32)
+            self._pos[step] = self.perception(views, state[None])[0]
+            self._state[step] = state
+        for s in [s for s in self._pos if s < step + self.frame_offsets[0]]:
+            del self._pos[s], self._state[s]
+
+    def chunk(self, env, obs: dict, info: dict) -> np.ndarray:
+        t = int(env.steps)
+        self.observe(t, obs)
+        want = history_frames(t, self.frame_offsets)
+        missing = [s for s in want if s not in self._pos]
+        if missing:
+            raise RuntimeError(f"perceived policy at {self.path} reads the observations of steps {want}; steps "
+                               f"{missing} were not observed (the loop must render them and call observe)")
+        pos = np.stack([self._pos[s] for s in want])[None]  # (1, 3, 4)
+        states = np.stack([self._state[s] for s in want])[None]  # (1, 3, 9)
+        return self.chunks(pos, states, [info["instruction"]])
+
+    def advance(self, n: int) -> None:
+        pass
+
+    # ------------------------------------------------------------------------------------------- caching
+    def cache_shards(self, refs: list, store, shards: list[int], *, batch_size: int, num_workers: int,
+                     on_rows: Callable[[int], None]) -> Iterator[tuple[int, np.ndarray]]:
+        """The recorded frames t - 2 lag, t - lag, t of every row through the code evaluation runs (the views back
+        to uint8, resized as rendered ones are), seeded per batch as lerobot checkpoints are."""
+
+        def chunk_fn(batch: dict, seed: int) -> np.ndarray:
+            views = torch.stack([batch[OBS_IMAGES[c]] for c in CAMERAS], dim=2)  # (B, 3 frames, V, 3, H, W) in [0, 1]
+            b, t = views.shape[:2]
+            u8 = (views * 255.0).round().clamp(0, 255).to(torch.uint8).flatten(0, 1)  # (B * 3, V, 3, H, W)
+            states = batch[OBS_STATE].numpy()  # (B, 3, 9)
+            pos = self.perception(u8, states.reshape(b * t, -1)).reshape(b, t, -1)  # (B, 3, 4)
+            return self.chunks(pos, states, batch["task"], seed=seed)
+
+        yield from iter_shard_chunks(refs, store, shards, self.frame_offsets, chunk_fn, batch_size=batch_size,
+                                     num_workers=num_workers, on_rows=on_rows)
+
+
+def train(cfg, dest: Path, log=print) -> Path:
+    """``finetune-base --vla perceived``: both parts (:func:`dynagrasp_data.cache.perceived.run_perceived_finetune`)."""
+    from dynagrasp_data.cache.perceived import run_perceived_finetune
+
+    return run_perceived_finetune(cfg, dest, log)
+
+
+POLICIES.add("perceived", PolicySpec(
+    "perceived", "perception net (views -> target and basket positions) + Diffusion state policy, both from scratch",
+    PerceivedStateBase.from_ref, weights=True, fine_epochs=4.5, extra="diffusion", trainer=train,
+    cost_knobs={"resize": "the perception net's input in px (default 96)",
+                "perception_epochs": "the perception net's epochs (default 8 at the fine budget, 1 at coarse)"},
+    note="trained by dynagrasp's own loop (cache/perceived.py), not lerobot-train",
+))

@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Issue 18's learned, vision-only base in two parts (`--vla perceived`: a perception net in front of a Diffusion
+# policy on the task state; dynagrasp_data/policies/perceived.py), end to end on Base + Speed, stage by stage:
+#   collect 50 demos per task -> finetune-base --vla perceived (targets, state policy, 96 px frames, perception net)
+#   -> validation check (10 per task, gripper as a decision: the setting was chosen there in session 26)
+#   -> the base alone on evaluation seeds, latency 0, 50 per task: gripper as a decision, then raw (the paper's arm)
+#   -> its chunks cached -> DynaWM (the recipe of scripts/learned_base.sh) -> base vs base + DynaWM at every latency
+#   -> report.
+# Every stage resumes (finetune-base from its stage's last checkpoint, eval from its episodes.jsonl, cache-chunks from
+# its last shard); a finished stage costs seconds. Run it again after an interruption.
+# Cost on the 2-core CPU machine, measured (session 27): see docs/results.md.
+# Settings (environment variables): W=outputs/perceived CKPT=fine|coarse EPISODES=50 LATENCIES="0 3" WORKERS=(cores)
+#   NICE=10 STOP_AFTER_BASE=0 (1: stop after the base's evaluations)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+W=${W:-outputs/perceived}
+CKPT=${CKPT:-fine}
+EPISODES=${EPISODES:-50}
+LATENCIES=${LATENCIES:-"0 3"}
+WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
+NICE=${NICE:-10}
+STOP_AFTER_BASE=${STOP_AFTER_BASE:-0}
+TASKS=base,speed
+NAME=perceived-$CKPT
+[ -x .venv/bin/dynagrasp ] || scripts/setup.sh
+dg() { nice -n "$NICE" .venv/bin/dynagrasp "$@"; }
+stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
+ckpts="$W/checkpoints"
+res="$W/results"
+
+stage "collect 50 demonstrations per task of $TASKS"
+dg collect --task "$TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
+if [ ! -f "$ckpts/perceived/$CKPT/training_record.json" ]; then
+  stage "finetune-base perceived ($CKPT budget) -> $ckpts"
+  dg finetune-base --vla perceived --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --batch-size 16 --out "$ckpts"
+fi
+evalb() { dg eval --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
+stage "validation check: 10 per task, latency 0, gripper as a decision"
+evalb --split val --episodes 10 --latency-steps 0 --base-gripper hysteresis --out "$W/results-val/$NAME-basegrip-K0"
+stage "the base alone, latency 0, evaluation seeds: gripper as a decision, then raw (the paper's base arm)"
+evalb --episodes "$EPISODES" --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
+evalb --episodes "$EPISODES" --latency-steps 0 --out "$res/$NAME-K0"
+[ "$STOP_AFTER_BASE" = 1 ] && { stage "stopped after the base (STOP_AFTER_BASE=1)"; exit 0; }
+
+stage "cache-chunks -> $W/caches-$NAME"
+dg cache-chunks --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
+  --out "$W/caches-$NAME" --batch-size 16 --num-workers 1
+stage "cache-frames 128 px (DynaWM's training reads them instead of decoding video)"
+dg cache-frames --size 128 --root "$W/data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS"
+run="$W/runs/d$NAME"
+stage "train DynaWM (cpu, direct-start, 1,500 of 4,500 steps x 32) -> $run"
+resume=""
+if [ -f "$run/run.json" ] && [ -f "$run/checkpoints/last/training_state.pt" ]; then
+  resume=--resume
+elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
+  rm -rf "$run"  # killed before its first checkpoint: nothing in it to keep
+fi
+if [ ! -d "$run/checkpoints/step-0001500" ]; then
+  dg train --vla perceived --ckpt "$CKPT" --root "$W/data" --task "$TASKS" \
+    --cache "$W/caches-$NAME/perceived-$CKPT.zarr" --frames "$W/caches/frames-128px.zarr" --size cpu \
+    --variant direct-start --frame-stride 3 --steps 4500 \
+    --stop-after 1500 --batch-size 32 --lr 3e-4 --warmup-steps 200 --val-every 750 --val-samples 512 \
+    --save-every 750 --keep-checkpoints 6 --num-workers 0 --torch-threads 1 --out "$run" ${resume:+"$resume"}
+fi
+for K in $LATENCIES; do
+  stage "base + DynaWM vs the base, both with the gripper decision, latency $K"
+  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --out "$res/d$NAME-K$K"
+  [ "$K" = 0 ] || evalb --episodes "$EPISODES" --latency-steps "$K" --base-gripper hysteresis \
+    --out "$res/$NAME-basegrip-K$K"
+done
+dg report --results "$res" --out "$W/report-$NAME"
+stage "done: $W/report-$NAME/report.md"
