@@ -13,7 +13,8 @@ from dynagrasp_data.registry import UnknownNameError
 
 
 def test_registry_holds_the_papers_vlas_and_cpu_baselines():
-    assert POLICIES.names() == ["smolvla", "xvla", "pi0", "pi05", "act", "diffusion", "reactive", "expert", "random"]
+    assert POLICIES.names() == ["smolvla", "xvla", "pi0", "pi05", "act", "diffusion", "perceived", "reactive", "expert",
+                               "random"]
     assert POLICIES.get("smolvla").base_checkpoint == "lerobot/smolvla_base"
     assert POLICIES.get("pi0").fine_epochs == pytest.approx(2.5)
     assert POLICIES.get("act").coarse_epochs == pytest.approx(0.5)
