@@ -125,11 +125,20 @@ class FinetuneConfig:
         if self.eval_every < 0 or self.eval_episodes < 1 or (self.eval_max_steps is not None and self.eval_max_steps < 1):
             raise ValueError(f"--eval-every must be >= 0, --eval-episodes and --eval-max-steps >= 1; got "
                              f"{self.eval_every}, {self.eval_episodes}, {self.eval_max_steps}")
+        if spec.trainer is not None and self.device != "cpu":
+            raise ValueError(f"--device {self.device}: finetune-base trains {self.vla!r} on the CPU only (its loops "
+                             "take minutes there); evaluate it on any device")
         from dynagrasp_data.devices import check_device
 
         check_device(self.device)
         if self.policy_path is not None:
-            check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
+            src = check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
+            if self.vla == "perceived":
+                from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG, PERCEPTION_WEIGHTS
+
+                if not isinstance(src, Path) or not all((src / f).is_file() for f in (PERCEPTION_CONFIG, PERCEPTION_WEIGHTS)):
+                    raise ValueError(f"--policy-path {self.policy_path} is not a perceived checkpoint: a local directory "
+                                     f"with {PERCEPTION_CONFIG} and {PERCEPTION_WEIGHTS} beside the state policy's files")
         for name in ("resize", "down_dims", "sampler", "inference_steps", "obs_steps", "obs_stride", "perception_epochs"):
             if getattr(self, name) is not None and name not in spec.cost_knobs:
                 have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
@@ -138,7 +147,8 @@ class FinetuneConfig:
         if self.perception_epochs is not None and self.perception_epochs < 1:
             raise ValueError(f"--perception-epochs must be >= 1, got {self.perception_epochs}")
         if spec.trainer is not None:
-            for name in ("init_from", "imagenet_backbone", "instruction", "lr", "eval_every", "extra_args"):
+            for name in ("init_from", "imagenet_backbone", "instruction", "lr", "eval_every", "extra_args",
+                         "num_workers", "keep_checkpoints"):
                 if getattr(self, name):
                     raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r}: finetune-base "
                                      "trains it with dynagrasp's own loop, in a fixed setting (cache/perceived.py)")

@@ -31,7 +31,8 @@ Run directory (``checkpoints/perceived/<ckpt>/run/``)::
     setting.json                 the datasets (fingerprints) and the setting a rerun must share
     targets/target-state.zarr    cache-targets
     state/train_state.pt         the state policy's resume point; state/pretrained_model/ its lerobot checkpoint
-    frames/frames-<S>px.zarr     cache-frames (deleted once the model is assembled: ~10 KB a frame at 96 px)
+    frames/frames-<S>px.zarr     cache-frames (deleted once the net is trained; 83 KB a frame at 96 px,
+                                 held in memory while it trains: 4.0 GB for Base + Speed)
     perception/train_state.pt    the perception net's resume point (per epoch)
 """
 
@@ -420,6 +421,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
               "epochs": steps * cfg.batch_size / frames, "budget_epochs": cfg.budget_epochs, "frames": frames,
               "datasets": [r.to_json() for r in refs], "device": "cpu", "state_policy": state,
               "perception": done["record"], "stage_wall_s": {**wall, **done["wall"]},
+              "perception_threads": threads,  # a rerun at another count may round its reductions differently
               "wall_time_s_this_invocation": round(time.time() - t0, 1), "last_loss": state["last_loss"],
               "hash": checkpoint_hash(model_dir), "init_from": None}
     write_json(dest / "training_record.json", record)

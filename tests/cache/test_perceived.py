@@ -92,6 +92,21 @@ def test_what_it_does_not_take_is_refused_in_one_line(tmp_path):
                        ({"perception_epochs": 0}, "--perception-epochs must be >= 1")):
         with pytest.raises(ValueError, match=match):
             FinetuneConfig(vla="perceived", ckpt="fine", out=tmp_path, **bad)
+    for bad, match in (({"num_workers": 2}, "--num-workers is not an option"), ({"device": "cuda"}, "on the CPU only")):
+        with pytest.raises(ValueError, match=match):
+            FinetuneConfig(vla="perceived", ckpt="fine", out=tmp_path, **bad)
+    from tests.helpers import save_tiny_perceived, save_tiny_target_diffusion
+
+    with pytest.raises(ValueError, match="is not a perceived checkpoint"):
+        FinetuneConfig(vla="perceived", ckpt="fine", out=tmp_path, policy_path=str(save_tiny_target_diffusion(
+            tmp_path / "s", 10)))
+    with pytest.raises(ValueError, match="is not a perceived checkpoint"):
+        FinetuneConfig(vla="perceived", ckpt="fine", out=tmp_path, policy_path="someone/a-diffusion-policy")
+    registered = run_finetune(FinetuneConfig(vla="perceived", ckpt="fine", out=tmp_path / "r", policy_path=str(
+        save_tiny_perceived(tmp_path / "p", 10))))
+    assert (registered / "perception.json").is_file()  # registered whole, and built by name
+    assert resolve_policy("perceived", "fine", checkpoint_root=tmp_path / "r").build().frame_offsets == (-20, -10, 0)
+
     with pytest.raises(ValueError, match="--perception-epochs is not an option of 'diffusion'"):
         FinetuneConfig(vla="diffusion", ckpt="fine", out=tmp_path, perception_epochs=2)
     from dynagrasp_data.cache.perceived import perception_epochs
