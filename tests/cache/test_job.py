@@ -114,27 +114,25 @@ def test_coarse_noise_is_a_function_of_the_row_not_of_the_process(tiny_root, tmp
 def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path, vla, ckpt):
     """2 torchrun ranks write a store equal byte for byte to one process's: also where each row's chunk is random
     (the reactive coarse noise, Diffusion's sampling noise), which is seeded per row / per batch, never per rank."""
-    env = {**os.environ, "MUJOCO_GL": "egl"}
+    # a network's float sums are bitwise equal only at equal thread counts (at 2 threads Diffusion's chunks differ
+    # by <= 5e-7; the noise itself is the same), and a process sizes its OpenMP pool at its start: both runs are
+    # fresh processes at 1 thread, whatever this worker's count (torchrun sets 1 only where none is set)
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
     tasks = TASKS
-    extra, kw = [], {}
+    extra = []
     if vla == "diffusion":
-        path = str(_tiny_diffusion(tiny_root / "base-2", tmp_path / "ckpt"))
-        extra, kw = ["--policy-path", path, "--batch-size", "24"], {"policy_path": path, "batch_size": 24}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
-           "-m", "cli.main", "cache-chunks", "--vla", vla, "--ckpt", ckpt, "--root", str(tiny_root),
-           "--task", ",".join(tasks), "--out", str(tmp_path / "dist"), "--rows-per-shard", "128", *extra]
+        extra = ["--policy-path", str(_tiny_diffusion(tiny_root / "base-2", tmp_path / "ckpt")), "--batch-size", "24"]
+    args = ["-m", "cli.main", "cache-chunks", "--vla", vla, "--ckpt", ckpt, "--root", str(tiny_root), "--task",
+            ",".join(tasks), "--rows-per-shard", "128", *extra]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517", *args,
+           "--out", str(tmp_path / "dist")]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     dist = ChunkStore.open(tmp_path / "dist" / f"{vla}-{ckpt}.zarr")
-    # torchrun gives each rank OMP_NUM_THREADS=1; a network's float sums are bitwise equal only at equal thread counts
-    # (at 2 threads Diffusion's chunks differ from the ranks' by <= 3e-7, the noise itself is the same)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        one = ChunkStore.open(run_cache(CacheConfig(vla=vla, ckpt=ckpt, root=tiny_root, tasks=tasks,
-                                                    out=tmp_path / "one", rows_per_shard=128, **kw)).store)
-    finally:
-        torch.set_num_threads(threads)
+    solo = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "one")], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert solo.returncode == 0, solo.stdout[-2000:] + solo.stderr[-2000:]
+    one = ChunkStore.open(tmp_path / "one" / f"{vla}-{ckpt}.zarr")
     assert dist.complete and dist.num_shards >= 3
     np.testing.assert_array_equal(dist.read(slice(None)), one.read(slice(None)))
 
