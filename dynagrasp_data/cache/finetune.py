@@ -134,11 +134,9 @@ class FinetuneConfig:
         if self.policy_path is not None:
             src = check_policy_path(self.policy_path)  # a local pretrained model or a well-formed hub id
             if self.vla == "perceived":
-                from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG, PERCEPTION_WEIGHTS
+                from dynagrasp_data.policies.perceived import check_perceived_dir
 
-                if not isinstance(src, Path) or not all((src / f).is_file() for f in (PERCEPTION_CONFIG, PERCEPTION_WEIGHTS)):
-                    raise ValueError(f"--policy-path {self.policy_path} is not a perceived checkpoint: a local directory "
-                                     f"with {PERCEPTION_CONFIG} and {PERCEPTION_WEIGHTS} beside the state policy's files")
+                check_perceived_dir(src, self.policy_path, "--policy-path")
         for name in ("resize", "down_dims", "sampler", "inference_steps", "obs_steps", "obs_stride", "perception_epochs"):
             if getattr(self, name) is not None and name not in spec.cost_knobs:
                 have = [n for n in POLICIES.names() if name in POLICIES.get(n).cost_knobs]
@@ -147,8 +145,8 @@ class FinetuneConfig:
         if self.perception_epochs is not None and self.perception_epochs < 1:
             raise ValueError(f"--perception-epochs must be >= 1, got {self.perception_epochs}")
         if spec.trainer is not None:
-            for name in ("init_from", "imagenet_backbone", "instruction", "lr", "eval_every", "extra_args",
-                         "num_workers", "keep_checkpoints"):
+            for name in ("imagenet_backbone", "instruction", "lr", "eval_every", "extra_args", "num_workers",
+                         "keep_checkpoints"):
                 if getattr(self, name):
                     raise ValueError(f"--{name.replace('_', '-')} is not an option of {self.vla!r}: finetune-base "
                                      "trains it with dynagrasp's own loop, in a fixed setting (cache/perceived.py)")
@@ -157,7 +155,13 @@ class FinetuneConfig:
             raise ValueError(f"--instruction is not an option of {self.vla!r} (policies that read no language and "
                              f"that finetune-base conditions on it: {', '.join(have)})")
         self.init_vocab: list[str] | None = None  # an --init-from checkpoint's instruction vocabulary, if it has one
-        if self.init_from is not None:
+        if self.init_from is not None and spec.trainer is not None:
+            if self.policy_path is not None:
+                raise ValueError("--init-from trains from a checkpoint and --policy-path registers one: pass only one")
+            from dynagrasp_data.cache.perceived import take_init
+
+            take_init(self)  # its words and input size; refuses a checkpoint of another setting
+        elif self.init_from is not None:
             self._take_init_architecture(spec)
         if self.resize is not None and not 16 <= self.resize <= 256:
             raise ValueError(f"--resize must be in [16, 256] px (the views are 256 px), got {self.resize}")

@@ -8,10 +8,14 @@ arrays held in memory costs milliseconds a step where lerobot-train would decode
    each episode's basket x, y comes from its reset (the slots are drawn from the episode's seed).
 2. **state policy**: lerobot's ``dynagrasp_diffusion`` class in the CPU setting of the learned base
    (:data:`STATE_POLICY`: U-Net 64/128/256, horizon 16, 2 observation steps ``lag`` apart, the instruction as a bag of
-   words, DDIM 5) on the robot state plus the true task state (``observation.environment_state``), with lerobot's
+   words, DDIM 5) on the robot state plus the true task state (``observation.environment_state``; trained on the
+   finite-difference velocity the base computes at inference instead, :func:`finite_velocity`, it did worse on
+   validation: docs/results.md, session 28), with lerobot's
    optimiser, schedule and processors, sampled as lerobot-train samples (every frame but each episode's last
    ``drop_n_last_frames``, shuffled per epoch, windows clamped to the episode, actions past its end padded). The step
-   budget is the checkpoint kind's epochs (fine 4.5, coarse 0.5) of ``--batch-size``.
+   budget is the checkpoint kind's epochs (fine 4.5, coarse 0.5) of ``--batch-size``. The checkpoint keeps the
+   moving average of its weights (:data:`EMA`, Diffusion Policy's). ``--init-from`` a ``perceived`` checkpoint
+   starts both parts from its weights (:func:`take_init`).
 3. **frames**: ``cache-frames --size S`` (default 96 px) of the three views, decoded once.
 4. **perception**: :class:`~dynagrasp_data.policies.perceived.PerceptionNet` regresses the target's and the basket's
    x, y from the cached views and the robot state (MSE on standardised outputs, AdamW, one-cycle, batch 64).
@@ -30,7 +34,8 @@ Run directory (``checkpoints/perceived/<ckpt>/run/``)::
 
     setting.json                 the datasets (fingerprints) and the setting a rerun must share
     targets/target-state.zarr    cache-targets
-    state/train_state.pt         the state policy's resume point; state/pretrained_model/ its lerobot checkpoint
+    state/train_state.pt         the state policy's resume point (its weights and their average);
+                                 state/pretrained_model/ its lerobot checkpoint (the average)
     frames/frames-<S>px.zarr     cache-frames (deleted once the net is trained; 83 KB a frame at 96 px,
                                  held in memory while it trains: 4.0 GB for Base + Speed)
     perception/train_state.pt    the perception net's resume point (per epoch)
@@ -54,9 +59,12 @@ from dynagrasp_data.features import ACTION, ACTION_DIM, OBS_STATE, OBS_TARGET, S
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies.perceived import (
     PERCEIVED_INDEX,
+    PERCEPTION_CONFIG,
     PERCEPTION_FORMAT,
+    PERCEPTION_WEIGHTS,
     Perception,
     PerceptionNet,
+    check_perceived_dir,
     task_state,
 )
 
@@ -65,6 +73,9 @@ STATE_POLICY = {"horizon": 16, "n_action_steps": 10, "n_obs_steps": 2, "obs_stri
                 "noise_scheduler_type": "DDIM", "num_inference_steps": 5}
 DROP = STATE_POLICY["horizon"] - STATE_POLICY["n_action_steps"] - STATE_POLICY["n_obs_steps"] + 1
 STATE_SEED = 1000  # lerobot-train's default seed
+#: the exponential moving average of the state policy's weights that the checkpoint keeps (Diffusion Policy's, Chi et
+#: al. 2023; lerobot's port has none): decay 1 - (1 + step) ^ -power, at most max_decay
+EMA = {"power": 0.75, "max_decay": 0.9999}
 PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0}
 FINE_PERCEPTION_EPOCHS = 8
 HELD_OUT = 5  # episodes per dataset the perception net does not train on (its reported error)
@@ -126,6 +137,15 @@ def _stats(data: dict) -> dict:
     return {OBS_STATE: one(data["state"]), OBS_TARGET: one(data["target"]), ACTION: one(data["action"])}
 
 
+def finite_velocity(target: np.ndarray, start: np.ndarray, lag: int) -> np.ndarray:
+    """(N, 6) task-state table with vx, vy replaced by what the base computes from its perceived positions: the
+    finite difference of x, y over ``lag`` frames, the earlier frame clamped to the episode's first
+    (:func:`~dynagrasp_data.policies.perceived.task_state`, with evaluation's :func:`history_frames` clamp)."""
+    before = np.maximum(np.arange(len(target)) - lag, start)  # (N,)
+    pos = target[:, PERCEIVED_INDEX]  # (N, 4) x, y, basket x, y
+    return task_state(pos, pos[before], lag)
+
+
 def state_batch(data: dict, idx: np.ndarray) -> dict:
     """lerobot-train's sample at frames ``idx``: observations at t - stride, t and actions t - 1 .. t + 14, clamped
     to the episode; ``action_is_pad`` where a step lies past its end (or before its start)."""
@@ -141,6 +161,12 @@ def state_batch(data: dict, idx: np.ndarray) -> dict:
         "action_is_pad": torch.from_numpy((want < start) | (want >= end)),  # (B, 16)
         "task": list(data["text"][idx]),
     }
+
+
+def ema_decay(step: int) -> float:
+    """The weight of the average so far after optimiser step ``step`` (0-based): 0 at the first, rising to
+    :data:`EMA`'s max_decay (0.9992 by step 13,000)."""
+    return min(EMA["max_decay"], 1.0 - (1.0 + step) ** -EMA["power"])
 
 
 def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu"):
@@ -167,9 +193,10 @@ def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu"):
 
 
 def train_state_policy(data: dict, vocab: list[str], out: Path, steps: int, batch_size: int, save_every: int,
-                       log=print) -> dict:
-    """Train the state policy for ``steps`` steps into ``out/pretrained_model`` (resuming ``out/train_state.pt``);
-    returns what the training record keeps of it."""
+                       log=print, init: Path | None = None) -> dict:
+    """Train the state policy for ``steps`` steps into ``out/pretrained_model`` (resuming ``out/train_state.pt``),
+    its weights started from the ``init`` checkpoint's (normalised by this data's statistics, as lerobot-train's
+    ``--policy.path`` does); returns what the training record keeps of it."""
     model = out / "pretrained_model"
     record_file = out / "record.json"
     if record_file.is_file() and (model / "model.safetensors").is_file():
@@ -181,12 +208,18 @@ def train_state_policy(data: dict, vocab: list[str], out: Path, steps: int, batc
         raise ValueError(f"the episodes are too short to train the state policy (each needs more than {DROP} frames)")
     torch.manual_seed(STATE_SEED)
     cfg, policy, pre, post = make_state_policy(vocab, _stats(data))
+    if init is not None:
+        from safetensors.torch import load_model
+
+        load_model(policy, str(init / "model.safetensors"))  # strict: the same architecture and words
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     scheduler = cfg.get_scheduler_preset().build(optimizer, steps)
     ckpt, step, spent = out / "train_state.pt", 0, 0.0
+    ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}  # the average the checkpoint keeps
     if ckpt.is_file():
         saved = torch.load(ckpt, weights_only=False)
         policy.load_state_dict(saved["model"])
+        ema = saved["ema"]
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
         torch.set_rng_state(saved["rng"])
@@ -205,6 +238,13 @@ def train_state_policy(data: dict, vocab: list[str], out: Path, steps: int, batc
         optimizer.step()
         optimizer.zero_grad()
         scheduler.step()
+        with torch.no_grad():
+            decay = ema_decay(step)
+            for k, v in policy.state_dict().items():
+                if v.is_floating_point():
+                    ema[k].mul_(decay).add_(v, alpha=1.0 - decay)
+                else:
+                    ema[k].copy_(v)
         step += 1
         losses.append(loss.item())
         if step % 200 == 0 or step == steps:
@@ -212,18 +252,19 @@ def train_state_policy(data: dict, vocab: list[str], out: Path, steps: int, batc
             log(f"state policy: step {step}/{steps} loss {np.mean(losses[-200:]):.4f} ({rate * 1e3:.0f} ms/step)")
         if step % save_every == 0 or step == steps:
             tmp = ckpt.with_suffix(".tmp")
-            torch.save({"model": policy.state_dict(), "optimizer": optimizer.state_dict(),
+            torch.save({"model": policy.state_dict(), "ema": ema, "optimizer": optimizer.state_dict(),
                         "scheduler": scheduler.state_dict(), "rng": torch.get_rng_state(), "step": step,
                         "last_loss": float(np.mean(losses[-200:])) if losses else None,
                         "seconds": spent + time.perf_counter() - t0}, tmp)
             tmp.replace(ckpt)
     final = torch.load(ckpt, weights_only=False)
+    policy.load_state_dict(final["ema"])  # the checkpoint is the average (train_state.pt keeps the last weights too)
     policy.save_pretrained(model)
     pre.save_pretrained(model)
     post.save_pretrained(model)
     record = {"steps": steps, "batch_size": batch_size, "epochs": steps * batch_size / frames,
               "last_loss": final["last_loss"], "wall_time_s": round(final.get("seconds", 0.0), 1),
-              "setting": {k: list(v) if isinstance(v, tuple) else v for k, v in STATE_POLICY.items()}}
+              "setting": {k: list(v) if isinstance(v, tuple) else v for k, v in STATE_POLICY.items()}, "ema": EMA}
     write_json(record_file, record)
     return record
 
@@ -241,9 +282,10 @@ def held_out_frames(refs: list[DatasetRef]) -> np.ndarray:
 
 
 def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out: Path, epochs: int,
-                     log=print) -> tuple[Perception, dict]:
+                     log=print, init: Path | None = None) -> tuple[Perception, dict]:
     """Train the perception net ``epochs`` epochs on the cached views (resuming ``out/train_state.pt`` at its last
-    epoch); returns it and what the training record keeps of it (the held-out errors after every epoch)."""
+    epoch), its weights started from the ``init`` checkpoint's (standardised by this data, as the state policy is
+    normalised); returns it and what the training record keeps of it (the held-out errors after every epoch)."""
     from dynagrasp_data.cache.frames import FrameStore
 
     store = FrameStore.open(frames_store)
@@ -262,6 +304,10 @@ def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out
     bs = PERCEPTION["batch_size"]
     torch.manual_seed(PERCEPTION["seed"])
     net = PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"])
+    if init is not None:
+        from safetensors.torch import load_file
+
+        net.load_state_dict(load_file(str(init / PERCEPTION_WEIGHTS)))
     steps_per_epoch = max(1, len(train_idx) // bs)
     opt = torch.optim.AdamW(net.parameters(), lr=PERCEPTION["lr"], weight_decay=PERCEPTION["weight_decay"])
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, PERCEPTION["lr"], total_steps=epochs * steps_per_epoch)
@@ -329,13 +375,43 @@ def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out
         pairs = [(at[f], at[f - lag]) for f in val_idx if f - lag in at and data["start"][f] <= f - lag]
         if pairs:
             now, before = np.array(pairs).T
-            v_err = np.hypot(*(task_state(pred[now], pred[before], lag)[:, 2:4] - data["target"][val_idx[now], 2:4]).T)
-            record["velocity_mm_s"] = {"error_median": float(np.median(v_err) * 1e3),
-                                       "error_p90": float(np.percentile(v_err, 90) * 1e3)}
+            fed = task_state(pred[now], pred[before], lag)[:, 2:4]  # (M, 2)
+            labelled = finite_velocity(data["target"], data["start"], lag)[val_idx[now], 2:4]  # of the true positions
+            true_err = np.hypot(*(fed - data["target"][val_idx[now], 2:4]).T) * 1e3
+            fd_err = np.hypot(*(fed - labelled).T) * 1e3
+            record["velocity_mm_s"] = {"error_median": float(np.median(true_err)),  # vs the true velocity
+                                       "error_p90": float(np.percentile(true_err, 90)),
+                                       "vs_labelled_median": float(np.median(fd_err)),  # perception's share
+                                       "vs_labelled_p90": float(np.percentile(fd_err, 90))}
     return Perception(net, config), record
 
 
 # ---------------------------------------------------------------------------------------------- the command
+def take_init(cfg) -> Path:
+    """``--init-from DIR``: DIR must be a ``perceived`` checkpoint of this module's setting (the state policy's
+    architecture, the perception net's); its instruction words are kept (``cfg.init_vocab``: a started policy
+    computes what it did) and its input size taken (another ``--resize`` is refused). Returns its directory."""
+    from dynagrasp_data.policies import check_policy_path
+
+    src = check_perceived_dir(check_policy_path(cfg.init_from, flag="--init-from"), cfg.init_from, "--init-from")
+    saved = json.loads((src / "config.json").read_text())
+    want = {"type": "dynagrasp_diffusion", **{k: list(v) if isinstance(v, tuple) else v for k, v in STATE_POLICY.items()}}
+    differ = [f"{k}={saved.get(k)}" for k, v in want.items() if saved.get(k) != v]
+    perception = json.loads((src / PERCEPTION_CONFIG).read_text())
+    want_p = {"format": PERCEPTION_FORMAT, "keypoints": PERCEPTION["keypoints"], "width": PERCEPTION["width"],
+              "lag": STATE_POLICY["obs_stride"]}
+    differ += [f"perception {k}={perception.get(k)}" for k, v in want_p.items() if perception.get(k) != v]
+    if differ:
+        raise ValueError(f"--init-from {cfg.init_from} is a perceived checkpoint of another setting ({', '.join(differ)}); "
+                         "start from one `finetune-base --vla perceived` made")
+    if cfg.resize is not None and cfg.resize != perception["size"]:
+        raise ValueError(f"--resize {cfg.resize} differs from the --init-from checkpoint's {perception['size']} px "
+                         "(its perception net's input): drop the flag")
+    cfg.resize = int(perception["size"])
+    cfg.init_vocab = list(saved.get("instruction_vocab") or [])
+    return src
+
+
 def perception_epochs(cfg) -> int:
     """``--perception-epochs``, or the fine budget's 8 scaled by the checkpoint's fraction of it (coarse: 1)."""
     from dynagrasp_data.policies import POLICIES
@@ -360,10 +436,13 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
     steps = cfg.steps or max(1, math.ceil(cfg.budget_epochs * frames / cfg.batch_size))
     epochs = perception_epochs(cfg)
     size = cfg.resize or 96
+    init = cfg.init_record()  # None, or the checkpoint both parts start from and its hash
+    start = take_init(cfg) if init else None  # its pretrained_model directory (checked again: it may have changed)
     run = dest / "run"
     setting = {"datasets": [_content(r) for r in refs], "state_policy": {**STATE_POLICY, "down_dims": [64, 128, 256],
-               "steps": steps, "batch_size": cfg.batch_size, "seed": STATE_SEED},
-               "perception": {**PERCEPTION, "epochs": epochs, "size": size, "held_out": HELD_OUT}}
+               "steps": steps, "batch_size": cfg.batch_size, "seed": STATE_SEED, "ema": EMA},
+               "perception": {**PERCEPTION, "epochs": epochs, "size": size, "held_out": HELD_OUT},
+               "init_from": init["hash"] if init else None}
     setting_file = run / "setting.json"
     if setting_file.is_file():
         before = json.loads(setting_file.read_text())
@@ -386,8 +465,8 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         f"epochs of {frames} frames ({len(tasks)} tasks)")
     t = time.time()
     with _threads(1):  # milliseconds a step: more threads only add their overhead
-        state = train_state_policy(data, instruction_vocab(refs), run / "state", steps, cfg.batch_size,
-                                   cfg.save_every or 1000, log)
+        state = train_state_policy(data, cfg.init_vocab if init else instruction_vocab(refs), run / "state",
+                                   steps, cfg.batch_size, cfg.save_every or 1000, log, init=start)
     wall["state_policy_s"] = round(time.time() - t, 1)
 
     perc_dir = run / "perception"
@@ -400,7 +479,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         log(f"perceived: the perception net, {epochs} epochs")
         t = time.time()
         with _threads(threads):
-            perception, perc_record = train_perception(data, refs, frames_path, perc_dir, epochs, log)
+            perception, perc_record = train_perception(data, refs, frames_path, perc_dir, epochs, log, init=start)
         wall["perception_s"] = round(time.time() - t, 1)
         write_json(perc_dir / "done.json", {"record": perc_record, "wall": wall, "config": perception.config})
     if frames_path.exists():
@@ -423,6 +502,6 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
               "perception": done["record"], "stage_wall_s": {**wall, **done["wall"]},
               "perception_threads": threads,  # a rerun at another count may round its reductions differently
               "wall_time_s_this_invocation": round(time.time() - t0, 1), "last_loss": state["last_loss"],
-              "hash": checkpoint_hash(model_dir), "init_from": None}
+              "hash": checkpoint_hash(model_dir), "init_from": init}
     write_json(dest / "training_record.json", record)
     return model_dir

@@ -86,6 +86,15 @@ class PerceptionNet(nn.Module):
         return self.head(torch.cat([kp, state], dim=-1))  # (B, 4)
 
 
+def check_perceived_dir(src, given: str, flag: str) -> Path:
+    """``src`` (a checked ``--policy-path``/``--init-from``) as a local ``perceived`` checkpoint directory: both parts'
+    files, or a one-line refusal naming what it is not."""
+    if not isinstance(src, Path) or not all((src / f).is_file() for f in (PERCEPTION_CONFIG, PERCEPTION_WEIGHTS)):
+        raise ValueError(f"{flag} {given} is not a perceived checkpoint: a local directory with {PERCEPTION_CONFIG} "
+                         f"and {PERCEPTION_WEIGHTS} beside the state policy's files")
+    return src
+
+
 class Perception:
     """A trained :class:`PerceptionNet` with its input size and standardisation: views + state -> metres."""
 

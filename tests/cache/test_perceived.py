@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from safetensors.torch import load_file
 
 from dynagrasp_data.cache.finetune import FinetuneConfig, run_finetune
@@ -27,6 +28,35 @@ def trained(tiny_root, tmp_path_factory):
     return run_finetune(FinetuneConfig(root=tiny_root, out=out, **TINY), log=lambda m: None)
 
 
+def test_finite_velocity_is_what_the_base_computes_from_the_positions_it_is_shown():
+    """The table of :func:`finite_velocity` (the reference of the velocity error training reports, and what the
+    session-28 experiment trained on) sampled as training samples is what evaluation feeds the policy from the
+    frames it renders (t - 2 lag, t - lag, t, clamped to the episode's first), not the simulator's true velocity."""
+    from dynagrasp_data.cache.perceived import finite_velocity, state_batch
+    from dynagrasp_data.policies.lerobot import history_frames
+    from dynagrasp_data.policies.perceived import task_state
+
+    lag, rng = 10, np.random.default_rng(0)
+    lengths = [35, 50]  # two episodes, the second starting at frame 35
+    start = np.repeat(np.cumsum([0] + lengths[:-1]), lengths)
+    end = np.repeat(np.cumsum(lengths), lengths)
+    target = rng.normal(size=(sum(lengths), 6)).astype(np.float32)  # true x, y, vx, vy, basket x, y
+    labelled = finite_velocity(target, start, lag)
+    np.testing.assert_array_equal(labelled[:, [0, 1, 4, 5]], target[:, [0, 1, 4, 5]])
+    assert not np.allclose(labelled[:, 2:4], target[:, 2:4])
+    data = {"state": np.zeros((len(target), 9), np.float32), "target": labelled,
+            "action": np.zeros((len(target), 7), np.float32), "text": np.array(["t"] * len(target)),
+            "start": start, "end": end}
+    pos = target[:, [0, 1, 4, 5]]
+    for first, length in zip([0, 35], lengths, strict=True):
+        for t in range(length - 1):  # evaluation at step t of the episode: what chunk() feeds the policy
+            shown = pos[first + np.array(history_frames(t, (-2 * lag, -lag, 0)))]  # (3, 4)
+            fed = np.stack([task_state(shown[1], shown[0], lag), task_state(shown[2], shown[1], lag)])  # (2, 6)
+            trained_on = state_batch(data, np.array([first + t]))["observation.environment_state"][0].numpy()
+            np.testing.assert_allclose(trained_on, fed, atol=1e-5)
+    np.testing.assert_array_equal(labelled[[0, 35], 2:4], 0)  # an episode's first frame has no motion yet
+
+
 def test_the_checkpoint_holds_both_parts_and_records_how_they_were_trained(trained, tiny_root):
     assert trained.name == "pretrained_model"
     record = json.loads((trained.parent / "training_record.json").read_text())
@@ -34,6 +64,14 @@ def test_the_checkpoint_holds_both_parts_and_records_how_they_were_trained(train
     assert [e["epoch"] for e in record["perception"]["history"]] == [1, 2]
     assert record["state_policy"]["setting"]["obs_stride"] == 10 and record["state_policy"]["last_loss"] > 0
     assert not list((trained.parent / "run" / "frames").glob("*.zarr"))  # the views are dropped once trained
+    # the state policy's weights are the moving average of its training's (not its last step's)
+    saved, kept = torch.load(trained.parent / "run" / "state" / "train_state.pt", weights_only=False), _weights(trained)
+    unet = [k for k in saved["ema"] if "unet." in k and saved["ema"][k].is_floating_point()]
+    assert unet and all(torch.equal(kept[k], saved["ema"][k]) for k in unet)
+    assert any(not torch.equal(saved["ema"][k], saved["model"][k]) for k in unet)
+    assert record["state_policy"]["ema"] == {"power": 0.75, "max_decay": 0.9999}
+    setting = json.loads((trained.parent / "run" / "setting.json").read_text())
+    assert setting["state_policy"]["ema"] == record["state_policy"]["ema"] and setting["init_from"] is None
     perception = json.loads((trained / "perception.json").read_text())
     assert perception["size"] == 32 and perception["lag"] == 10
     # the labels' scale: the net's outputs are standardised by the training targets' positions (metres)
@@ -84,6 +122,45 @@ def test_a_killed_run_resumes_each_stage_to_the_weights_of_an_uninterrupted_one(
         np.testing.assert_array_equal(mine[k].numpy(), clean[k].numpy(), err_msg=k)
     with pytest.raises(FileExistsError, match="--overwrite"):
         run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path, **cfg), log=lambda m: None)
+
+
+def test_init_from_starts_both_parts_from_a_checkpoint_and_keeps_its_words(trained, tiny_root, tmp_path):
+    """The coarse checkpoint started from another one (a pretrained start): one step away from its weights, where a
+    run from scratch is anywhere; its instruction words and input size kept; the start recorded."""
+    import shutil
+
+    from safetensors.torch import save_file
+
+    start = tmp_path / "start"  # the trained checkpoint, its weights moved far from any seed's initialisation
+    shutil.copytree(trained, start)
+    for name in ("model.safetensors", "perception.safetensors"):
+        moved = {k: v + 0.5 * torch.randn(v.shape, generator=torch.Generator().manual_seed(1)) if v.is_floating_point()
+                 else v for k, v in load_file(str(start / name)).items()}
+        save_file(moved, str(start / name))
+    one_step = {**TINY, "ckpt": "coarse", "steps": 1, "perception_epochs": 1, "resize": None, "tasks": ["speed-1"]}
+    started = run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path / "a", init_from=str(start), **one_step),
+                           log=lambda m: None)
+    scratch = run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path / "b", **{**one_step, "resize": 32}),
+                           log=lambda m: None)
+    init, mine, theirs = _weights(start), _weights(started), _weights(scratch)
+    for part in ("unet.", "perception."):
+        keys = [k for k in init if part in k and init[k].is_floating_point() and init[k].numel() > 64]
+        moved = max(float((mine[k] - init[k]).abs().max()) for k in keys)
+        apart = max(float((theirs[k] - init[k]).abs().max()) for k in keys)
+        assert moved < 0.1 * apart, (part, moved, apart)
+    config = json.loads((started / "config.json").read_text())
+    assert config["instruction_vocab"] == json.loads((trained / "config.json").read_text())["instruction_vocab"]
+    assert json.loads((started / "perception.json").read_text())["size"] == 32  # taken from the checkpoint
+    record = json.loads((started.parent / "training_record.json").read_text())
+    assert record["init_from"]["hash"] == checkpoint_hash(start)
+    setting = json.loads((started.parent / "run" / "setting.json").read_text())
+    assert setting["init_from"] == checkpoint_hash(start)  # a rerun from another start is refused
+    with pytest.raises(ValueError, match="--resize 64 differs"):
+        FinetuneConfig(root=tiny_root, out=tmp_path, init_from=str(trained), **{**one_step, "resize": 64})
+    from tests.helpers import save_tiny_perceived
+
+    with pytest.raises(ValueError, match="of another setting"):
+        FinetuneConfig(root=tiny_root, out=tmp_path, init_from=str(save_tiny_perceived(tmp_path / "p", 10)), **one_step)
 
 
 def test_what_it_does_not_take_is_refused_in_one_line(tmp_path):
