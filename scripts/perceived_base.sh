@@ -11,6 +11,9 @@
 # Cost on the 2-core CPU machine, measured (session 27): see docs/results.md.
 # Settings (environment variables): W=outputs/perceived CKPT=fine|coarse EPISODES=50 LATENCIES="0 3" WORKERS=(cores)
 #   NICE=10 STOP_AFTER_BASE=0 (1: stop after the base's evaluations)
+#   PRETRAIN_TASKS="" (e.g. objects,obstacle,environment: first train a `perceived` checkpoint on those families,
+#   1.5 epochs of the state policy and 3 of the perception net, into $W/pretrain, and start from it, --init-from;
+#   the pretrained start both checkpoints of the paper's VLAs have)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -21,6 +24,7 @@ LATENCIES=${LATENCIES:-"0 3"}
 WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
 NICE=${NICE:-10}
 STOP_AFTER_BASE=${STOP_AFTER_BASE:-0}
+PRETRAIN_TASKS=${PRETRAIN_TASKS:-}
 TASKS=base,speed
 NAME=perceived-$CKPT
 [ -x .venv/bin/dynagrasp ] || scripts/setup.sh
@@ -31,9 +35,21 @@ res="$W/results"
 
 stage "collect 50 demonstrations per task of $TASKS"
 dg collect --task "$TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
+init=()
+if [ -n "$PRETRAIN_TASKS" ]; then
+  pre="$W/pretrain"
+  stage "pretraining: collect 50 per task of $PRETRAIN_TASKS, then a perceived checkpoint on them -> $pre"
+  dg collect --task "$PRETRAIN_TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
+  if [ ! -f "$pre/perceived/fine/training_record.json" ]; then
+    dg finetune-base --vla perceived --ckpt fine --task "$PRETRAIN_TASKS" --root "$W/data" --batch-size 16 \
+      --epochs 1.5 --perception-epochs 3 --out "$pre"
+  fi
+  init=(--init-from "$pre/perceived/fine")
+fi
 if [ ! -f "$ckpts/perceived/$CKPT/training_record.json" ]; then
   stage "finetune-base perceived ($CKPT budget) -> $ckpts"
-  dg finetune-base --vla perceived --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --batch-size 16 --out "$ckpts"
+  dg finetune-base --vla perceived --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --batch-size 16 --out "$ckpts" \
+    ${init[@]+"${init[@]}"}
 fi
 evalb() { dg eval --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
 stage "validation check: 10 per task, latency 0, gripper as a decision"
