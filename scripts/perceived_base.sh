@@ -49,7 +49,7 @@ fi
 if [ ! -f "$ckpts/perceived/$CKPT/training_record.json" ]; then
   stage "finetune-base perceived ($CKPT budget) -> $ckpts"
   dg finetune-base --vla perceived --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --batch-size 16 --out "$ckpts" \
-    ${init[@]+"${init[@]}"}
+    "${init[@]}"
 fi
 evalb() { dg eval --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
 stage "validation check: 10 per task, latency 0, gripper as a decision"

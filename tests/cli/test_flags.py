@@ -73,7 +73,10 @@ def _script_calls(text: str) -> list[tuple[str, list[str]]]:
     import re
 
     text = re.sub(r"\\\n", " ", text)  # one logical line per continued command
-    for name, words in re.findall(r"(?m)^\s*(\w+)=\(([^)]*)\)", text):  # bash arrays: flags=(--a 1 --b)
+    arrays: dict[str, str] = {}  # bash arrays: flags=(--a 1 --b); one set in two branches passes either's words
+    for name, words in re.findall(r"(?m)^\s*(\w+)=\(([^)]*)\)", text):
+        arrays[name] = f"{arrays.get(name, '')} {words}"
+    for name, words in arrays.items():
         text = re.sub(rf'"?\$\{{{name}\[@\]\}}"?', lambda _, w=words: w, text)
     for name, flag in re.findall(r"(?:^|[\s;])(\w+)=(--[a-z][a-z0-9-]*)", text):  # resume=--resume, ${resume:+..}
         text = re.sub(rf'\$\{{{name}:\+"?\${name}"?\}}', flag, text)
@@ -110,7 +113,7 @@ def test_script_calls_are_parsed_through_wrappers():
                                            ("eval", ["--vla", "--task"])]
 
 
-@pytest.mark.parametrize("script", ["demo.sh", "measured.sh", "learned_base.sh"])
+@pytest.mark.parametrize("script", ["demo.sh", "measured.sh", "learned_base.sh", "perceived_base.sh"])
 def test_the_scripts_call_commands_and_flags_that_exist(script):
     """The README's chains (``scripts/*.sh``) run hours before a renamed flag would stop them: every command they call
     exists and every flag they pass is one of its options."""
