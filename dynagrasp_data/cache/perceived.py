@@ -76,7 +76,11 @@ STATE_SEED = 1000  # lerobot-train's default seed
 #: the exponential moving average of the state policy's weights that the checkpoint keeps (Diffusion Policy's, Chi et
 #: al. 2023; lerobot's port has none): decay 1 - (1 + step) ^ -power, at most max_decay
 EMA = {"power": 0.75, "max_decay": 0.9999}
-PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0}
+PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0,
+              "state_input": True}
+#: the checkpoint's gripper output (``perception.json``'s ``gripper``): the demonstrations' commands are 0 or 1, so the
+#: chunks' are rounded at 0.5 ("raw" before session 30)
+GRIPPER_OUTPUT = "binary"
 FINE_PERCEPTION_EPOCHS = 8
 HELD_OUT = 5  # episodes per dataset the perception net does not train on (its reported error)
 
@@ -298,12 +302,13 @@ def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out
     s_mean, s_std = data["state"].mean(0), data["state"].std(0) + 1e-6
     config = {"format": PERCEPTION_FORMAT, "size": int(size), "keypoints": PERCEPTION["keypoints"],
               "width": PERCEPTION["width"], "lag": STATE_POLICY["obs_stride"], "mean": mean.tolist(),
-              "std": std.tolist(), "state_mean": s_mean.tolist(), "state_std": s_std.tolist()}
+              "std": std.tolist(), "state_mean": s_mean.tolist(), "state_std": s_std.tolist(),
+              "state_input": PERCEPTION["state_input"]}
     log(f"perception: {len(y)} frames, {len(train_idx)} train / {len(val_idx)} held out; views {frames.shape[1:]} "
         f"uint8 ({frames.nbytes / 2**30:.1f} GiB)")
     bs = PERCEPTION["batch_size"]
     torch.manual_seed(PERCEPTION["seed"])
-    net = PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"])
+    net = PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"], state_input=PERCEPTION["state_input"])
     if init is not None:
         from safetensors.torch import load_file
 
@@ -399,7 +404,8 @@ def take_init(cfg) -> Path:
     differ = [f"{k}={saved.get(k)}" for k, v in want.items() if saved.get(k) != v]
     perception = json.loads((src / PERCEPTION_CONFIG).read_text())
     want_p = {"format": PERCEPTION_FORMAT, "keypoints": PERCEPTION["keypoints"], "width": PERCEPTION["width"],
-              "lag": STATE_POLICY["obs_stride"]}
+              "lag": STATE_POLICY["obs_stride"], "state_input": PERCEPTION["state_input"]}
+    perception.setdefault("state_input", True)
     differ += [f"perception {k}={perception.get(k)}" for k, v in want_p.items() if perception.get(k) != v]
     if differ:
         raise ValueError(f"--init-from {cfg.init_from} is a perceived checkpoint of another setting ({', '.join(differ)}); "
@@ -442,10 +448,12 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
     setting = {"datasets": [_content(r) for r in refs], "state_policy": {**STATE_POLICY, "down_dims": [64, 128, 256],
                "steps": steps, "batch_size": cfg.batch_size, "seed": STATE_SEED, "ema": EMA},
                "perception": {**PERCEPTION, "epochs": epochs, "size": size, "held_out": HELD_OUT},
-               "init_from": init["hash"] if init else None}
+               "init_from": init["hash"] if init else None, "gripper": GRIPPER_OUTPUT}
     setting_file = run / "setting.json"
     if setting_file.is_file():
         before = json.loads(setting_file.read_text())
+        before.get("perception", {}).setdefault("state_input", True)  # runs from before the fields: they read the
+        before.setdefault("gripper", "raw")  # state and output the raw gripper command
         if before != json.loads(json.dumps(setting)):
             raise ValueError(f"{run} holds a run of another setting or other datasets; pass --overwrite to start over")
     run.mkdir(parents=True, exist_ok=True)
@@ -490,9 +498,10 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         if tmp.exists():
             shutil.rmtree(tmp)
         shutil.copytree(run / "state" / "pretrained_model", tmp)
-        net = PerceptionNet(done["config"]["keypoints"], done["config"]["width"])
+        net = PerceptionNet(done["config"]["keypoints"], done["config"]["width"],
+                            state_input=done["config"].get("state_input", True))
         net.load_state_dict(torch.load(perc_dir / "train_state.pt", weights_only=False)["model"])
-        Perception(net, done["config"]).save(tmp)
+        Perception(net, {**done["config"], "gripper": GRIPPER_OUTPUT}).save(tmp)
         tmp.replace(model_dir)
     from dynagrasp_data.policies import checkpoint_hash
 

@@ -18,7 +18,8 @@ a deployed policy reads, the three views and the robot state:
 Checkpoint layout (``checkpoints/perceived/<fine|coarse>/pretrained_model/``, made by ``dynagrasp finetune-base
 --vla perceived``, :mod:`dynagrasp_data.cache.perceived`): the state policy's lerobot files (``config.json``,
 ``model.safetensors``, the processors) plus ``perception.safetensors`` (the net's weights) and ``perception.json``
-(:data:`PERCEPTION_FORMAT`: its architecture, input size, lag and the standardisation of its inputs and outputs).
+(:data:`PERCEPTION_FORMAT`: its architecture, input size, lag and the standardisation of its inputs and outputs, and
+``gripper``: ``"binary"`` rounds the chunks' gripper commands at 0.5).
 The checkpoint hash covers both parts.
 
 Caching reads the recorded frames t - 2 lag, t - lag and t (clamped to the episode, as lerobot's delta indices are)
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dynagrasp_data.features import CAMERAS, OBS_IMAGES, OBS_STATE, OBS_TARGET, STATE_DIM
+from dynagrasp_data.features import ACTION_NAMES, CAMERAS, OBS_IMAGES, OBS_STATE, OBS_TARGET, STATE_DIM
 from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec
 from dynagrasp_data.policies.lerobot import TASK_STATE_FIELDS, LeRobotPolicy, history_frames, iter_shard_chunks
 
@@ -46,6 +47,7 @@ PERCEIVED_INDEX = [TASK_STATE_FIELDS.index(f) for f in PERCEIVED]
 PERCEPTION_WEIGHTS = "perception.safetensors"
 PERCEPTION_CONFIG = "perception.json"
 PERCEPTION_FORMAT = "dynagrasp-perception/1"
+GRIPPER = ACTION_NAMES.index("gripper")
 CONTROL_HZ = 30.0
 
 
@@ -64,9 +66,11 @@ class PerceptionNet(nn.Module):
     """(B, V, 3, S, S) uint8 views + (B, 9) standardised state -> (B, 4) standardised :data:`PERCEIVED`.
 
     One trunk shared by the views (4 convolutions, GroupNorm, ``keypoints`` spatial-softmax keypoints a view), an MLP
-    over the V x K x 2 keypoint coordinates and the state."""
+    over the V x K x 2 keypoint coordinates and, with ``state_input``, the robot state. Without it the state is not
+    read: trained on demonstrations, where the ball is always near the closing gripper, a net that reads the state
+    learns to place the ball at the end effector and keeps it there when a grasp misses (docs/results.md, session 30)."""
 
-    def __init__(self, keypoints: int = 32, width: int = 32, views: int = len(CAMERAS)):
+    def __init__(self, keypoints: int = 32, width: int = 32, views: int = len(CAMERAS), state_input: bool = True):
         super().__init__()
 
         def block(i, o, k, s):
@@ -75,15 +79,15 @@ class PerceptionNet(nn.Module):
         # at 96 px: 5x5/2 -> 48 px, 3x3 -> 48, 3x3/2 -> 24, 3x3 -> 24, then one keypoint map a channel
         self.trunk = nn.Sequential(*block(3, 16, 5, 2), *block(16, width, 3, 1), *block(width, width, 3, 2),
                                    *block(width, width, 3, 1), nn.Conv2d(width, keypoints, 1), SpatialSoftmax())
-        self.views = views
-        self.head = nn.Sequential(nn.Linear(views * keypoints * 2 + STATE_DIM, 256), nn.ReLU(),
+        self.views, self.state_input = views, state_input
+        self.head = nn.Sequential(nn.Linear(views * keypoints * 2 + STATE_DIM * state_input, 256), nn.ReLU(),
                                   nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, len(PERCEIVED)))
 
     def forward(self, views: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         b = views.shape[0]
         x = views.flatten(0, 1).float() / 255.0  # (B * V, 3, S, S)
         kp = self.trunk(x).reshape(b, -1)  # (B, V * K * 2)
-        return self.head(torch.cat([kp, state], dim=-1))  # (B, 4)
+        return self.head(torch.cat([kp, state], dim=-1) if self.state_input else kp)  # (B, 4)
 
 
 def check_perceived_dir(src, given: str, flag: str) -> Path:
@@ -118,7 +122,8 @@ class Perception:
         config = json.loads((p / PERCEPTION_CONFIG).read_text())
         if config.get("format") != PERCEPTION_FORMAT:
             raise ValueError(f"{p / PERCEPTION_CONFIG}: format {config.get('format')!r}, expected {PERCEPTION_FORMAT!r}")
-        net = PerceptionNet(keypoints=int(config["keypoints"]), width=int(config["width"]))
+        net = PerceptionNet(keypoints=int(config["keypoints"]), width=int(config["width"]),
+                            state_input=bool(config.get("state_input", True)))  # absent: made before session 30
         net.load_state_dict(load_file(str(p / PERCEPTION_WEIGHTS)))
         return cls(net, config)
 
@@ -167,6 +172,11 @@ class PerceivedStateBase:
                              f"and t; it reads offsets {self.policy.frame_offsets}, views {self.policy.needs_images}")
         self.frame_offsets = (-2 * lag, -lag, 0)
         self.hash = self.policy.hash  # over the whole directory: both parts
+        #: "binary": the gripper column of every chunk rounded to 0 or 1 at 0.5, as the demonstrations' commands are
+        #: (raw, a Diffusion policy's lie at 0.75-0.95 and leave the fingers half closed; session 29). Absent: raw.
+        self.gripper = self.perception.config.get("gripper", "raw")
+        if self.gripper not in ("raw", "binary"):
+            raise ValueError(f"{path}/{PERCEPTION_CONFIG}: gripper {self.gripper!r}, expected 'raw' or 'binary'")
         self._pos: dict[int, np.ndarray] = {}  # evaluation: control step -> perceived positions (4,)
         self._state: dict[int, np.ndarray] = {}  # evaluation: control step -> robot state (9,)
 
@@ -181,7 +191,10 @@ class PerceivedStateBase:
                            task_state(positions[:, 2], positions[:, 1], lag)], axis=1)  # (B, 2, 6)
         batch = {OBS_STATE: torch.from_numpy(np.ascontiguousarray(states[:, 1:], np.float32)),  # (B, 2, 9)
                  OBS_TARGET: torch.from_numpy(target), "task": list(tasks)}
-        return self.policy.chunk_batch(batch, seed=seed)
+        chunk = self.policy.chunk_batch(batch, seed=seed)  # (B, H, 7)
+        if self.gripper == "binary":
+            chunk[..., GRIPPER] = (chunk[..., GRIPPER] >= 0.5).astype(chunk.dtype)
+        return chunk
 
     # ------------------------------------------------------------------------------------------- evaluation
     def reset(self, env, seed: int) -> None:

@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from dynagrasp_data.cache.finetune import FinetuneConfig, run_finetune
+from dynagrasp_data.cache.perceived import PERCEPTION
 from dynagrasp_data.policies import checkpoint_hash, resolve_policy
 
 TASKS = ["base-2", "speed-1"]
@@ -74,6 +75,7 @@ def test_the_checkpoint_holds_both_parts_and_records_how_they_were_trained(train
     assert setting["state_policy"]["ema"] == record["state_policy"]["ema"] and setting["init_from"] is None
     perception = json.loads((trained / "perception.json").read_text())
     assert perception["size"] == 32 and perception["lag"] == 10
+    assert perception["gripper"] == "binary" and perception["state_input"] is PERCEPTION["state_input"]
     # the labels' scale: the net's outputs are standardised by the training targets' positions (metres)
     assert 0.2 < perception["mean"][0] < 0.9 and 0 < perception["std"][0] < 0.5
     # the checkpoint is a base like any other: resolved by name from the checkpoint root

@@ -69,3 +69,48 @@ def test_a_checkpoint_without_both_parts_is_refused_naming_what_it_lacks(tmp_pat
     (bad / "perception.json").write_text(json.dumps({**cfg, "lag": 5}))
     with pytest.raises(ValueError, match="t - 5 and t"):
         PerceivedStateBase(bad)
+
+
+def test_a_views_only_net_ignores_the_state_and_a_checkpoint_from_before_the_field_reads_it(tmp_path):
+    """``state_input: false`` in ``perception.json``: the robot state changes nothing (it is not an input); a config
+    without the field (checkpoints made before it) loads the state-reading net it was saved as, and both round-trip."""
+    import json
+
+    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG, Perception, PerceptionNet
+
+    views = torch.randint(0, 256, (2, 3, 3, 32, 32), dtype=torch.uint8)
+    s0, s1 = np.zeros((2, 9), np.float32), np.full((2, 9), 3.0, np.float32)
+    old = save_tiny_perceived(tmp_path / "old", 4)
+    assert "state_input" not in json.loads((old / PERCEPTION_CONFIG).read_text())
+    reads = Perception.load(old)
+    assert reads.net.state_input and not np.allclose(reads(views, s0), reads(views, s1), atol=1e-4)
+
+    cfg = {**reads.config, "state_input": False}
+    torch.manual_seed(0)
+    Perception(PerceptionNet(keypoints=4, width=8, state_input=False), cfg).save(tmp_path / "old")
+    blind = Perception.load(old)
+    assert not blind.net.state_input and blind.net.head[0].in_features == 3 * 4 * 2
+    np.testing.assert_array_equal(blind(views, s0), blind(views, s1))
+    assert not np.allclose(blind(views, s0), blind(views.flip(-1), s0), atol=1e-4)  # it reads the views
+
+
+def test_a_binary_gripper_checkpoint_rounds_its_chunks_gripper_commands_and_nothing_else(tmp_path):
+    """``gripper: binary`` in ``perception.json``: the chunk's gripper column is its raw one rounded at 0.5, the arm's
+    six columns unchanged; without the field (checkpoints from before it) the raw commands."""
+    import json
+
+    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG
+
+    path = save_tiny_perceived(tmp_path / "p", 4)
+    rng = np.random.default_rng(0)
+    pos, states = rng.normal(0.3, 0.1, (3, 3, 4)).astype(np.float32), rng.normal(0, 0.3, (3, 3, 9)).astype(np.float32)
+    raw = PerceivedStateBase(path).chunks(pos, states, ["pick up the red ball"] * 3, seed=0)
+    assert not np.isin(raw[..., 6], [0.0, 1.0]).all()
+    cfg = json.loads((path / PERCEPTION_CONFIG).read_text())
+    (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "gripper": "binary"}))
+    binary = PerceivedStateBase(path).chunks(pos, states, ["pick up the red ball"] * 3, seed=0)
+    np.testing.assert_array_equal(binary[..., :6], raw[..., :6])
+    np.testing.assert_array_equal(binary[..., 6], (raw[..., 6] >= 0.5).astype(np.float32))
+    (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "gripper": "half"}))
+    with pytest.raises(ValueError, match="gripper 'half'"):
+        PerceivedStateBase(path)
