@@ -18,11 +18,13 @@ arrays held in memory costs milliseconds a step where lerobot-train would decode
    starts both parts from its weights (:func:`take_init`).
 3. **frames**: ``cache-frames --size S`` (default 96 px) of the three views, decoded once.
 4. **perception**: :class:`~dynagrasp_data.policies.perceived.PerceptionNet` regresses the target's and the basket's
-   x, y from the cached views and the robot state (MSE on standardised outputs, AdamW, one-cycle, batch 64).
+   x, y from the cached views alone (``PERCEPTION["state_input"]``; MSE on standardised outputs, AdamW, one-cycle,
+   batch 64).
    ``--perception-epochs`` (default: 8 at the fine budget, the same fraction of it at others: 1 at coarse). The last
    :data:`HELD_OUT` episodes of each dataset are held out and its error on them reported (also the finite-difference
    velocity the policy is fed).
-5. **assemble**: the state policy's lerobot files plus the perception net's into ``pretrained_model/``, then
+5. **assemble**: the state policy's lerobot files plus the perception net's into ``pretrained_model/`` (its
+   ``perception.json`` with ``gripper`` :data:`GRIPPER_OUTPUT`), then
    ``training_record.json`` (written last).
 
 Every stage resumes: the state policy from its last checkpoint (every ``--save-every`` steps, default 1,000), the
@@ -76,8 +78,10 @@ STATE_SEED = 1000  # lerobot-train's default seed
 #: the exponential moving average of the state policy's weights that the checkpoint keeps (Diffusion Policy's, Chi et
 #: al. 2023; lerobot's port has none): decay 1 - (1 + step) ^ -power, at most max_decay
 EMA = {"power": 0.75, "max_decay": 0.9999}
+#: the perception net's setting; ``state_input`` False: views only (reading the robot state, it places a missed ball
+#: in the gripper; on validation the base went 18.75 -> 31.25 % without it, session 30)
 PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0,
-              "state_input": True}
+              "state_input": False}
 #: the checkpoint's gripper output (``perception.json``'s ``gripper``): the demonstrations' commands are 0 or 1, so the
 #: chunks' are rounded at 0.5 ("raw" before session 30)
 GRIPPER_OUTPUT = "binary"

@@ -6,10 +6,10 @@ and its basket's position) succeeds on Speed: perception is the wall, and it can
 supervision, in a fraction of the time. This base is the two learned parts together; at inference it reads only what
 a deployed policy reads, the three views and the robot state:
 
-1. :class:`PerceptionNet` reads the three views (resized to ``size`` px) and the robot state and regresses the
-   target's x, y and its basket's x, y (:data:`PERCEIVED`, metres). It is trained on the recordings with the labels
-   ``cache-targets`` extracts and the episodes' basket slots (privileged in training only, as a simulator's labels
-   are).
+1. :class:`PerceptionNet` reads the three views (resized to ``size`` px; the robot state too in checkpoints made
+   before session 30) and regresses the target's x, y and its basket's x, y (:data:`PERCEIVED`, metres). It is
+   trained on the recordings with the labels ``cache-targets`` extracts and the episodes' basket slots (privileged
+   in training only, as a simulator's labels are).
 2. The state policy, a lerobot ``dynagrasp_diffusion`` checkpoint trained on the robot state plus the task state
    (``observation.environment_state``, :data:`~dynagrasp_data.policies.lerobot.TASK_STATE_FIELDS`) with 2
    observation steps ``lag`` control steps apart, is fed the *perceived* task state: the positions at t - lag and t,
