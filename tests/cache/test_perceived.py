@@ -126,6 +126,23 @@ def test_a_killed_run_resumes_each_stage_to_the_weights_of_an_uninterrupted_one(
         run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path, **cfg), log=lambda m: None)
 
 
+
+def test_a_run_directory_from_before_the_views_only_net_is_refused_as_another_setting(trained, tiny_root, tmp_path):
+    """A run made before ``state_input`` and ``gripper`` were fields (its setting lacks them: it read the state and gave
+    raw commands) is not resumed into today's checkpoint: refused in one line before any stage runs."""
+    import shutil
+
+    dest = tmp_path / "perceived" / "fine"
+    shutil.copytree(trained.parent / "run", dest / "run")
+    setting = json.loads((dest / "run" / "setting.json").read_text())
+    assert setting["gripper"] == "binary" and setting["perception"]["state_input"] is False
+    del setting["gripper"], setting["perception"]["state_input"]
+    (dest / "run" / "setting.json").write_text(json.dumps(setting))
+    said = []
+    with pytest.raises(ValueError, match="another setting"):
+        run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path, **TINY), log=said.append)
+    assert not said
+
 def test_init_from_starts_both_parts_from_a_checkpoint_and_keeps_its_words(trained, tiny_root, tmp_path):
     """The coarse checkpoint started from another one (a pretrained start): one step away from its weights, where a
     run from scratch is anywhere; its instruction words and input size kept; the start recorded."""
