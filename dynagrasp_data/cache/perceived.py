@@ -79,7 +79,8 @@ STATE_SEED = 1000  # lerobot-train's default seed
 #: al. 2023; lerobot's port has none): decay 1 - (1 + step) ^ -power, at most max_decay
 EMA = {"power": 0.75, "max_decay": 0.9999}
 #: the perception net's setting; ``state_input`` False: views only (reading the robot state, it places a missed ball
-#: in the gripper; on validation the base went 18.75 -> 31.25 % without it, session 30)
+#: in the gripper; on validation a views-only net on session 29's state policy got 31.25 % vs 18.75, but the
+#: checkpoint this recipe makes from scratch got 18.75: docs/results.md, session 30)
 PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0,
               "state_input": False}
 #: the checkpoint's gripper output (``perception.json``'s ``gripper``): the demonstrations' commands are 0 or 1, so the
