@@ -11,9 +11,10 @@
 # Cost on the 2-core CPU machine, measured (session 27): see docs/results.md.
 # Settings (environment variables): W=outputs/perceived CKPT=fine|coarse EPISODES=50 LATENCIES="0 3" WORKERS=(cores)
 #   NICE=10 STOP_AFTER_BASE=0 (1: stop after the base's evaluations)
-#   PRETRAIN_TASKS="" (e.g. objects,obstacle,environment: first train a `perceived` checkpoint on those families,
-#   1.5 epochs of the state policy and 3 of the perception net, into $W/pretrain, and start from it, --init-from;
-#   the pretrained start both checkpoints of the paper's VLAs have)
+#   PRETRAIN_TASKS=objects,obstacle,environment (first train a `perceived` checkpoint on those families, 1.5 epochs
+#   of the state policy and 1 of the perception net, into $W/pretrain, and start from it, --init-from: the pretrained
+#   start both checkpoints of the paper's VLAs have; on validation the fine state policy from it got 37.50 % on the
+#   true state vs 27.50 from scratch, docs/results.md, session 31; PRETRAIN_TASKS="" trains from scratch)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -24,7 +25,7 @@ LATENCIES=${LATENCIES:-"0 3"}
 WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
 NICE=${NICE:-10}
 STOP_AFTER_BASE=${STOP_AFTER_BASE:-0}
-PRETRAIN_TASKS=${PRETRAIN_TASKS:-}
+PRETRAIN_TASKS=${PRETRAIN_TASKS-objects,obstacle,environment}
 TASKS=base,speed
 NAME=perceived-$CKPT
 [ -x .venv/bin/dynagrasp ] || scripts/setup.sh
@@ -42,7 +43,7 @@ if [ -n "$PRETRAIN_TASKS" ]; then
   dg collect --task "$PRETRAIN_TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
   if [ ! -f "$pre/perceived/fine/training_record.json" ]; then
     dg finetune-base --vla perceived --ckpt fine --task "$PRETRAIN_TASKS" --root "$W/data" --batch-size 16 \
-      --epochs 1.5 --perception-epochs 3 --out "$pre"
+      --epochs 1.5 --perception-epochs 1 --out "$pre"
   fi
   init=(--init-from "$pre/perceived/fine")
 fi
