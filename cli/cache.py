@@ -47,7 +47,8 @@ def finetune_base(
     down_dims: str = typer.Option(None, "--down-dims", help="Diffusion: U-Net widths, e.g. 128,256,512"),
     sampler: str = typer.Option(None, "--sampler", help="Diffusion: ddpm or ddim at inference (recorded in the "
                                 "checkpoint; ddim with --inference-steps 10 is ~6x cheaper a chunk than ddpm's 100)"),
-    inference_steps: int = typer.Option(None, "--inference-steps", help="Diffusion: denoising steps per chunk"),
+    inference_steps: int = typer.Option(None, "--inference-steps",
+                                        help="Diffusion, perceived: denoising steps per chunk (perceived: 20 unless given)"),
     obs_steps: int = typer.Option(None, "--obs-steps", help="Diffusion: observation steps the policy sees (default 1; "
                                   "more trains it as dynagrasp_diffusion)"),
     obs_stride: int = typer.Option(None, "--obs-stride", help="Diffusion: control steps between those observations "

@@ -72,7 +72,12 @@ from dynagrasp_data.policies.perceived import (
 
 #: the state policy's setting (the learned base's CPU setting, scripts/learned_base.sh)
 STATE_POLICY = {"horizon": 16, "n_action_steps": 10, "n_obs_steps": 2, "obs_stride": 10, "down_dims": (64, 128, 256),
-                "noise_scheduler_type": "DDIM", "num_inference_steps": 5}
+                "noise_scheduler_type": "DDIM"}
+#: the DDIM denoising steps a chunk is sampled with (``--inference-steps``): not a training setting, so it is written
+#: into the checkpoint as it is assembled. 20, not 5: on validation (158 paired episodes, the same weights) 24.68 %
+#: vs 20.89, ~4x the state policy's cost a chunk (~200 ms with perception; docs/results.md, session 32)
+INFERENCE_STEPS = 20
+NUM_TRAIN_TIMESTEPS = 100  # lerobot Diffusion's default, which the state policy keeps: the most steps it can sample
 DROP = STATE_POLICY["horizon"] - STATE_POLICY["n_action_steps"] - STATE_POLICY["n_obs_steps"] + 1
 STATE_SEED = 1000  # lerobot-train's default seed
 #: the exponential moving average of the state policy's weights that the checkpoint keeps (Diffusion Policy's, Chi et
@@ -178,7 +183,7 @@ def ema_decay(step: int) -> float:
     return min(EMA["max_decay"], 1.0 - (1.0 + step) ** -EMA["power"])
 
 
-def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu"):
+def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu", inference_steps: int = INFERENCE_STEPS):
     """(config, policy, pre-processor, post-processor) of a fresh state policy in the :data:`STATE_POLICY` setting."""
     from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.policies.factory import make_pre_post_processors
@@ -194,7 +199,7 @@ def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu"):
         drop_n_last_frames=DROP, instruction_vocab=vocab, device=device, push_to_hub=False,
         normalization_mapping={"VISUAL": NormalizationMode.MEAN_STD, "STATE": NormalizationMode.MIN_MAX,
                                "ENV": NormalizationMode.MIN_MAX, "ACTION": NormalizationMode.MIN_MAX},
-        **STATE_POLICY,
+        num_inference_steps=inference_steps, **STATE_POLICY,
     )
     policy = DynagraspDiffusionPolicy(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=data_stats)
@@ -447,6 +452,10 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
     steps = cfg.steps or max(1, math.ceil(cfg.budget_epochs * frames / cfg.batch_size))
     epochs = perception_epochs(cfg)
     size = cfg.resize or 96
+    sample_steps = cfg.inference_steps or INFERENCE_STEPS
+    if sample_steps > NUM_TRAIN_TIMESTEPS:
+        raise ValueError(f"--inference-steps {sample_steps} exceeds the state policy's {NUM_TRAIN_TIMESTEPS} training "
+                         f"timesteps: pass at most {NUM_TRAIN_TIMESTEPS}")
     init = cfg.init_record()  # None, or the checkpoint both parts start from and its hash
     start = take_init(cfg) if init else None  # its pretrained_model directory (checked again: it may have changed)
     run = dest / "run"
@@ -459,6 +468,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         before = json.loads(setting_file.read_text())
         before.get("perception", {}).setdefault("state_input", True)  # runs from before the fields: they read the
         before.setdefault("gripper", "raw")  # state and output the raw gripper command
+        before.get("state_policy", {}).pop("num_inference_steps", None)  # sampling, kept in runs before session 32
         if before != json.loads(json.dumps(setting)):
             raise ValueError(f"{run} holds a run of another setting or other datasets; pass --overwrite to start over")
     run.mkdir(parents=True, exist_ok=True)
@@ -503,6 +513,9 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         if tmp.exists():
             shutil.rmtree(tmp)
         shutil.copytree(run / "state" / "pretrained_model", tmp)
+        config = json.loads((tmp / "config.json").read_text())
+        config["num_inference_steps"] = sample_steps  # how caching and evaluation sample it
+        write_json(tmp / "config.json", config, indent=4)  # as lerobot writes it
         net = PerceptionNet(done["config"]["keypoints"], done["config"]["width"],
                             state_input=done["config"].get("state_input", True))
         net.load_state_dict(torch.load(perc_dir / "train_state.pt", weights_only=False)["model"])
@@ -514,6 +527,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
               "epochs": steps * cfg.batch_size / frames, "budget_epochs": cfg.budget_epochs, "frames": frames,
               "datasets": [r.to_json() for r in refs], "device": "cpu", "state_policy": state,
               "perception": done["record"], "stage_wall_s": {**wall, **done["wall"]},
+              "inference_steps": sample_steps,
               "perception_threads": threads,  # a rerun at another count may round its reductions differently
               "wall_time_s_this_invocation": round(time.time() - t0, 1), "last_loss": state["last_loss"],
               "hash": checkpoint_hash(model_dir), "init_from": init}

@@ -255,6 +255,7 @@ POLICIES.add("perceived", PolicySpec(
     "perceived", "perception net (views -> target and basket positions) + Diffusion state policy, both from scratch",
     PerceivedStateBase.from_ref, weights=True, fine_epochs=4.5, extra="diffusion", trainer=train,
     cost_knobs={"resize": "the perception net's input in px (default 96)",
-                "perception_epochs": "the perception net's epochs (default 8 at the fine budget, 1 at coarse)"},
+                "perception_epochs": "the perception net's epochs (default 8 at the fine budget, 1 at coarse)",
+                "inference_steps": "the state policy's DDIM denoising steps per chunk (default 20)"},
     note="trained by dynagrasp's own loop (cache/perceived.py), not lerobot-train",
 ))

@@ -143,6 +143,34 @@ def test_a_run_directory_from_before_the_views_only_net_is_refused_as_another_se
         run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path, **TINY), log=said.append)
     assert not said
 
+def test_the_sampler_is_written_as_the_checkpoint_is_assembled_and_a_run_from_before_it_resumes(trained, tiny_root,
+                                                                                                   tmp_path):
+    """The checkpoint samples with 20 DDIM steps unless ``--inference-steps`` says; sampling is not training, so a run
+    whose setting still holds the old 5 steps (before session 32) resumes: no stage retrains, the weights are the same
+    and only the assembled config differs. More steps than the training timesteps are refused before any stage."""
+    import shutil
+
+    from dynagrasp_data.cache.perceived import INFERENCE_STEPS
+
+    assert INFERENCE_STEPS == 20 and json.loads((trained / "config.json").read_text())["num_inference_steps"] == 20
+    assert json.loads((trained.parent / "training_record.json").read_text())["inference_steps"] == 20
+    dest = tmp_path / "perceived" / "fine"
+    shutil.copytree(trained.parent / "run", dest / "run")
+    setting = json.loads((dest / "run" / "setting.json").read_text())
+    assert "num_inference_steps" not in setting["state_policy"]
+    setting["state_policy"]["num_inference_steps"] = 5
+    (dest / "run" / "setting.json").write_text(json.dumps(setting))
+    said = []
+    model = run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path, inference_steps=3, **TINY), log=said.append)
+    assert not any(m.startswith(("state policy: step", "perception: epoch")) for m in said)
+    assert json.loads((model / "config.json").read_text())["num_inference_steps"] == 3
+    mine, clean = _weights(model), _weights(trained)
+    assert all(torch.equal(mine[k], clean[k]) for k in clean) and checkpoint_hash(model) != checkpoint_hash(trained)
+    with pytest.raises(ValueError, match="--inference-steps 101 exceeds the state policy's 100"):
+        run_finetune(FinetuneConfig(root=tiny_root, out=tmp_path / "x", inference_steps=101, **TINY), log=said.append)
+    assert not (tmp_path / "x" / "perceived" / "fine" / "run").exists()
+
+
 def test_init_from_starts_both_parts_from_a_checkpoint_and_keeps_its_words(trained, tiny_root, tmp_path):
     """The coarse checkpoint started from another one (a pretrained start): one step away from its weights, where a
     run from scratch is anywhere; its instruction words and input size kept; the start recorded."""
