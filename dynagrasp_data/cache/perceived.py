@@ -74,8 +74,8 @@ from dynagrasp_data.policies.perceived import (
 STATE_POLICY = {"horizon": 16, "n_action_steps": 10, "n_obs_steps": 2, "obs_stride": 10, "down_dims": (64, 128, 256),
                 "noise_scheduler_type": "DDIM"}
 #: the DDIM denoising steps a chunk is sampled with (``--inference-steps``): not a training setting, so it is written
-#: into the checkpoint as it is assembled. 20, not 5: on validation (158 paired episodes, the same weights) 24.68 %
-#: vs 20.89, ~4x the state policy's cost a chunk (~200 ms with perception; docs/results.md, session 32)
+#: into the checkpoint as it is assembled. 20, not 5: on validation (160 paired episodes, the same weights) 24.38 %
+#: vs 21.25, at ~3x the cost a chunk (~250 ms with perception in closed loop; docs/results.md, session 32)
 INFERENCE_STEPS = 20
 NUM_TRAIN_TIMESTEPS = 100  # lerobot Diffusion's default, which the state policy keeps: the most steps it can sample
 DROP = STATE_POLICY["horizon"] - STATE_POLICY["n_action_steps"] - STATE_POLICY["n_obs_steps"] + 1
@@ -183,7 +183,7 @@ def ema_decay(step: int) -> float:
     return min(EMA["max_decay"], 1.0 - (1.0 + step) ** -EMA["power"])
 
 
-def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu", inference_steps: int = INFERENCE_STEPS):
+def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu"):
     """(config, policy, pre-processor, post-processor) of a fresh state policy in the :data:`STATE_POLICY` setting."""
     from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.policies.factory import make_pre_post_processors
@@ -199,7 +199,7 @@ def make_state_policy(vocab: list[str], data_stats: dict, device: str = "cpu", i
         drop_n_last_frames=DROP, instruction_vocab=vocab, device=device, push_to_hub=False,
         normalization_mapping={"VISUAL": NormalizationMode.MEAN_STD, "STATE": NormalizationMode.MIN_MAX,
                                "ENV": NormalizationMode.MIN_MAX, "ACTION": NormalizationMode.MIN_MAX},
-        num_inference_steps=inference_steps, **STATE_POLICY,
+        num_inference_steps=INFERENCE_STEPS, **STATE_POLICY,
     )
     policy = DynagraspDiffusionPolicy(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=data_stats)
