@@ -114,6 +114,8 @@ def eval_cmd(
                                                               "episode), fresh (per replan) or zero"),
     gripper: str = typer.Option("hysteresis", "--gripper", help="DynaWM's gripper: hysteresis (a decision, "
                                                                 "close >= 0.6, open <= 0.4) or raw"),
+    wait_history: bool = typer.Option(False, "--wait-history", help="DynaWM regenerates only once its frame history "
+                                      "is real (the base's chunks run before)"),
     base_gripper: str = typer.Option("raw", "--base-gripper", help="the base arm's gripper: raw (its commands, the "
                                      "paper's base) or hysteresis (DynaWM's decision: a control)"),
     max_steps: int = typer.Option(None, "--max-steps", help="override every task's step limit"),
@@ -135,6 +137,7 @@ def eval_cmd(
                          checkpoint_root=checkpoints, dynawm=dynawm, also_base=also_base, latency_steps=latency_steps,
                          n_action_steps=n_action_steps, workers=workers, videos=videos, out=out, seed_start=seed_start,
                          split=split, sampling=sampling, gripper=gripper, base_gripper=base_gripper,
+                         wait_history=wait_history,
                          flow_steps=flow_steps,
                          max_steps=max_steps, torch_threads=torch_threads, overwrite=overwrite,
                          allow_base_mismatch=allow_base_mismatch, device=device)

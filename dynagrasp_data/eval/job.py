@@ -58,7 +58,7 @@ SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
 SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
 RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
                  "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
-                 "gripper", "gripper_partial", "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
+                 "gripper", "wait_history", "gripper_partial", "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
 TIMING_FIELDS = ("base_ms", "dynawm_ms", "wall_s")  # differ between runs; everything else is a function of the seed
 
 
@@ -98,6 +98,8 @@ class EvalConfig:
     flow_steps: int | None = None  # DynaWM Euler steps (None: the checkpoint's)
     sampling: str = "episode"  # DynaWM noise-start variants: "episode" | "fresh" | "zero"
     gripper: str = "hysteresis"  # DynaWM's gripper at execution: "hysteresis" (a decision) | "raw"
+    #: DynaWM regenerates only once its frame history is real; the base's chunks run before (see eval.loop)
+    wait_history: bool = False
     #: the base arm's gripper at execution: "raw" (the paper's base) | "hysteresis" (DynaWM's decision, as a control)
     base_gripper: str = "raw"
     max_steps: int | None = None  # step limit override (None: each task's own)
@@ -147,6 +149,8 @@ class EvalConfig:
             raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the "
                              f"{SPLIT_NAMES[self.split]} "
                              f"range [{seeds.start}, {seeds.stop}) (--split eval | val; collection seeds are reserved)")
+        if self.wait_history and self.dynawm is None:
+            raise ValueError("--wait-history is a DynaWM setting; pass --dynawm too")
         if self.also_base and self.dynawm is None:
             raise ValueError("also_base needs a DynaWM checkpoint (--dynawm): without one only the base arm runs")
         self.checkpoint_root = Path(self.checkpoint_root)
@@ -159,6 +163,7 @@ class EvalConfig:
             tag += f"-k{self.latency_steps}" if self.latency_steps else ""
             tag += f"-m{self.n_action_steps}" if self.n_action_steps != DEFAULT_N_ACTION_STEPS else ""
             tag += "-basegrip" if self.base_gripper == "hysteresis" else ""
+            tag += "-waithist" if self.wait_history else ""
             tag += "-val" if self.split == "val" else ""
             self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"
         self.out = Path(self.out)
@@ -191,7 +196,7 @@ class EvalPlan:
             "dynawm": None if d is None else {"path": d.path, "hash": d.hash, "variant": d.variant, "size": d.size,
                                                "name": d.name, "trained_on": d.trained_on, "flow_steps": d.flow_steps,
                                                "frame_stride": d.frame_stride, "sampling": d.sampling,
-                                               "gripper": d.gripper},
+                                               "gripper": d.gripper, "wait_history": d.wait_history},
             "arms": list(self.arms), "latency_steps": self.loop.latency_steps, "n_action_steps": self.loop.n_action_steps,
             "horizon": self.loop.horizon, "history": self.loop.history, "base_gripper": self.loop.base_gripper,
             "max_steps": self.max_steps,
@@ -203,7 +208,8 @@ def prepare_eval(cfg: EvalConfig) -> EvalPlan:
     """Resolve the base checkpoint and DynaWM (``MissingCheckpointError`` / ``MissingDynaWMError`` / ``ValueError``
     saying what is wrong) without loading weights."""
     base = resolve_policy(cfg.vla, cfg.ckpt, cfg.policy_path, cfg.checkpoint_root)
-    dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps, cfg.sampling, cfg.gripper) if cfg.dynawm is not None else None
+    dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps, cfg.sampling, cfg.gripper,
+                                                        cfg.wait_history) if cfg.dynawm is not None else None
     if dynawm is None and cfg.flow_steps is not None:
         raise ValueError("flow_steps is a DynaWM setting; pass --dynawm too")
     if dynawm is not None and dynawm.trained_on is not None and not cfg.allow_base_mismatch:
@@ -272,6 +278,7 @@ class EpisodeRunner:
             "dynawm_variant": d.variant if d else None, "dynawm_hash": d.hash if d else None,
             "dynawm_name": d.name if d else None,
             "gripper": d.gripper if d else plan.loop.base_gripper,  # how this arm's gripper commands were executed
+            "wait_history": d.wait_history if d else None,  # DynaWM ran only once its frame history was real
             "gripper_partial": partial_gripper_share(r.actions),
             "chunks": r.chunks, "base_ms": round(r.base_ms, 3),
             "dynawm_ms": round(r.dynawm_ms, 3) if r.dynawm_ms is not None else None, "wall_s": round(r.wall_s, 4),
@@ -355,6 +362,7 @@ def _identity(setting: dict) -> dict:
     out.setdefault("base_gripper", "raw")  # results written before the option existed executed the base's commands
     if out.get("dynawm"):
         out["dynawm"] = {k: v for k, v in out["dynawm"].items() if k not in ("path", "name")}
+        out["dynawm"].setdefault("wait_history", False)  # results written before the option regenerated every chunk
     return out
 
 

@@ -139,6 +139,7 @@ class System:
     dynawm_hash: str | None
     dynawm_name: str | None
     gripper: str = "raw"  # how the arm's gripper commands were executed: "raw" | "hysteresis" (a decision)
+    wait_history: bool = False  # DynaWM regenerated only once its frame history was real (the base's chunks before)
     records: list[dict] = field(default_factory=list)
 
     @property
@@ -149,7 +150,8 @@ class System:
     def label(self) -> str:
         if self.arm == "base":
             return "frozen base" + (" + gripper decision" if self.gripper != "raw" else "")
-        return f"+ DynaWM ({self.variant}" + (", raw gripper" if self.gripper == "raw" else "") + ")"
+        return (f"+ DynaWM ({self.variant}" + (", raw gripper" if self.gripper == "raw" else "")
+                + (", after its history" if self.wait_history else "") + ")")
 
     @property
     def main(self) -> bool:
@@ -217,7 +219,7 @@ def _setting(r: dict) -> SettingKey:
 def _system_key(r: dict) -> tuple:
     dyn = r["arm"] == "dynawm"
     return (_setting(r), r["arm"], r.get("dynawm_variant") if dyn else None, r.get("dynawm_hash") if dyn else None,
-            r.get("gripper", "hysteresis" if dyn else "raw"))
+            r.get("gripper", "hysteresis" if dyn else "raw"), bool(r.get("wait_history")) if dyn else False)
 
 
 def group_systems(records: list[dict]) -> list[System]:
@@ -225,7 +227,7 @@ def group_systems(records: list[dict]) -> list[System]:
     for r in records:
         k = _system_key(r)
         if k not in systems:
-            systems[k] = System(k[0], k[1], k[2], k[3], r.get("dynawm_name") if k[1] == "dynawm" else None, k[4])
+            systems[k] = System(k[0], k[1], k[2], k[3], r.get("dynawm_name") if k[1] == "dynawm" else None, k[4], k[5])
         systems[k].records.append(r)
     order = {n: i for i, n in enumerate(_vla_order())}
     return sorted(systems.values(), key=lambda s: (
@@ -364,6 +366,8 @@ def _variant_label(p: Pair, pairs: list[Pair]) -> str:
         label += f" `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
     if any(t.gripper != p.new.gripper for t in twins):  # one checkpoint, its gripper executed both ways
         label += ", raw gripper" if p.new.gripper == "raw" else ", gripper decision"
+    if any(t.wait_history != p.new.wait_history for t in twins):  # one checkpoint, with and without waiting
+        label += ", after its history" if p.new.wait_history else ", from the first chunk"
     return label
 
 
@@ -386,6 +390,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                          episodes + ("" if p.same_seeds else " (seeds differ)")])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,
                          "dynawm_name": p.new.dynawm_name, "dynawm_gripper": p.new.gripper,
+                         "dynawm_wait_history": p.new.wait_history,
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
                          "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
                          "control": p.control})

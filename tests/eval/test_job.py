@@ -119,6 +119,22 @@ def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path
     assert records(tmp_path / "r")[1]["gripper_partial"] > 0.9 and grip[0]["gripper_partial"] == 0.0
 
 
+def test_wait_history_is_part_of_the_setting_and_older_results_did_not_wait(tmp_path, tiny_dynawm):
+    kw = dict(vla="reactive", ckpt="fine", tasks=["speed-1"], max_steps=12, dynawm=tiny_dynawm, out=tmp_path / "r")
+    first = run_eval(EvalConfig(**kw, episodes=1)).records
+    meta_file = tmp_path / "r" / "config.json"
+    meta = json.loads(meta_file.read_text())
+    assert meta["setting"]["dynawm"]["wait_history"] is False and first[0]["wait_history"] is False
+    del meta["setting"]["dynawm"]["wait_history"]  # as written before the option existed
+    meta_file.write_text(json.dumps(meta))
+    assert len(run_eval(EvalConfig(**kw, episodes=2)).records) == 2  # the same setting: resumed
+    with pytest.raises(ResultsMismatchError, match="wait_history"):
+        run_eval(EvalConfig(**kw, episodes=2, wait_history=True))
+    waited = run_eval(EvalConfig(**{**kw, "out": tmp_path / "w"}, episodes=1, wait_history=True)).records
+    assert waited[0]["wait_history"] is True and waited[0]["seed"] == first[0]["seed"]
+    assert waited[0]["chunks"] == first[0]["chunks"] and waited[0]["dynawm_ms"] > 0  # regenerated from step 4 on
+
+
 def test_config_validation(tmp_path):
     with pytest.raises(ValueError, match="evaluation range"):
         EvalConfig(vla="random", seed_start=0)
@@ -133,6 +149,10 @@ def test_config_validation(tmp_path):
     with pytest.raises(ValueError, match="--base-gripper"):
         EvalConfig(vla="random", base_gripper="binary")
     assert EvalConfig(vla="act", dynawm=Path("runs/act-coarse-full")).out == Path("results/act-coarse-dynawm-full")
+    assert EvalConfig(vla="act", dynawm=Path("runs/act-coarse-full"), wait_history=True).out.name == \
+        "act-coarse-dynawm-full-waithist"
+    with pytest.raises(ValueError, match="--wait-history is a DynaWM setting"):
+        EvalConfig(vla="act", wait_history=True)
 
 
 def test_dynawm_found_in_a_run_dir_and_checked_against_the_base(tmp_path, tiny_dynawm):

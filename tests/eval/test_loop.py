@@ -133,6 +133,37 @@ def test_dynawm_regenerates_the_executed_chunk(env_cache, tmp_path):
     assert r.dynawm_ms is not None and r.dynawm_ms > 0 and r.chunks == 3
 
 
+def test_wait_history_runs_the_base_chunks_until_the_history_is_real(env_cache, tmp_path):
+    """With ``wait_history`` DynaWM is first called once its window holds no padding (here L = 5 at stride 1: the
+    observation at step 4), and the actions before that are the base's chunks; without it, it runs from step 0."""
+    tiny = save_tiny_dynawm(tmp_path / "random-head", random_head=True)
+    env = env_cache("base-2", render_images=True, max_steps=10)
+    base_run = run_episode(env, ReactivePolicy(0.0), SEED, LoopConfig(n_action_steps=2))
+
+    def spied(wait):
+        regen = Regenerator(DynaWMRef.resolve(tiny, gripper="raw", wait_history=wait))
+        calls, real = [], regen.regenerate
+
+        def regenerate(chunk, video, state):
+            calls.append((env.steps, video))
+            return real(chunk, video, state)
+
+        regen.regenerate = regenerate
+        return run_episode(env, ReactivePolicy(0.0), SEED, LoopConfig(n_action_steps=2), regen), calls
+
+    waited, calls = spied(True)
+    assert [t for t, _ in calls] == [4, 6, 8]
+    first = calls[0][1][0, 0, :, 0]  # (L, H, W) of the front view, red channel
+    assert all(not np.array_equal(first[i], first[i + 1]) for i in range(4))  # five distinct frames: no padding
+    np.testing.assert_array_equal(waited.actions[:4], base_run.actions[:4])
+    assert not np.allclose(waited.actions[4:6], base_run.actions[4:6])  # then DynaWM's chunk
+    assert waited.chunks == 5 and waited.dynawm_ms > 0
+    always, calls = spied(False)
+    assert [t for t, _ in calls] == [0, 2, 4, 6, 8] and not np.allclose(always.actions[:2], base_run.actions[:2])
+    with pytest.raises(ValueError, match="--wait-history"):
+        DynaWMRef.resolve(save_tiny_dynawm(tmp_path / "nv", variant="no-vision"), wait_history=True)
+
+
 def test_frame_history_with_a_stride_keeps_every_stride_th_frame():
     def obs(v):
         return {"pixels": {c: np.full((2, 2, 3), v, np.uint8) for c in ("front", "side", "wrist")}}

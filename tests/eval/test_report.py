@@ -180,6 +180,19 @@ def test_a_pair_with_only_the_decision_base_is_shown_but_not_averaged_with_the_p
     assert alone.data["table2"]["base"]["coarse"]["base_sr"] == 100.0
 
 
+def test_dynawm_with_and_without_waiting_for_its_history_are_two_systems(tmp_path):
+    pair_results(tmp_path)  # base 1/3 + 1/2, DynaWM (regenerating from the first chunk, an older record) 2/3 + 1/2
+    write(tmp_path / "dynawm-wait", episodes("base-1", "base", 3, 3, arm="dynawm", variant="full", wait_history=True) +
+          episodes("objects-1", "objects", 2, 2, arm="dynawm", variant="full", wait_history=True))
+    rep = build_report([tmp_path], plots=False)
+    rows = {r["dynawm_wait_history"]: r for r in rep.data["table1"]}
+    assert set(rows) == {False, True} and rows[True]["dynawm_sr"] == 100.0
+    assert rows[False]["dynawm_sr"] == pytest.approx(100 * (2 / 3 + 1 / 2) / 2)
+    assert "full, after its history" in rep.markdown and "full, from the first chunk" in rep.markdown
+    systems = {r["system"] for r in rep.data["ablations"][0]["rows"]}
+    assert {"+ DynaWM (full)", "+ DynaWM (full, after its history)"} <= systems
+
+
 def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(tmp_path):
     # a from-scratch and a pretrained-start coarse checkpoint of one policy: without the hash both rows read "act"
     scratch, pre = "a" * 64, "b" * 64
