@@ -58,7 +58,8 @@ SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
 SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
 RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
                  "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
-                 "gripper", "wait_history", "gripper_partial", "chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
+                 "gripper", "wait_history", "gripper_partial", "chunks", "dynawm_chunks", "base_ms", "dynawm_ms", "wall_s",
+                 "instruction", "video")
 TIMING_FIELDS = ("base_ms", "dynawm_ms", "wall_s")  # differ between runs; everything else is a function of the seed
 
 
@@ -281,6 +282,7 @@ class EpisodeRunner:
             "wait_history": d.wait_history if d else None,  # DynaWM ran only once its frame history was real
             "gripper_partial": partial_gripper_share(r.actions),
             "chunks": r.chunks, "base_ms": round(r.base_ms, 3),
+            "dynawm_chunks": r.dynawm_chunks if d else None,
             "dynawm_ms": round(r.dynawm_ms, 3) if r.dynawm_ms is not None else None, "wall_s": round(r.wall_s, 4),
             "instruction": r.instruction,
             "video": str(video_path.relative_to(plan.out)) if video_path is not None else None,
@@ -405,7 +407,8 @@ def _summary(plan: EvalPlan, records: list[dict], config: dict) -> dict:
             continue
         s = summarize(rs)
         wall = sum(r["wall_s"] for r in rs)
-        dyn = [r["dynawm_ms"] * r["chunks"] / 1e3 for r in rs if r.get("dynawm_ms") is not None]
+        # DynaWM's seconds: its mean per regenerated chunk times those chunks (records before the field: every chunk)
+        dyn = [r["dynawm_ms"] * r.get("dynawm_chunks", r["chunks"]) / 1e3 for r in rs if r.get("dynawm_ms") is not None]
         base = [r["base_ms"] * r["chunks"] / 1e3 for r in rs]
         s["timing"] = {
             "base_ms_per_chunk": float(np.median([r["base_ms"] for r in rs])),

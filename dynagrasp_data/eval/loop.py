@@ -265,7 +265,8 @@ class EpisodeResult:
     target_speed: float  # the first target's drawn speed (m/s)
     chunks: int
     base_ms: float  # mean per chunk
-    dynawm_ms: float | None  # mean per chunk, None without DynaWM
+    dynawm_ms: float | None  # mean per chunk DynaWM regenerated, None where it regenerated none
+    dynawm_chunks: int  # the chunks DynaWM regenerated (all of them, unless it waited for its history)
     wall_s: float
     instruction: str
     actions: np.ndarray = field(repr=False)  # (steps, 7) float32, what was executed
@@ -382,6 +383,7 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
         chunks=len(base_s),
         base_ms=1e3 * float(np.mean(base_s)),
         dynawm_ms=1e3 * float(np.mean(dynawm_s)) if dynawm_s else None,
+        dynawm_chunks=len(dynawm_s),
         wall_s=time.perf_counter() - t_start,
         instruction=info["instruction"],
         actions=np.stack(executed),

@@ -155,8 +155,9 @@ class System:
 
     @property
     def main(self) -> bool:
-        """The paper's arms: the base as its policy commands it, DynaWM with its default gripper decision."""
-        return self.gripper == ("raw" if self.arm == "base" else "hysteresis")
+        """The paper's arms: the base as its policy commands it, DynaWM with its default gripper decision, regenerating
+        every chunk (one that waited for its history is an ablation)."""
+        return not self.wait_history and self.gripper == ("raw" if self.arm == "base" else "hysteresis")
 
 
 def load_records(paths: Iterable[str | Path]) -> list[dict]:
@@ -438,13 +439,13 @@ def table_ablation(systems: list[System], setting: SettingKey) -> tuple[str, lis
     mine = [s for s in systems if s.setting == setting]
     fams = [f for f in FAMILIES if any(r["family"] == f for s in mine for r in s.records)]
     header = ["Configuration", "All", *[f.capitalize() for f in fams], "Tasks"]
-    variants = [s.variant for s in mine if s.arm == "dynawm"]
+    hashes = {v: {s.dynawm_hash for s in mine if s.arm == "dynawm" and s.variant == v} for v in {s.variant for s in mine}}
     rows, data = [], []
     for s in mine:
         st = s.stats
         fr = family_rates(st)
         label = s.label
-        if s.arm == "dynawm" and variants.count(s.variant) > 1:  # two checkpoints of one variant: name them
+        if s.arm == "dynawm" and len(hashes[s.variant]) > 1:  # two checkpoints of one variant: name them
             label += f" `{s.dynawm_name}` `{short_hash(s.dynawm_hash or '', 8)}`"
         rows.append([label, fmt(macro(st)), *[fmt(fr.get(f)) for f in fams], str(len(st))])
         data.append({"system": s.label, "variant": s.variant, "dynawm_hash": s.dynawm_hash, "dynawm_name": s.dynawm_name,
@@ -503,7 +504,8 @@ def _key_json(k: SettingKey) -> dict:
 
 def _system_name(s: System, labels: Labels) -> str:
     k = s.setting
-    return f"{labels.setting(k)} {k.ckpt} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}")
+    return f"{labels.setting(k)} {k.ckpt} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}"
+                                               + (" after its history" if s.wait_history else ""))
 
 
 # ---------------------------------------------------------------------------------------------- plots
@@ -596,7 +598,8 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
     data: dict = {"systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [], "speed": {}}
     for s in systems:
         data["systems"].append({**_key_json(s.setting), "arm": s.arm, "variant": s.variant, "dynawm_hash": s.dynawm_hash,
-                                "dynawm_name": s.dynawm_name, **summarize(s.records),
+                                "dynawm_name": s.dynawm_name, "gripper": s.gripper,
+                                "wait_history": s.wait_history, **summarize(s.records),
                                 "sources": sorted({r["source"] for r in s.records})})
     if pairs:
         t1, data["table1"] = table_main(pairs, labels)

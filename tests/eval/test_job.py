@@ -133,6 +133,7 @@ def test_wait_history_is_part_of_the_setting_and_older_results_did_not_wait(tmp_
     waited = run_eval(EvalConfig(**{**kw, "out": tmp_path / "w"}, episodes=1, wait_history=True)).records
     assert waited[0]["wait_history"] is True and waited[0]["seed"] == first[0]["seed"]
     assert waited[0]["chunks"] == first[0]["chunks"] and waited[0]["dynawm_ms"] > 0  # regenerated from step 4 on
+    assert first[0]["dynawm_chunks"] == first[0]["chunks"] == 3 and waited[0]["dynawm_chunks"] == 2
 
 
 def test_config_validation(tmp_path):

@@ -185,12 +185,19 @@ def test_dynawm_with_and_without_waiting_for_its_history_are_two_systems(tmp_pat
     write(tmp_path / "dynawm-wait", episodes("base-1", "base", 3, 3, arm="dynawm", variant="full", wait_history=True) +
           episodes("objects-1", "objects", 2, 2, arm="dynawm", variant="full", wait_history=True))
     rep = build_report([tmp_path], plots=False)
-    rows = {r["dynawm_wait_history"]: r for r in rep.data["table1"]}
-    assert set(rows) == {False, True} and rows[True]["dynawm_sr"] == 100.0
-    assert rows[False]["dynawm_sr"] == pytest.approx(100 * (2 / 3 + 1 / 2) / 2)
-    assert "full, after its history" in rep.markdown and "full, from the first chunk" in rep.markdown
-    systems = {r["system"] for r in rep.data["ablations"][0]["rows"]}
-    assert {"+ DynaWM (full)", "+ DynaWM (full, after its history)"} <= systems
+    # Table 1 pairs the paper's arm (every chunk regenerated); the waiting one is an ablation row
+    [t1] = rep.data["table1"]
+    assert not t1["dynawm_wait_history"] and t1["dynawm_sr"] == pytest.approx(100 * (2 / 3 + 1 / 2) / 2)
+    rows = {r["system"]: r["all"] for r in rep.data["ablations"][0]["rows"]}
+    assert rows["+ DynaWM (full, after its history)"] == 100.0 and "+ DynaWM (full)" in rows
+    assert "`run-full`" not in rep.markdown  # one checkpoint run two ways is not named as two checkpoints
+    assert sorted(s["wait_history"] for s in rep.data["systems"] if s["arm"] == "dynawm") == [False, True]
+    # with only the waiting arm there, it is the pair
+    only = tmp_path / "only"
+    write(only / "base", episodes("base-1", "base", 1, 3))
+    write(only / "wait", episodes("base-1", "base", 3, 3, arm="dynawm", variant="full", wait_history=True))
+    [t1] = build_report([only], plots=False).data["table1"]
+    assert t1["dynawm_wait_history"] and t1["dynawm_sr"] == 100.0
 
 
 def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(tmp_path):
