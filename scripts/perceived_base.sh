@@ -18,6 +18,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+# idle OpenMP threads sleep instead of spinning: a 2-thread stage beside another job then loses less (session 35)
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 W=${W:-outputs/perceived}
 CKPT=${CKPT:-fine}
 EPISODES=${EPISODES:-50}
@@ -81,10 +83,12 @@ if [ ! -d "$run/checkpoints/step-0001500" ]; then
     --save-every 750 --keep-checkpoints 6 --num-workers 0 --torch-threads 1 --out "$run" ${resume:+"$resume"}
 fi
 for K in $LATENCIES; do
+  # latency 0's base arm is the row above; at other latencies both arms run in one directory, episode by episode on
+  # the same seeds (--also-base), so a run stopped part-way still pairs
   stage "base + DynaWM vs the base, both with the gripper decision, latency $K"
-  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --out "$res/d$NAME-K$K"
-  [ "$K" = 0 ] || evalb --episodes "$EPISODES" --latency-steps "$K" --base-gripper hysteresis \
-    --out "$res/$NAME-basegrip-K$K"
+  both=(); [ "$K" = 0 ] || both=(--also-base --base-gripper hysteresis)
+  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" "${both[@]}" \
+    --out "$res/d$NAME-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"
 stage "done: $W/report-$NAME/report.md"
