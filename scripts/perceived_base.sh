@@ -31,7 +31,7 @@ PRETRAIN_TASKS=${PRETRAIN_TASKS-objects,obstacle,environment}
 TASKS=base,speed
 NAME=perceived-$CKPT
 [ -x .venv/bin/dynagrasp ] || scripts/setup.sh
-dg() { nice -n "$NICE" .venv/bin/dynagrasp "$@"; }
+dg() { nice -n "$NICE" ${LAUNCH:-} .venv/bin/dynagrasp "$@"; }
 stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
 ckpts="$W/checkpoints"
 res="$W/results"
@@ -63,7 +63,11 @@ evalb --episodes "$EPISODES" --latency-steps 0 --out "$res/$NAME-K0"
 [ "$STOP_AFTER_BASE" = 1 ] && { stage "stopped after the base (STOP_AFTER_BASE=1)"; exit 0; }
 
 stage "cache-chunks -> $W/caches-$NAME"
-dg cache-chunks --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
+# one torchrun rank per worker, each taking whole shards: the store is byte for byte one process's (issue 17), in
+# about half the time on 2 cores (session 36); one process uses one core
+launch=""
+[ "$WORKERS" -gt 1 ] && launch=".venv/bin/torchrun --standalone --nproc-per-node $WORKERS"
+LAUNCH="$launch" dg cache-chunks --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
   --out "$W/caches-$NAME" --batch-size 16 --num-workers 1
 stage "cache-frames 128 px (DynaWM's training reads them instead of decoding video)"
 dg cache-frames --size 128 --root "$W/data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS"
