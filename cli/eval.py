@@ -113,11 +113,13 @@ def eval_cmd(
     sampling: str = typer.Option("episode", "--sampling", help="DynaWM noise-start variants: episode (one noise per "
                                                               "episode), fresh (per replan) or zero"),
     gripper: str = typer.Option("hysteresis", "--gripper", help="DynaWM's gripper: hysteresis (a decision, "
-                                                                "close >= 0.6, open <= 0.4) or raw"),
+                                                                "close >= 0.6, open <= 0.4), raw, or release (the "
+                                                                "decision; a release the chunk plans runs at once)"),
     wait_history: bool = typer.Option(False, "--wait-history", help="DynaWM regenerates only once its frame history "
                                       "is real (the base's chunks run before)"),
     base_gripper: str = typer.Option("raw", "--base-gripper", help="the base arm's gripper: raw (its commands, the "
-                                     "paper's base) or hysteresis (DynaWM's decision: a control)"),
+                                     "paper's base), hysteresis (DynaWM's decision: a control) or release (the "
+                                     "decision; a release the chunk plans runs at once)"),
     max_steps: int = typer.Option(None, "--max-steps", help="override every task's step limit"),
     torch_threads: int = typer.Option(1, "--torch-threads", help="torch threads per process"),
     device: str = typer.Option("cpu", "--device", help="torch device of the base policy and DynaWM"),

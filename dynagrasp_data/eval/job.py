@@ -98,10 +98,11 @@ class EvalConfig:
     split: str = "eval"
     flow_steps: int | None = None  # DynaWM Euler steps (None: the checkpoint's)
     sampling: str = "episode"  # DynaWM noise-start variants: "episode" | "fresh" | "zero"
-    gripper: str = "hysteresis"  # DynaWM's gripper at execution: "hysteresis" (a decision) | "raw"
+    gripper: str = "hysteresis"  # DynaWM's gripper at execution: "hysteresis" (a decision) | "raw" | "release"
     #: DynaWM regenerates only once its frame history is real; the base's chunks run before (see eval.loop)
     wait_history: bool = False
     #: the base arm's gripper at execution: "raw" (the paper's base) | "hysteresis" (DynaWM's decision, as a control)
+    #: | "release" (the decision, a release the chunk plans executed from its first action; eval/loop.py)
     base_gripper: str = "raw"
     max_steps: int | None = None  # step limit override (None: each task's own)
     torch_threads: int = 1
@@ -163,7 +164,8 @@ class EvalConfig:
                 tag = "dynawm-" + Path(self.dynawm).resolve().name.removeprefix(f"{self.vla}-{self.ckpt}-")
             tag += f"-k{self.latency_steps}" if self.latency_steps else ""
             tag += f"-m{self.n_action_steps}" if self.n_action_steps != DEFAULT_N_ACTION_STEPS else ""
-            tag += "-basegrip" if self.base_gripper == "hysteresis" else ""
+            tag += {"hysteresis": "-basegrip", "release": "-baserelease"}.get(self.base_gripper, "")
+            tag += "-release" if self.dynawm is not None and self.gripper == "release" else ""
             tag += "-waithist" if self.wait_history else ""
             tag += "-val" if self.split == "val" else ""
             self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"

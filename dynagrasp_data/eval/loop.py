@@ -17,6 +17,10 @@ Timeline, with latency ``K`` and ``M`` executed actions per chunk (H = 10 action
   ``"raw"`` executes the regenerated value as it is. The base arm executes its policy's commands unchanged
   (``LoopConfig.base_gripper="raw"``, the paper's base) unless ``base_gripper="hysteresis"``: the same decision
   applied to the base's own chunk, the control that tells DynaWM's gain from the gripper decision's.
+  ``"release"`` (either arm) is the decision plus: a chunk that starts closed and plans to open later within its H
+  actions (a command at or below 0.4) opens from its first action. A chunk-predicting policy can defer its release
+  at every replan when the opening sits past the M executed actions (measured on the ``perceived`` base: carried
+  over the basket, chunk after chunk closes for 4 actions and opens from the 5th; docs/results.md, session 38).
 * ``wait_history`` (``--wait-history``, off by default): DynaWM regenerates only once its frame history holds real
   frames, ``(L - 1) * frame_stride`` steps into the episode (12 for L = 5 at stride 3); the chunks planned before
   that run as the base made them (the gripper executed as DynaWM's arm executes it). Without it the first chunks
@@ -50,7 +54,7 @@ from dynagrasp_data.features import ACTION_DIM, CAMERAS, HISTORY, HORIZON
 from dynagrasp_data.policies import checkpoint_hash, frame_offsets, reads_history
 
 DEFAULT_N_ACTION_STEPS = 5
-GRIPPER_MODES = ("hysteresis", "raw")
+GRIPPER_MODES = ("hysteresis", "raw", "release")
 
 
 @dataclass(frozen=True)
@@ -60,7 +64,8 @@ class LoopConfig:
     horizon: int = HORIZON
     history: int = HISTORY
     #: the base arm's gripper at execution: "raw" (its policy's commands, the paper's base) | "hysteresis" (the
-    #: decision DynaWM's gripper gets, applied to the base chunk: a control, not the paper's base)
+    #: decision DynaWM's gripper gets, applied to the base chunk: a control, not the paper's base) | "release" (the
+    #: decision, a planned release executed from the chunk's first action; see the module docstring)
     base_gripper: str = "raw"
 
     def __post_init__(self) -> None:
@@ -162,7 +167,7 @@ class DynaWMRef:
     flow_steps: int | None = None  # None: the checkpoint's own
     frame_stride: int = 1  # control steps between the history's frames (the checkpoint's)
     sampling: str = "episode"  # noise-start variants: "episode" | "fresh" | "zero" (see the module docstring)
-    gripper: str = "hysteresis"  # "hysteresis" | "raw"
+    gripper: str = "hysteresis"  # "hysteresis" | "raw" | "release"
     wait_history: bool = False  # True: the base's chunks run until the frame history is real (module docstring)
 
     @classmethod
@@ -204,14 +209,27 @@ SAMPLING = ("episode", "fresh", "zero")
 GRIP_CLOSE, GRIP_OPEN = 0.6, 0.4  # hysteresis thresholds of the gripper decision
 
 
-def decide_gripper(commands: np.ndarray, closed: bool) -> np.ndarray:
+def decide_gripper(commands: np.ndarray, closed: bool, release: bool = False) -> np.ndarray:
     """Gripper commands (n,) -> decisions (n,) in {0, 1}: close at >= GRIP_CLOSE, open at <= GRIP_OPEN, else keep
-    the previous decision (``closed`` before the first)."""
+    the previous decision (``closed`` before the first). ``release``: decisions that start closed and open later
+    in the chunk open from the first (the chunk's planned release, executed now)."""
     out = np.empty(len(commands), np.float32)
     for k, g in enumerate(commands):
         closed = True if g >= GRIP_CLOSE else False if g <= GRIP_OPEN else closed
         out[k] = float(closed)
+    if release and len(out) and out[0] == 1.0 and (out == 0.0).any():
+        out[:] = 0.0
     return out
+
+
+def execute_gripper(chunk: np.ndarray, mode: str, gripper: float) -> np.ndarray:
+    """(1, H, 7) chunk -> the chunk its arm executes under gripper ``mode`` (:data:`GRIPPER_MODES`), the last
+    executed command ``gripper`` deciding the hysteresis' start; "raw" returns ``chunk`` itself."""
+    if mode == "raw":
+        return chunk
+    chunk = np.array(chunk, np.float32)  # the caller's array stays as it was
+    chunk[0, :, 6] = decide_gripper(chunk[0, :, 6], closed=gripper >= 0.5, release=mode == "release")
+    return chunk
 
 
 class Regenerator:
@@ -304,13 +322,11 @@ def next_plan(env, obs: dict, info: dict, base, cfg: LoopConfig, gripper: float,
             video = history.video() if history is not None else None
             chunk = regenerator.regenerate(chunk, video, obs["agent_pos"])  # (1, H, 7)
             dynawm_s = 0.0
-        if regenerator.ref.gripper == "hysteresis":
-            chunk[0, :, 6] = decide_gripper(chunk[0, :, 6], closed=gripper >= 0.5)
+        chunk = execute_gripper(chunk, regenerator.ref.gripper, gripper)
         if dynawm_s is not None:
             dynawm_s = time.perf_counter() - t0
-    elif cfg.base_gripper == "hysteresis":
-        chunk = np.array(chunk, np.float32)  # the base's own array stays as it returned it
-        chunk[0, :, 6] = decide_gripper(chunk[0, :, 6], closed=gripper >= 0.5)
+    else:
+        chunk = execute_gripper(chunk, cfg.base_gripper, gripper)
     plan = [hold(gripper)] * cfg.latency_steps + [np.asarray(a, np.float32) for a in chunk[0, : cfg.n_action_steps]]
     return plan, base_s, dynawm_s
 

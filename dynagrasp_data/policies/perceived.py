@@ -19,8 +19,14 @@ Checkpoint layout (``checkpoints/perceived/<fine|coarse>/pretrained_model/``, ma
 --vla perceived``, :mod:`dynagrasp_data.cache.perceived`): the state policy's lerobot files (``config.json``,
 ``model.safetensors``, the processors) plus ``perception.safetensors`` (the net's weights) and ``perception.json``
 (:data:`PERCEPTION_FORMAT`: its architecture, input size, lag and the standardisation of its inputs and outputs, and
-``gripper``: ``"binary"`` rounds the chunks' gripper commands at 0.5).
-The checkpoint hash covers both parts.
+``gripper``: ``"binary"`` rounds the chunks' gripper commands at 0.5; ``basket``: ``"held"`` feeds the state policy,
+at every step, the median of the baskets perceived at the episode's observations of steps 0..:data:`BASKET_HOLD_STEPS`,
+absent or ``"per-frame"`` the basket perceived at each frame). The checkpoint hash covers both parts.
+
+Why ``"held"``: the basket is static in an episode and perceived well before the arm moves (~10 mm median at step
+0), but once the arm carries the target the net's basket drifts by 15-20 cm or jumps to the other basket (~0.9 m) in
+closed loop (docs/results.md, session 38). Caching holds it the same way: the median over the recorded frames 0, 5,
+..., 20 a row's frame has reached (the observations a loop replanning every 5 steps makes).
 
 Caching reads the recorded frames t - 2 lag, t - lag and t (clamped to the episode, as lerobot's delta indices are)
 through the same per-frame code evaluation runs on the rendered ones, so ``cache-chunks`` and DynaWM take this base
@@ -49,6 +55,11 @@ PERCEPTION_CONFIG = "perception.json"
 PERCEPTION_FORMAT = "dynagrasp-perception/1"
 GRIPPER = ACTION_NAMES.index("gripper")
 CONTROL_HZ = 30.0
+#: ``basket: "held"``: the basket is the median of those perceived at the observations of steps 0..this
+BASKET_HOLD_STEPS = 20
+#: caching's stand-in for a loop's observations up to :data:`BASKET_HOLD_STEPS`: the frames every 5 control steps
+BASKET_HOLD_FRAMES = tuple(range(0, BASKET_HOLD_STEPS + 1, 5))
+BASKET_MODES = ("per-frame", "held")
 
 
 class SpatialSoftmax(nn.Module):
@@ -177,8 +188,14 @@ class PerceivedStateBase:
         self.gripper = self.perception.config.get("gripper", "raw")
         if self.gripper not in ("raw", "binary"):
             raise ValueError(f"{path}/{PERCEPTION_CONFIG}: gripper {self.gripper!r}, expected 'raw' or 'binary'")
+        #: "held": the state policy reads the median of the baskets perceived up to BASKET_HOLD_STEPS (module
+        #: docstring). Absent: "per-frame", as checkpoints made before the field perceive it.
+        self.basket = self.perception.config.get("basket", "per-frame")
+        if self.basket not in BASKET_MODES:
+            raise ValueError(f"{path}/{PERCEPTION_CONFIG}: basket {self.basket!r}, expected one of {BASKET_MODES}")
         self._pos: dict[int, np.ndarray] = {}  # evaluation: control step -> perceived positions (4,)
         self._state: dict[int, np.ndarray] = {}  # evaluation: control step -> robot state (9,)
+        self._early: list[np.ndarray] = []  # evaluation: the baskets (2,) perceived at steps <= BASKET_HOLD_STEPS
 
     @classmethod
     def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> PerceivedStateBase:
@@ -199,7 +216,7 @@ class PerceivedStateBase:
     # ------------------------------------------------------------------------------------------- evaluation
     def reset(self, env, seed: int) -> None:
         self.policy.reset(env, seed)  # seeds the sampler's noise from the episode's seed
-        self._pos, self._state = {}, {}
+        self._pos, self._state, self._early = {}, {}, []
 
     def observe(self, step: int, obs: dict) -> None:
         """A rendered observation at control step ``step``: perceived once, kept while a later chunk reads it."""
@@ -208,6 +225,8 @@ class PerceivedStateBase:
             state = np.asarray(obs["agent_pos"], np.float32)
             self._pos[step] = self.perception(views, state[None])[0]
             self._state[step] = state
+            if step <= BASKET_HOLD_STEPS:
+                self._early.append(self._pos[step][2:].copy())
         for s in [s for s in self._pos if s < step + self.frame_offsets[0]]:
             del self._pos[s], self._state[s]
 
@@ -220,6 +239,11 @@ class PerceivedStateBase:
             raise RuntimeError(f"perceived policy at {self.path} reads the observations of steps {want}; steps "
                                f"{missing} were not observed (the loop must render them and call observe)")
         pos = np.stack([self._pos[s] for s in want])[None]  # (1, 3, 4)
+        if self.basket == "held":
+            if not self._early:
+                raise RuntimeError(f"perceived policy at {self.path} holds the basket perceived at steps 0..."
+                                   f"{BASKET_HOLD_STEPS}, but none was observed (the loop must observe step 0)")
+            pos[..., 2:] = np.median(np.stack(self._early), axis=0)  # (2,) over the observations so far
         states = np.stack([self._state[s] for s in want])[None]  # (1, 3, 9)
         return self.chunks(pos, states, [info["instruction"]])
 
@@ -232,16 +256,46 @@ class PerceivedStateBase:
         """The recorded frames t - 2 lag, t - lag, t of every row through the code evaluation runs (the views back
         to uint8, resized as rendered ones are), seeded per batch as lerobot checkpoints are."""
 
+        held = self.held_baskets(refs, store, shards, batch_size=batch_size) if self.basket == "held" else None
+
         def chunk_fn(batch: dict, seed: int) -> np.ndarray:
             views = torch.stack([batch[OBS_IMAGES[c]] for c in CAMERAS], dim=2)  # (B, 3 frames, V, 3, H, W) in [0, 1]
             b, t = views.shape[:2]
             u8 = (views * 255.0).round().clamp(0, 255).to(torch.uint8).flatten(0, 1)  # (B * 3, V, 3, H, W)
             states = batch[OBS_STATE].numpy()  # (B, 3, 9)
             pos = self.perception(u8, states.reshape(b * t, -1)).reshape(b, t, -1)  # (B, 3, 4)
+            if held is not None:  # a batch is the store rows seed, seed + 1, ... (iter_shard_chunks)
+                for i, (d, ep, fr) in enumerate(store.index(slice(seed, seed + b))):
+                    early = held[int(d), int(ep)]
+                    pos[i, :, 2:] = np.median(early[: sum(f <= fr for f in BASKET_HOLD_FRAMES)], axis=0)
             return self.chunks(pos, states, batch["task"], seed=seed)
 
         yield from iter_shard_chunks(refs, store, shards, self.frame_offsets, chunk_fn, batch_size=batch_size,
                                      num_workers=num_workers, on_rows=on_rows)
+
+
+    def held_baskets(self, refs: list, store, shards: list[int], *, batch_size: int) -> dict:
+        """``basket: "held"`` in caching: (dataset, episode) -> (n, 2) the baskets perceived at the recorded frames
+        :data:`BASKET_HOLD_FRAMES` (those the episode has) of every episode with a row in ``shards``."""
+        from dynagrasp_data.policies.lerobot import FrameSource
+
+        index = np.concatenate([store.index(slice(*store.shard_rows(s))) for s in shards])
+        last = {}
+        for d, ep, fr in index:
+            last[int(d), int(ep)] = max(last.get((int(d), int(ep)), 0), int(fr))
+        rows = np.array([(d, ep, f) for (d, ep), n in sorted(last.items()) for f in BASKET_HOLD_FRAMES if f <= n],
+                        np.int64).reshape(-1, 3)
+        source = FrameSource(refs, rows)
+        out: dict[tuple[int, int], list] = {}
+        for lo in range(0, len(rows), batch_size):
+            items = [source[i] for i in range(lo, min(lo + batch_size, len(rows)))]
+            views = torch.stack([torch.stack([it[OBS_IMAGES[c]] for c in CAMERAS]) for it in items])  # (B, V, 3, H, W)
+            u8 = (views * 255.0).round().clamp(0, 255).to(torch.uint8)
+            states = torch.stack([it[OBS_STATE] for it in items]).numpy()  # (B, 9)
+            pos = self.perception(u8, states)  # (B, 4)
+            for (d, ep, _), p in zip(rows[lo: lo + len(items)], pos, strict=True):
+                out.setdefault((int(d), int(ep)), []).append(p[2:])
+        return {k: np.stack(v) for k, v in out.items()}
 
 
 def train(cfg, dest: Path, log=print) -> Path:

@@ -11,6 +11,7 @@ from dynagrasp_data.eval.loop import (
     LoopConfig,
     Regenerator,
     decide_gripper,
+    execute_gripper,
     hold,
     run_episode,
 )
@@ -180,6 +181,26 @@ def test_gripper_decision_has_hysteresis():
     g = np.array([0.1, 0.5, 0.59, 0.6, 0.5, 0.41, 0.4, 0.55, 1.0], np.float32)
     assert decide_gripper(g, closed=False).tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 1]
     assert decide_gripper(np.array([0.5, 0.45], np.float32), closed=True).tolist() == [1, 1]
+
+
+def test_a_release_the_chunk_plans_is_executed_from_its_first_action():
+    """``release``: a chunk that starts closed and opens later opens from its first action; a chunk that starts open
+    (a grasp's closing), that never opens, or that only enters the hysteresis band is the plain decision."""
+    late_open = np.array([1, 0.98, 0.97, 0.9, 0.3, 0.02, 0.05, 0.6, 0.9, 1], np.float32)
+    assert decide_gripper(late_open, closed=True).tolist() == [1, 1, 1, 1, 0, 0, 0, 0, 1, 1]
+    assert decide_gripper(late_open, closed=True, release=True).tolist() == [0] * 10
+    closing = np.array([0, 0.1, 0.7, 1, 0.2], np.float32)
+    assert decide_gripper(closing, closed=False, release=True).tolist() == decide_gripper(closing, closed=False).tolist()
+    band = np.array([1, 0.9, 0.5, 0.45, 0.55], np.float32)
+    assert decide_gripper(band, closed=True, release=True).tolist() == [1] * 5
+    chunk = np.zeros((1, 10, 7), np.float32)
+    chunk[0, :, 6] = late_open
+    assert execute_gripper(chunk, "raw", 1.0) is chunk
+    released = execute_gripper(chunk, "release", 1.0)
+    assert released[0, :, 6].tolist() == [0] * 10 and chunk[0, 0, 6] == 1  # the caller's chunk is left as it was
+    np.testing.assert_array_equal(released[0, :, :6], chunk[0, :, :6])
+    with pytest.raises(ValueError, match="base_gripper must be one of"):
+        LoopConfig(base_gripper="early")
 
 
 @pytest.mark.parametrize("task, variant", [("base-2", DEFAULT_VARIANT), ("speed-1", "residual")])

@@ -114,3 +114,57 @@ def test_a_binary_gripper_checkpoint_rounds_its_chunks_gripper_commands_and_noth
     (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "gripper": "half"}))
     with pytest.raises(ValueError, match="gripper 'half'"):
         PerceivedStateBase(path)
+
+
+def test_a_held_basket_checkpoint_feeds_the_early_median_in_caching_and_evaluation_alike(tiny_root, tmp_path):
+    """``basket: held``: the state policy reads, at every step, the median of the baskets perceived at the
+    observations of steps 0..20 (the target still per frame). Caching takes them from the recorded frames 0, 5, ...,
+    20: the cached chunk at frame 28 is the one the evaluation computes after observing those steps. A later view
+    changes the target it reads, never the basket; an unknown mode is refused."""
+    import json
+
+    from dynagrasp_data.datasets import dataset_refs
+    from dynagrasp_data.policies.perceived import BASKET_HOLD_FRAMES, PERCEPTION_CONFIG
+
+    path = save_tiny_perceived(tmp_path / "p", 4)
+    cfg = json.loads((path / PERCEPTION_CONFIG).read_text())
+    (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "basket": "held"}))
+    policy = resolve_policy("perceived", "fine", policy_path=path).build()
+    assert policy.basket == "held" and BASKET_HOLD_FRAMES == (0, 5, 10, 15, 20)
+    fed = []
+    chunk_batch = policy.policy.chunk_batch
+    policy.policy.chunk_batch = lambda b, seed=None: fed.append(b) or chunk_batch(b, seed)
+    [(_, cached)] = policy.cache_shards(dataset_refs(tiny_root, ["speed-1"]), _OneRowStore(28), [0],
+                                        batch_size=2, num_workers=0, on_rows=lambda n: None)
+
+    env, _, info, item = _replayed_env(tiny_root, "speed-1", 0, 28)
+    frames = {t: _replayed_env(tiny_root, "speed-1", 0, t)[3] for t in (*BASKET_HOLD_FRAMES, 24)}
+    info = {**info, "instruction": item["task"]}
+    policy.reset(env, 0)
+    for t in sorted(frames):
+        policy.observe(t, _seen(frames[t]))
+    early = np.stack([policy.perception(_views(frames[t]), frames[t][OBS_STATE].numpy()[None])[0][2:]
+                      for t in BASKET_HOLD_FRAMES])
+    torch.manual_seed(0)
+    live = policy.chunk(env, _seen(item), info)
+    np.testing.assert_allclose(cached, live, atol=1e-5)
+    np.testing.assert_allclose(fed[0][OBS_TARGET], fed[-1][OBS_TARGET], atol=1e-5)  # cached and live: one input
+    target = fed[-1][OBS_TARGET][0].numpy()  # (2, 6): x, y, vx, vy, basket x, y at t - 4 and t
+    np.testing.assert_allclose(target[:, 4:], np.broadcast_to(np.median(early, axis=0), (2, 2)), atol=1e-5)
+    assert np.ptp(early, axis=0).max() > 1e-4  # the five perceptions differ: the median is a choice among them
+
+    policy.observe(32, _seen(frames[0]))  # a later, different view: the target it reads moves, the basket stays
+    policy.observe(36, _seen(frames[5]))
+    env.steps = 36
+    policy.chunk(env, _seen(frames[10]), info)
+    later = fed[-1][OBS_TARGET][0].numpy()
+    np.testing.assert_allclose(later[:, 4:], target[:, 4:], atol=1e-6)
+    assert not np.allclose(later[:, :2], target[:, :2], atol=1e-4)
+
+    (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "basket": "first"}))
+    with pytest.raises(ValueError, match="basket 'first'"):
+        PerceivedStateBase(path)
+
+
+def _views(item) -> torch.Tensor:  # (1, V, 3, H, W) uint8, as observe stacks a rendered observation
+    return torch.stack([(item[OBS_IMAGES[c]] * 255).round().to(torch.uint8) for c in CAMERAS])[None]
