@@ -2,8 +2,9 @@
 # Issue 18's learned, vision-only base in two parts (`--vla perceived`: a perception net in front of a Diffusion
 # policy on the task state; dynagrasp_data/policies/perceived.py), end to end on Base + Speed, stage by stage:
 #   collect 50 demos per task -> finetune-base --vla perceived (targets, state policy, 96 px frames, perception net)
-#   -> validation check (10 per task, gripper as a decision: the setting was chosen there in session 26)
-#   -> the base alone on evaluation seeds, latency 0, 50 per task: gripper as a decision, then raw (the paper's arm)
+#   -> validation check (10 per task, gripper as a decision with its planned release run at once, `--base-gripper
+#      release`: chosen there in session 38, with the checkpoint's held basket)
+#   -> the base alone on evaluation seeds, latency 0, 50 per task: that decision, then raw (the paper's arm)
 #   -> its chunks cached -> DynaWM (the recipe of scripts/learned_base.sh) -> base vs base + DynaWM at every latency
 #   -> report.
 # Every stage resumes (finetune-base from its stage's last checkpoint, eval from its episodes.jsonl, cache-chunks from
@@ -55,10 +56,10 @@ if [ ! -f "$ckpts/perceived/$CKPT/training_record.json" ]; then
     "${init[@]}"
 fi
 evalb() { dg eval --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
-stage "validation check: 10 per task, latency 0, gripper as a decision"
-evalb --split val --episodes 10 --latency-steps 0 --base-gripper hysteresis --out "$W/results-val/$NAME-basegrip-K0"
-stage "the base alone, latency 0, evaluation seeds: gripper as a decision, then raw (the paper's base arm)"
-evalb --episodes "$EPISODES" --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
+stage "validation check: 10 per task, latency 0, gripper as a decision, a planned release at once"
+evalb --split val --episodes 10 --latency-steps 0 --base-gripper release --out "$W/results-val/$NAME-release-K0"
+stage "the base alone, latency 0, evaluation seeds: that gripper decision, then raw (the paper's base arm)"
+evalb --episodes "$EPISODES" --latency-steps 0 --base-gripper release --out "$res/$NAME-release-K0"
 evalb --episodes "$EPISODES" --latency-steps 0 --out "$res/$NAME-K0"
 [ "$STOP_AFTER_BASE" = 1 ] && { stage "stopped after the base (STOP_AFTER_BASE=1)"; exit 0; }
 
@@ -89,9 +90,10 @@ fi
 for K in $LATENCIES; do
   # latency 0's base arm is the row above; at other latencies both arms run in one directory, episode by episode on
   # the same seeds (--also-base), so a run stopped part-way still pairs
-  stage "base + DynaWM vs the base, both with the gripper decision, latency $K"
-  both=(); [ "$K" = 0 ] || both=(--also-base --base-gripper hysteresis)
-  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" "${both[@]}" \
+  # both arms execute their gripper alike (the decision, a planned release at once)
+  stage "base + DynaWM vs the base, both with the same gripper decision, latency $K"
+  both=(); [ "$K" = 0 ] || both=(--also-base --base-gripper release)
+  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --gripper release "${both[@]}" \
     --out "$res/d$NAME-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"

@@ -24,7 +24,7 @@ arrays held in memory costs milliseconds a step where lerobot-train would decode
    :data:`HELD_OUT` episodes of each dataset are held out and its error on them reported (also the finite-difference
    velocity the policy is fed).
 5. **assemble**: the state policy's lerobot files plus the perception net's into ``pretrained_model/`` (its
-   ``perception.json`` with ``gripper`` :data:`GRIPPER_OUTPUT`), then
+   ``perception.json`` with ``gripper`` :data:`GRIPPER_OUTPUT` and ``basket`` :data:`BASKET_INPUT`), then
    ``training_record.json`` (written last).
 
 Every stage resumes: the state policy from its last checkpoint (every ``--save-every`` steps, default 1,000), the
@@ -91,6 +91,11 @@ PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weigh
 #: the checkpoint's gripper output (``perception.json``'s ``gripper``): the demonstrations' commands are 0 or 1, so the
 #: chunks' are rounded at 0.5 ("raw" before session 30)
 GRIPPER_OUTPUT = "binary"
+#: the basket the state policy reads (``perception.json``'s ``basket``, an inference field like the sampler's steps:
+#: not part of the training setting): "held", the median of the baskets perceived at steps 0-20 (per frame before
+#: session 38). On validation, with the eval's ``--base-gripper release``, the fine base went 39 -> 82 of 160 (44
+#: won, 1 lost; docs/results.md, session 38)
+BASKET_INPUT = "held"
 FINE_PERCEPTION_EPOCHS = 8
 HELD_OUT = 5  # episodes per dataset the perception net does not train on (its reported error)
 
@@ -519,7 +524,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         net = PerceptionNet(done["config"]["keypoints"], done["config"]["width"],
                             state_input=done["config"].get("state_input", True))
         net.load_state_dict(torch.load(perc_dir / "train_state.pt", weights_only=False)["model"])
-        Perception(net, {**done["config"], "gripper": GRIPPER_OUTPUT}).save(tmp)
+        Perception(net, {**done["config"], "gripper": GRIPPER_OUTPUT, "basket": BASKET_INPUT}).save(tmp)
         tmp.replace(model_dir)
     from dynagrasp_data.policies import checkpoint_hash
 

@@ -76,6 +76,7 @@ def test_the_checkpoint_holds_both_parts_and_records_how_they_were_trained(train
     perception = json.loads((trained / "perception.json").read_text())
     assert perception["size"] == 32 and perception["lag"] == 10
     assert perception["gripper"] == "binary" and perception["state_input"] is PERCEPTION["state_input"]
+    assert perception["basket"] == "held"  # an inference field: in the checkpoint, not the training setting
     # the labels' scale: the net's outputs are standardised by the training targets' positions (metres)
     assert 0.2 < perception["mean"][0] < 0.9 and 0 < perception["std"][0] < 0.5
     # the checkpoint is a base like any other: resolved by name from the checkpoint root

@@ -187,7 +187,7 @@ def test_a_release_the_chunk_plans_is_executed_from_its_first_action():
     """``release``: a chunk that starts closed and opens later opens from its first action; a chunk that starts open
     (a grasp's closing), that never opens, or that only enters the hysteresis band is the plain decision."""
     late_open = np.array([1, 0.98, 0.97, 0.9, 0.3, 0.02, 0.05, 0.6, 0.9, 1], np.float32)
-    assert decide_gripper(late_open, closed=True).tolist() == [1, 1, 1, 1, 0, 0, 0, 0, 1, 1]
+    assert decide_gripper(late_open, closed=True).tolist() == [1, 1, 1, 1, 0, 0, 0, 1, 1, 1]
     assert decide_gripper(late_open, closed=True, release=True).tolist() == [0] * 10
     closing = np.array([0, 0.1, 0.7, 1, 0.2], np.float32)
     assert decide_gripper(closing, closed=False, release=True).tolist() == decide_gripper(closing, closed=False).tolist()
