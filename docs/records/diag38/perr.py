@@ -2,29 +2,47 @@
 perceived target/basket logged against the simulator's per chunk; optionally the simulator's values substituted
 (an oracle) everywhere, only near the target (EE within R), or only far from it.
 usage: perr.py MODE CKPT TASKS N [START] > out.jsonl   MODE: perceived | oracle | near | far | basket | target | bfirst"""
-import json, sys, time
+
+import json
+import sys
+import time
 from pathlib import Path
-import numpy as np, torch
+
+import numpy as np
+import torch
+
 torch.set_num_threads(1)
-from dynagrasp_data.eval.job import EvalConfig, prepare_eval, EpisodeRunner, Job
-from dynagrasp_data.policies.lerobot import with_target, history_frames
+from dynagrasp_data.eval.job import EpisodeRunner, EvalConfig, Job, prepare_eval
+from dynagrasp_data.policies.lerobot import history_frames, with_target
 from dynagrasp_data.policies.perceived import PERCEIVED_INDEX
 
-W = "/work/m/w35"; R = 0.06
+W = "/work/m/w35"
+R = 0.06
 import os
+
 RELEASE = os.environ.get("RELEASE") == "1"
 FREEZE = os.environ.get("FREEZE") == "1"
 early = []
 mode, ckpt, tasks, n = sys.argv[1], sys.argv[2], sys.argv[3].split(","), int(sys.argv[4])
 start = int(sys.argv[5]) if len(sys.argv) > 5 else 0
-cfg = EvalConfig(vla="perceived", ckpt=ckpt, tasks=tasks, episodes=n, checkpoint_root=Path(W + "/checkpoints"),
-                 split="val", out=Path(f"/tmp/perr-{mode}"), latency_steps=0, base_gripper="hysteresis")
+cfg = EvalConfig(
+    vla="perceived",
+    ckpt=ckpt,
+    tasks=tasks,
+    episodes=n,
+    checkpoint_root=Path(W + "/checkpoints"),
+    split="val",
+    out=Path(f"/tmp/perr-{mode}"),
+    latency_steps=0,
+    base_gripper="hysteresis",
+)
 plan = prepare_eval(cfg)
 runner = EpisodeRunner(plan)
 base = runner.base
 log, truth = [], {}
 first = np.zeros(4, np.float32)
 orig_chunk = base.chunk
+
 
 def chunk(env, obs, info):
     t = int(env.steps)
@@ -37,10 +55,18 @@ def chunk(env, obs, info):
     per = base._pos[t].copy()
     if t == 0:
         first[:] = per
-    log.append({"t": t, "d": round(d, 4), "err_t": round(float(np.linalg.norm(per[:2] - true[:2])), 4),
-                "err_b": round(float(np.linalg.norm(per[2:] - true[2:])), 4), "z": round(float(tgt[2]), 4),
-                "db": round(float(np.linalg.norm(ee[:2] - true[2:])), 4), "ez": round(float(ee[2]), 4),
-                "fw": round(float(np.asarray(obs["agent_pos"])[7:9].sum()), 4)})
+    log.append(
+        {
+            "t": t,
+            "d": round(d, 4),
+            "err_t": round(float(np.linalg.norm(per[:2] - true[:2])), 4),
+            "err_b": round(float(np.linalg.norm(per[2:] - true[2:])), 4),
+            "z": round(float(tgt[2]), 4),
+            "db": round(float(np.linalg.norm(ee[:2] - true[2:])), 4),
+            "ez": round(float(ee[2]), 4),
+            "fw": round(float(np.asarray(obs["agent_pos"])[7:9].sum()), 4),
+        }
+    )
     if FREEZE:  # the basket is static in an episode: the median of its first 5 perceptions (steps 0-20), then held
         if t <= 20:
             early.append(base._pos[t][2:].copy())
@@ -68,6 +94,7 @@ def chunk(env, obs, info):
             base._pos.update(saved)
     return orig_chunk(env, obs, info)
 
+
 def chunk_logged(env, obs, info):
     base.gripper = "raw"
     c = chunk(env, obs, info)
@@ -76,6 +103,7 @@ def chunk_logged(env, obs, info):
     if RELEASE and c[0, 0, 6] >= 0.5 and (c[0, :, 6] < 0.5).any():
         c[0, :, 6] = 0.0  # the release the chunk plans, executed now
     return c
+
 
 base.chunk = chunk_logged
 for task in tasks:
@@ -86,5 +114,17 @@ for task in tasks:
         t0 = time.perf_counter()
         out = runner.run(Job(0, "base", task, seed, i, False))
         rec = out["record"]
-        print(json.dumps({"mode": mode, "task": task, "seed": seed, "success": rec["success"], "steps": rec["steps"],
-                          "wall": round(time.perf_counter() - t0, 1), "chunks": log}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "mode": mode,
+                    "task": task,
+                    "seed": seed,
+                    "success": rec["success"],
+                    "steps": rec["steps"],
+                    "wall": round(time.perf_counter() - t0, 1),
+                    "chunks": log,
+                }
+            ),
+            flush=True,
+        )
