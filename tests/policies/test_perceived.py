@@ -168,3 +168,39 @@ def test_a_held_basket_checkpoint_feeds_the_early_median_in_caching_and_evaluati
 
 def _views(item) -> torch.Tensor:  # (1, V, 3, H, W) uint8, as observe stacks a rendered observation
     return torch.stack([(item[OBS_IMAGES[c]] * 255).round().to(torch.uint8) for c in CAMERAS])[None]
+
+
+def test_cache_chunks_of_a_held_basket_checkpoint_hold_the_early_median_per_episode(tiny_root, tmp_path, monkeypatch):
+    """Through ``run_cache`` and the real chunk store: the held twin feeds its state policy one basket per episode
+    from frame 20 on (the per-frame checkpoint's varies), the same as the per-frame one at an episode's first frame,
+    and its chunks are those of the per-frame checkpoint there."""
+    import json
+
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
+    from dynagrasp_data.cache.store import ChunkStore
+    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG
+
+    per_frame = save_tiny_perceived(tmp_path / "per-frame", 4)
+    held = save_tiny_perceived(tmp_path / "held", 4)
+    cfg = json.loads((held / PERCEPTION_CONFIG).read_text())
+    (held / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "basket": "held"}))
+    fed: list[np.ndarray] = []
+    chunks = PerceivedStateBase.chunks
+    monkeypatch.setattr(PerceivedStateBase, "chunks",
+                        lambda self, pos, *a, **k: fed.append(pos.copy()) or chunks(self, pos, *a, **k))
+    out, baskets = {}, {}
+    for name, path in (("per-frame", per_frame), ("held", held)):
+        fed.clear()
+        res = run_cache(CacheConfig(vla="perceived", ckpt="fine", root=tiny_root, tasks=["speed-1"], policy_path=str(path),
+                                    out=tmp_path / f"cache-{name}", batch_size=8))
+        store = ChunkStore.open(res.store)
+        out[name], index = store.group["chunks"][:], store.index()
+        baskets[name] = np.concatenate(fed)[:, -1, 2:]  # (rows, 2): the basket the state policy read at t
+    first, late = index[:, 2] == 0, index[:, 2] >= 20
+    assert first.any() and late.any()
+    np.testing.assert_allclose(out["per-frame"][first], out["held"][first], atol=1e-5)
+    np.testing.assert_allclose(baskets["per-frame"][first], baskets["held"][first], atol=1e-6)
+    for ep in np.unique(index[late, 1]):
+        rows = late & (index[:, 1] == ep)
+        assert np.ptp(baskets["held"][rows], axis=0).max() < 1e-6  # one basket per episode from frame 20 on
+        assert np.ptp(baskets["per-frame"][rows], axis=0).max() > 1e-4  # per frame it moves
