@@ -241,7 +241,7 @@ class PerceivedStateBase:
         pos = np.stack([self._pos[s] for s in want])[None]  # (1, 3, 4)
         if self.basket == "held":
             if not self._early:
-                raise RuntimeError(f"perceived policy at {self.path} holds the basket perceived at steps 0..."
+                raise RuntimeError(f"perceived policy at {self.path} holds the basket perceived at steps 0-"
                                    f"{BASKET_HOLD_STEPS}, but none was observed (the loop must observe step 0)")
             pos[..., 2:] = np.median(np.stack(self._early), axis=0)  # (2,) over the observations so far
         states = np.stack([self._state[s] for s in want])[None]  # (1, 3, 9)
@@ -272,7 +272,6 @@ class PerceivedStateBase:
 
         yield from iter_shard_chunks(refs, store, shards, self.frame_offsets, chunk_fn, batch_size=batch_size,
                                      num_workers=num_workers, on_rows=on_rows)
-
 
     def held_baskets(self, refs: list, store, shards: list[int], *, batch_size: int) -> dict:
         """``basket: "held"`` in caching: (dataset, episode) -> (n, 2) the baskets perceived at the recorded frames
