@@ -149,8 +149,8 @@ class System:
     @property
     def label(self) -> str:
         if self.arm == "base":
-            return "frozen base" + (" + gripper decision" if self.gripper != "raw" else "")
-        return (f"+ DynaWM ({self.variant}" + (", raw gripper" if self.gripper == "raw" else "")
+            return "frozen base" + base_gripper_label(self.gripper)
+        return (f"+ DynaWM ({self.variant}" + ("" if self.gripper == "hysteresis" else ", " + gripper_name(self.gripper))
                 + (", after its history" if self.wait_history else "") + ")")
 
     @property
@@ -158,6 +158,19 @@ class System:
         """The paper's arms: the base as its policy commands it, DynaWM with its default gripper decision, regenerating
         every chunk (one that waited for its history is an ablation)."""
         return not self.wait_history and self.gripper == ("raw" if self.arm == "base" else "hysteresis")
+
+
+#: how an arm's gripper commands were executed (eval/loop.py's GRIPPER_MODES), as the tables name it
+GRIPPER_NAMES = {"raw": "raw gripper", "hysteresis": "gripper decision", "release": "gripper decision + planned release"}
+
+
+def gripper_name(mode: str) -> str:
+    return GRIPPER_NAMES.get(mode, f"gripper {mode}")
+
+
+def base_gripper_label(mode: str) -> str:
+    """What a base arm's label adds: nothing for the paper's raw base, else how its gripper was executed."""
+    return "" if mode == "raw" else " + " + gripper_name(mode)
 
 
 def load_records(paths: Iterable[str | Path]) -> list[dict]:
@@ -365,8 +378,8 @@ def _variant_label(p: Pair, pairs: list[Pair]) -> str:
     label = p.new.variant or "-"
     if any(t.dynawm_hash != p.new.dynawm_hash for t in twins):
         label += f" `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
-    if any(t.gripper != p.new.gripper for t in twins):  # one checkpoint, its gripper executed both ways
-        label += ", raw gripper" if p.new.gripper == "raw" else ", gripper decision"
+    if any(t.gripper != p.new.gripper for t in twins):  # one checkpoint, its gripper executed two ways
+        label += ", " + gripper_name(p.new.gripper)
     if any(t.wait_history != p.new.wait_history for t in twins):  # one checkpoint, with and without waiting
         label += ", after its history" if p.new.wait_history else ", from the first chunk"
     return label
@@ -384,7 +397,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
             u, t, d = p.utd
             per_task = sorted({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
             episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
-            base_label = labels.setting(p.base.setting) + (" + gripper decision" if p.base.gripper != "raw" else "")
+            base_label = labels.setting(p.base.setting) + base_gripper_label(p.base.gripper)
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
                          *([_variant_label(p, pairs)] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),

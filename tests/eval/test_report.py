@@ -158,6 +158,23 @@ def test_gripper_controls_are_their_own_systems_and_table_1_pairs_the_papers_arm
                     "+ DynaWM (full)": pytest.approx(100 * (2 / 3 + 1 / 2) / 2), "+ DynaWM (full, raw gripper)": 0.0}
 
 
+def test_a_planned_release_is_named_apart_from_the_plain_decision(tmp_path):
+    # one base run three ways (raw, decision, decision + planned release) and its DynaWM with the release: the
+    # tables must tell the two decisions apart, and Table 1's control pairs DynaWM with the base run the same way
+    write(tmp_path / "raw", episodes("base-1", "base", 1, 4))
+    write(tmp_path / "hyst", episodes("base-1", "base", 2, 4, gripper="hysteresis"))
+    write(tmp_path / "rel", episodes("base-1", "base", 3, 4, gripper="release"))
+    write(tmp_path / "dwm", episodes("base-1", "base", 4, 4, arm="dynawm", variant="full", gripper="release"))
+    rep = build_report([tmp_path], plots=False)
+    rows = {r["system"]: r["all"] for r in rep.data["ablations"][0]["rows"]}
+    assert rows == {"frozen base": 25.0, "frozen base + gripper decision": 50.0,
+                    "frozen base + gripper decision + planned release": 75.0,
+                    "+ DynaWM (full, gripper decision + planned release)": 100.0}
+    controls = [r for r in rep.data["table1"] if r["control"]]
+    assert [(r["base_gripper"], r["base_sr"]) for r in controls] == [("release", 75.0)]
+    assert "| act + gripper decision + planned release |" in rep.markdown
+
+
 @pytest.mark.parametrize("share, noted", [(0.3, True), (0.0, False), (None, False)])
 def test_table_1_notes_a_raw_base_with_half_closed_grippers(tmp_path, share, noted):
     kw = {} if share is None else {"gripper_partial": share}
