@@ -393,10 +393,17 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
     meta = {
         "setting": plan.setting(), "tasks": tasks, "episodes": episodes, "seed_start": cfg.seed_start,
         "seed_ranges": SEED_RANGES, "workers": cfg.workers, "videos": cfg.videos, "code_version": __version__,
-        "updated": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    write_json(cfg_file, meta)
+    before = json.loads(cfg_file.read_text()) if cfg_file.is_file() else {}
+    # ``updated``: when the results last changed. A resumed run that finds nothing to do and the same meta leaves the
+    # file (and so summary.json) as it was; run_eval stamps it again once an episode is added
+    unchanged = "updated" in before and {k: v for k, v in before.items() if k != "updated"} == json.loads(json.dumps(meta))
+    write_json(cfg_file, {**meta, "updated": before["updated"] if unchanged else _now()})
     return _read_records(out / "episodes.jsonl")
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def _summary(plan: EvalPlan, records: list[dict], config: dict) -> dict:
@@ -474,6 +481,9 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
     tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
     tmp.replace(results_file)
     config = json.loads((cfg.out / "config.json").read_text())
+    if len(records) > len(done):  # the results changed: stamp when
+        config["updated"] = _now()
+        write_json(cfg.out / "config.json", config)
     summary = _summary(plan, records, config)
     write_json(cfg.out / "summary.json", summary)
     return EvalOutcome(cfg.out, records, summary, len(records) - len(done), time.perf_counter() - t0, stopped)

@@ -101,6 +101,23 @@ def test_resume_runs_only_what_is_missing_and_refuses_another_setting(tmp_path):
     assert len(records(tmp_path / "r")) == 1
 
 
+def test_a_resume_with_nothing_to_run_leaves_the_results_byte_for_byte(tmp_path, monkeypatch):
+    import dynagrasp_data.eval.job as job
+
+    clock = iter(f"2026-01-0{d}T00:00:00+00:00" for d in range(1, 10))
+    monkeypatch.setattr(job, "_now", lambda: next(clock))
+    kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
+    run_eval(EvalConfig(**kw, episodes=1))
+    files = {n: (tmp_path / "r" / n).read_bytes() for n in ("config.json", "episodes.jsonl", "summary.json")}
+    stamp = json.loads(files["config.json"])["updated"]
+    assert run_eval(EvalConfig(**kw, episodes=1)).ran == 0
+    assert {n: (tmp_path / "r" / n).read_bytes() for n in files} == files
+    assert run_eval(EvalConfig(**kw, episodes=2)).ran == 1  # an episode added: stamped again, in both files
+    config = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert config["updated"] > stamp and config["episodes"] == 2
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["config"] == config
+
+
 def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path):
     kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
     assert run_eval(EvalConfig(**kw, episodes=1)).ran == 1
