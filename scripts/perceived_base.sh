@@ -12,6 +12,8 @@
 # Cost on the 2-core CPU machine, measured (session 27): see docs/results.md.
 # Settings (environment variables): W=outputs/perceived CKPT=fine|coarse EPISODES=50 LATENCIES="0 3" WORKERS=(cores)
 #   NICE=10 STOP_AFTER_BASE=0 (1: stop after the base's evaluations)
+#   WAIT_HISTORY=0 (1: DynaWM regenerates only once its frame history is real, `eval --wait-history`; the base's chunks
+#   run before that. The rows' names end in -waithist)
 #   PRETRAIN_TASKS=objects,obstacle,environment (first train a `perceived` checkpoint on those families, 1.5 epochs
 #   of the state policy and 1 of the perception net, into $W/pretrain, and start from it, --init-from: the pretrained
 #   start both checkpoints of the paper's VLAs have; on validation the fine state policy from it got 37.50 % on the
@@ -28,6 +30,7 @@ LATENCIES=${LATENCIES:-"0 3"}
 WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
 NICE=${NICE:-10}
 STOP_AFTER_BASE=${STOP_AFTER_BASE:-0}
+WAIT_HISTORY=${WAIT_HISTORY:-0}
 PRETRAIN_TASKS=${PRETRAIN_TASKS-objects,obstacle,environment}
 TASKS=base,speed
 NAME=perceived-$CKPT
@@ -37,18 +40,26 @@ stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
 ckpts="$W/checkpoints"
 res="$W/results"
 
-stage "collect 50 demonstrations per task of $TASKS"
-dg collect --task "$TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
 init=()
 if [ -n "$PRETRAIN_TASKS" ]; then
+  # the pretraining's data first; then its training (the state policy on 1 thread) beside the collection of $TASKS
+  # on one worker: each stage reads only its own datasets, so the weights are those of the stages run one by one
+  # (session 35 rebuilt the pretrained start so, to the hash), in ~25 min less
   pre="$W/pretrain"
   stage "pretraining: collect 50 per task of $PRETRAIN_TASKS, then a perceived checkpoint on them -> $pre"
   dg collect --task "$PRETRAIN_TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
+  stage "collect 50 demonstrations per task of $TASKS (1 worker) beside the pretraining"
+  dg collect --task "$TASKS" --episodes 50 --workers 1 --root "$W/data" > "$W/collect-$TASKS.log" 2>&1 &
+  collecting=$!
   if [ ! -f "$pre/perceived/fine/training_record.json" ]; then
     dg finetune-base --vla perceived --ckpt fine --task "$PRETRAIN_TASKS" --root "$W/data" --batch-size 16 \
       --epochs 1.5 --perception-epochs 1 --out "$pre"
   fi
+  wait "$collecting" || { echo "collect $TASKS failed: $W/collect-$TASKS.log" >&2; exit 1; }
   init=(--init-from "$pre/perceived/fine")
+else
+  stage "collect 50 demonstrations per task of $TASKS"
+  dg collect --task "$TASKS" --episodes 50 --workers "$WORKERS" --root "$W/data"
 fi
 if [ ! -f "$ckpts/perceived/$CKPT/training_record.json" ]; then
   stage "finetune-base perceived ($CKPT budget) -> $ckpts"
@@ -93,8 +104,9 @@ for K in $LATENCIES; do
   # both arms execute their gripper alike (the decision, a planned release at once)
   stage "base + DynaWM vs the base, both with the same gripper decision, latency $K"
   both=(); [ "$K" = 0 ] || both=(--also-base --base-gripper release)
+  wait=(); tag=""; [ "$WAIT_HISTORY" = 1 ] && { wait=(--wait-history); tag=-waithist; }
   evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --gripper release "${both[@]}" \
-    --out "$res/d$NAME-K$K"
+    "${wait[@]}" --out "$res/d$NAME$tag-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"
 stage "done: $W/report-$NAME/report.md"
