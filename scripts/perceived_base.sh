@@ -63,8 +63,11 @@ else
 fi
 if [ ! -f "$ckpts/perceived/$CKPT/training_record.json" ]; then
   stage "finetune-base perceived ($CKPT budget) -> $ckpts"
+  # the perception net's threads: the recorded checkpoints were trained at 2 (fine) and 1 (coarse); a reduction over
+  # another count may round differently, so these give their hashes back (sessions 35, 40)
+  threads=(); [ "$CKPT" = coarse ] && threads=(--torch-threads 1)
   dg finetune-base --vla perceived --ckpt "$CKPT" --task "$TASKS" --root "$W/data" --batch-size 16 --out "$ckpts" \
-    "${init[@]}"
+    "${init[@]}" "${threads[@]}"
 fi
 evalb() { dg eval --vla perceived --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
 stage "validation check: 10 per task, latency 0, gripper as a decision, a planned release at once"
