@@ -107,9 +107,9 @@ for K in $LATENCIES; do
   # both arms execute their gripper alike (the decision, a planned release at once)
   stage "base + DynaWM vs the base, both with the same gripper decision, latency $K"
   both=(); [ "$K" = 0 ] || both=(--also-base --base-gripper release)
-  wait=(); tag=""; [ "$WAIT_HISTORY" = 1 ] && { wait=(--wait-history); tag=-waithist; }
+  gate=(); tag=""; [ "$WAIT_HISTORY" = 1 ] && { gate=(--wait-history); tag=-waithist; }
   evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --gripper release "${both[@]}" \
-    "${wait[@]}" --out "$res/d$NAME$tag-K$K"
+    "${gate[@]}" --out "$res/d$NAME$tag-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"
 stage "done: $W/report-$NAME/report.md"
