@@ -21,3 +21,21 @@ def check_device(device: str, flag: str = "--device") -> str:
     if kind == "cuda" and index is not None and int(index) >= torch.cuda.device_count():
         raise ValueError(f"{flag} {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return device
+
+
+def machine() -> dict:
+    """What decides a run's floating-point results beyond its recipe and data, for ``run.json``: the CPU model, the
+    instruction set torch's CPU kernels dispatch to (``AVX2``, ``AVX512``, ...: they round differently, so two
+    machines can train the same recipe on the same bytes to other weights), torch's version and the CUDA device."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
+            "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}

@@ -39,7 +39,8 @@ without CUDA the processes use gloo on the CPU). Each rank reads its own slice o
 
 Run directory (``runs/<vla>-<ckpt>-<variant>``)::
 
-    run.json           recipe, world size, precision, model config, data (store provenance, datasets, split)
+    run.json           recipe, world size, precision, machine (CPU, torch's kernel ISA, torch), model config, data
+                       (store provenance, datasets, split)
     metrics.jsonl      one JSON object per line: {"event": "train", step, loss, lr, grad_norm, samples_per_s, ...}
                        and {"event": "val", step, on, val_loss, err_*, pos_mm_*, rot_mrad_*, grip_acc_*, grip_switch_acc_*}
                        (* = dynawm | base; see TrainJob.validate)
@@ -77,6 +78,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dynagrasp_data.devices import machine
 from dynagrasp_data.features import ACTION, ACTION_NAMES, OBS_STATE, STATE_NAMES
 from dynagrasp_data.files import write_json
 from dynagrasp_data.model.config import DEFAULT_VARIANT, MOTIONS, SIZES, VARIANTS, DynaWMConfig, make_config
@@ -600,6 +602,7 @@ class TrainJob:
             "torch_threads": torch.get_num_threads(),
             "global_batch": self.cfg.batch_size * self.world,
             "mixed_precision": self.precision,
+            "machine": machine(),  # not compared on --resume: recorded to tell why a rebuild elsewhere differs
             "model": self.model.config.to_dict(),
             "normalization": NORMALIZATION,
             "data": self.data_record,

@@ -123,6 +123,8 @@ def test_checkpoint_round_trip_gives_identical_outputs(tiny, seeded):
     run = json.loads((seeded.run_dir / "run.json").read_text())
     prov = json.loads((ckpt / "provenance.json").read_text())
     assert prov["store_provenance"] == ChunkStore.open(tiny[1]).provenance and prov["split"] == run["data"]["split"]
+    assert run["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert run["machine"]["torch"] == torch.__version__ and run["machine"]["cpu"]
     state = torch.load(ckpt / STATE_FILE, weights_only=True)
     assert state["step"] == 4 and state["scheduler"]["last_epoch"] == 4 and state["optimizer"]["state"]
 
