@@ -32,8 +32,20 @@ for CK in ${CKS:-fine coarse}; do
   choice=$(.venv/bin/python $R/pick.py $W/results-val/$P-$CK-K0 $W/results-val/$P-$CK-waithist-K0 $E/pick-$CK.json) || exit 1
   echo "[$(date +%T)] $CK choice: $choice ($(cat $E/pick-$CK.json | tr -d '\n ' | cut -c1-120))"
   if [ $choice = wait ]; then flag=--wait-history; tag=-waithist; else flag=""; tag=""; fi
-  echo "[$(date +%T)] $CK + DynaWM K0$tag"; ev $CK --episodes 50 --latency-steps 0 --dynawm $d --gripper release $flag --out $W/results/$P-perceived-$CK$tag-K0 || exit 1
+  if [ $CK = fine ] && [ $choice = ungated ]; then
+    # measured in session 39 with the first checkpoint (377a82cbfa82; docs/records/dheld-perceived-fine-K0), which
+    # validation finds the same policy as this one (95 = 95 of 160, 6 episodes apart): K = 3 first, this one's K = 0
+    # row as a replicate at the end
+    echo "[$(date +%T)] $CK + DynaWM K0: session 39's row (377a82cbfa82); this checkpoint's at the end"
+  else
+    echo "[$(date +%T)] $CK + DynaWM K0$tag"; ev $CK --episodes 50 --latency-steps 0 --dynawm $d --gripper release $flag --out $W/results/$P-perceived-$CK$tag-K0 || exit 1
+  fi
   echo "[$(date +%T)] $CK K3 both arms$tag"; ev $CK --episodes 50 --latency-steps 3 --dynawm $d --gripper release $flag --also-base --base-gripper release \
     --out $W/results/$P-perceived-$CK$tag-K3 || exit 1
 done
+if [ "$(.venv/bin/python -c "import json;print(json.load(open('$E/pick-fine.json'))['choice'])")" = ungated ]; then
+  d=$W/runs/dheld-perceived-fine/checkpoints/step-0001500
+  echo "[$(date +%T)] fine + DynaWM K0, this checkpoint (replicate of session 39's row)"
+  ev fine --episodes 50 --latency-steps 0 --dynawm $d --gripper release --out $W/results/dheld41-perceived-fine-K0 || exit 1
+fi
 echo "chain6 done $(date)"
