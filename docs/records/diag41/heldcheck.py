@@ -19,7 +19,7 @@ sets = [[4], [3, 4], [4, 6]]
 got = [policy.held_baskets(refs, store, s, batch_size=16) for s in sets]
 common = sorted(set(got[0]) & set(got[1]) & set(got[2]))
 print(f"{len(common)} episodes in all three sets: {common[:4]} ...")
-for name, g in zip(["[3,4]", "[4,6]"], got[1:]):
+for name, g in zip(["[3,4]", "[4,6]"], got[1:], strict=True):
     diff = [k for k in common if not np.array_equal(got[0][k], g[k])]
     mx = max((float(np.abs(got[0][k] - g[k]).max()) for k in common), default=0.0)
     print(f"[4] vs {name}: {len(diff)} of {len(common)} episodes differ bitwise; max |diff| {mx:.3g} m")

@@ -11,8 +11,10 @@ pairs = {k: v for k, v in by.items() if len(v) == 2}
 tot = [0, 0, 0, 0]
 for t in dict.fromkeys(k[0] for k in pairs):
     ks = [k for k in pairs if k[0] == t]
-    b = sum(pairs[k]["base"] for k in ks); d = sum(pairs[k]["dynawm"] for k in ks)
-    w = sum(pairs[k]["dynawm"] and not pairs[k]["base"] for k in ks); lo = sum(pairs[k]["base"] and not pairs[k]["dynawm"] for k in ks)
+    b = sum(pairs[k]["base"] for k in ks)
+    d = sum(pairs[k]["dynawm"] for k in ks)
+    w = sum(pairs[k]["dynawm"] and not pairs[k]["base"] for k in ks)
+    lo = sum(pairs[k]["base"] and not pairs[k]["dynawm"] for k in ks)
     print(f"{t}: {len(ks)} pairs, base {b}, + DynaWM {d} (won {w}, lost {lo})")
     tot = [tot[0] + len(ks), tot[1] + b, tot[2] + d, tot[3] + w - lo]
 print(f"all: {tot[0]} pairs, base {tot[1]}, + DynaWM {tot[2]}")
