@@ -15,7 +15,9 @@ spawned processes (each loads the base policy and DynaWM once, and keeps the env
 Outputs, in ``out``::
 
     config.json      the setting (base policy + checkpoint hash, DynaWM path + hash + variant + size, K, M, seeds,
-                     step limit, torch threads), the tasks and episodes asked for, seed ranges, code version
+                     step limit, torch threads), the tasks and episodes asked for, seed ranges, code version, the
+                     machines that ran its episodes (CPU, kernel instruction set, torch, CUDA device; results written
+                     before the field list only those since)
     episodes.jsonl   one record per episode (fields: :data:`RECORD_FIELDS`), appended as episodes finish and
                      rewritten in job order (arm-interleaved, task, seed) at the end
     summary.json     per arm: success per task, per family (macro over its tasks) and overall (macro over tasks, and
@@ -390,16 +392,31 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
     else:
         tasks, episodes = cfg.tasks, cfg.episodes
     out.mkdir(parents=True, exist_ok=True)
+    before = json.loads(cfg_file.read_text()) if cfg_file.is_file() else {}
     meta = {
         "setting": plan.setting(), "tasks": tasks, "episodes": episodes, "seed_start": cfg.seed_start,
         "seed_ranges": SEED_RANGES, "workers": cfg.workers, "videos": cfg.videos, "code_version": __version__,
     }
-    before = json.loads(cfg_file.read_text()) if cfg_file.is_file() else {}
+    if "machines" in before:  # run_eval adds this machine when it runs an episode here
+        meta["machines"] = before["machines"]
     # ``updated``: when the results last changed. A resumed run that finds nothing to do and the same meta leaves the
     # file (and so summary.json) as it was; run_eval stamps it again once an episode is added
     unchanged = "updated" in before and {k: v for k, v in before.items() if k != "updated"} == json.loads(json.dumps(meta))
-    write_json(cfg_file, {**meta, "updated": before["updated"] if unchanged else _now()})
+    if not unchanged:
+        write_json(cfg_file, {**meta, "updated": _now()})
     return _read_records(out / "episodes.jsonl")
+
+
+def _add_machine(cfg_file: Path) -> None:
+    """List this machine in ``config.json``'s ``machines`` (once) before it runs episodes there: a row resumed on
+    another CPU or torch holds episodes of both (their floating point may differ; :func:`~dynagrasp_data.devices.machine`)."""
+    from dynagrasp_data.devices import machine
+
+    config = json.loads(cfg_file.read_text())
+    here = machine()
+    if here not in config.setdefault("machines", []):
+        config["machines"].append(here)
+        write_json(cfg_file, config)
 
 
 def _now() -> str:
@@ -452,6 +469,8 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
     done = _open_results(cfg, plan)
     have = {(r["arm"], r["task"], r["seed"]) for r in done}
     jobs = [j for j in jobs_for(cfg) if (j.arm, j.task, j.seed) not in have]
+    if jobs:
+        _add_machine(cfg.out / "config.json")
     results_file = cfg.out / "episodes.jsonl"
     records = list(done)
     stopped = False

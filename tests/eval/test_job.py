@@ -118,6 +118,31 @@ def test_a_resume_with_nothing_to_run_leaves_the_results_byte_for_byte(tmp_path,
     assert json.loads((tmp_path / "r" / "summary.json").read_text())["config"] == config
 
 
+def test_config_lists_each_machine_that_ran_episodes_once(tmp_path, monkeypatch):
+    import dynagrasp_data.devices as devices
+    from dynagrasp_data.devices import machine
+
+    kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
+    here = machine()
+    run_eval(EvalConfig(**kw, episodes=1))
+    config = lambda: json.loads((tmp_path / "r" / "config.json").read_text())  # noqa: E731
+    assert config()["machines"] == [here]
+    old = config()
+    del old["machines"]  # a row written before the field: a resume with nothing to run leaves it so
+    (tmp_path / "r" / "config.json").write_text(json.dumps(old))
+    run_eval(EvalConfig(**kw, episodes=1))
+    assert "machines" not in config()
+    run_eval(EvalConfig(**kw, episodes=2))  # more episodes, same machine: listed once
+    assert config()["machines"] == [here]
+    other = {**here, "cpu_capability": "AVX512" if here["cpu_capability"] != "AVX512" else "AVX2"}
+    monkeypatch.setattr(devices, "machine", lambda: other)
+    run_eval(EvalConfig(**kw, episodes=2))  # nothing to run on the other machine: not listed
+    assert config()["machines"] == [here]
+    run_eval(EvalConfig(**kw, episodes=3))  # resumed there: the row holds episodes of both
+    assert config()["machines"] == [here, other]
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["config"]["machines"] == [here, other]
+
+
 def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path):
     kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
     assert run_eval(EvalConfig(**kw, episodes=1)).ran == 1
