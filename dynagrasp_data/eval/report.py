@@ -17,10 +17,10 @@ DynaWM arm over the tasks both evaluated. Tables:
 
 * Table 1 (main results): per checkpoint kind and base policy, base SR, +DynaWM SR, gain, Up/Tie/Down, for the
   ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean over
-  the base policies of each checkpoint kind (a base arm paired with two DynaWM checkpoints counts once, their rates
-  averaged);
+  the base policies of each checkpoint kind and loop condition (K, M, step limit: a K = 0 and a K = 3 row are never
+  averaged; a base arm paired with two DynaWM checkpoints counts once, their rates averaged);
 * Table 2 (families): per family, averaged within the family and then over the base policies of Table 1, fine vs
-  coarse side by side where both exist;
+  coarse side by side where both exist, one column group per condition where a kind was run under several;
 * ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
 * per task, and success against the first target's drawn speed (binned).
 Plots (matplotlib): per-family bars base vs +DynaWM per setting, success rate against target speed.
@@ -315,6 +315,26 @@ def _mean(xs: list[Fraction]) -> Fraction:
     return sum(xs, Fraction(0)) / len(xs)
 
 
+def condition(k: SettingKey) -> tuple[int, int, int | None]:
+    """The loop a setting ran: latency K, executed actions M, step-limit override. The paper's means are over base
+    policies under one condition: a K = 0 and a K = 3 row of one policy are two conditions, never averaged."""
+    return k.latency_steps, k.n_action_steps, k.max_steps
+
+
+def condition_label(c: tuple[int, int, int | None]) -> str:
+    k, m, limit = c
+    return f"K={k}, M={m}" + (f", {limit} steps" if limit is not None else "")
+
+
+def columns(pairs: list[Pair]) -> list[tuple[str, tuple]]:
+    """Table 2's column groups, in order: one per checkpoint kind, or one per kind and condition where a kind was
+    run under several (fine at K = 0 and at K = 3 are two columns, not one mean)."""
+    kinds = [k for k in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]
+             if any(p.base.setting.ckpt == k for p in pairs)]
+    return [(k, c) for k in kinds for c in sorted({condition(p.base.setting) for p in pairs if p.base.setting.ckpt == k},
+                                                  key=lambda c: (c[0], c[1], c[2] is not None, c[2] or 0))]
+
+
 #: above this share of a raw base arm's steps with a half-closed gripper command, Table 1 says the gain may be the
 #: gripper decision's (DynaWM's arm executes a decision)
 PARTIAL_GRIPPER_NOTE = 0.01
@@ -372,11 +392,14 @@ class Labels:
 
 def _variant_label(p: Pair, pairs: list[Pair]) -> str:
     """The DynaWM of a Table 1 row: its variant, and its run's name and hash where two DynaWM checkpoints of that
-    variant are paired with the same base arm (two trainings of one recipe would otherwise print alike), and its
-    gripper execution where one checkpoint's arm was run both ways."""
+    variant are paired with the same base checkpoint, under one condition or two (two trainings of one recipe would
+    otherwise print alike), and its gripper execution where one checkpoint's arm was run both ways."""
     twins = [q.new for q in pairs if q.base is p.base and q.new.variant == p.new.variant and q.new is not p.new]
+    policy = (p.base.setting.vla, p.base.setting.ckpt, p.base.setting.policy_hash)
+    kin = [q.new for q in pairs if (q.base.setting.vla, q.base.setting.ckpt, q.base.setting.policy_hash) == policy
+           and q.new.variant == p.new.variant]  # also at another K or M
     label = p.new.variant or "-"
-    if any(t.dynawm_hash != p.new.dynawm_hash for t in twins):
+    if any(t.dynawm_hash != p.new.dynawm_hash for t in kin):
         label += f" `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
     if any(t.gripper != p.new.gripper for t in twins):  # one checkpoint, its gripper executed two ways
         label += ", " + gripper_name(p.new.gripper)
@@ -408,28 +431,38 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
                          "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
                          "control": p.control})
-        arms = by_base_arm([p for p in group if not p.control] or group)
-        if len(arms) > 1:  # the paper's mean is over base policies: a base arm with twin DynaWMs counts once
-            b = _mean([_mean([p.b_rate for p in arm]) for arm in arms])
-            n = _mean([_mean([p.n_rate for p in arm]) for arm in arms])
-            rows.append(["", "**mean**", *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", ""])
-            data.append({"ckpt": kind, "vla": "mean", "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
+        conditions = list(dict.fromkeys(condition(p.base.setting) for p in group))
+        for c in conditions:  # the paper's mean is over base policies under one condition (K, M, step limit)
+            mine = [p for p in group if condition(p.base.setting) == c]
+            arms = by_base_arm([p for p in mine if not p.control] or mine)
+            if len(arms) > 1:  # a base arm with twin DynaWMs counts once
+                b = _mean([_mean([p.b_rate for p in arm]) for arm in arms])
+                n = _mean([_mean([p.n_rate for p in arm]) for arm in arms])
+                name = "**mean**" + (f" ({condition_label(c)})" if len(conditions) > 1 else "")
+                rows.append(["", name, *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", ""])
+                data.append({"ckpt": kind, "vla": "mean", "latency_steps": c[0], "n_action_steps": c[1],
+                             "max_steps": c[2], "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
     return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrr"), data
 
 
 def table_families(pairs: list[Pair]) -> tuple[str, dict]:
     pairs = [p for p in pairs if not p.control] or pairs
-    kinds = [k for k in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]
-             if any(p.base.setting.ckpt == k for p in pairs)]
+    cols = columns(pairs)
+    several = {k for k, _ in cols if sum(k2 == k for k2, _ in cols) > 1}  # kinds run under several conditions
+
+    def key(k: str, c: tuple) -> str:  # report.json's key: the kind, with its condition where it has several
+        return f"{k} {condition_label(c)}" if k in several else k
+
     header = ["Family"]
-    for k in kinds:
-        header += [f"{CKPT_LABEL.get(k, k)}: Base", "+ DynaWM", "Gain"]
+    for k, c in cols:
+        header += [f"{CKPT_LABEL.get(k, k)}" + (f" ({condition_label(c)})" if k in several else "") + ": Base",
+                   "+ DynaWM", "Gain"]
     rows, data = [], {}
     for fam in FAMILIES:
         row, any_value = [fam.capitalize()], False
-        for k in kinds:
+        for k, c in cols:
             b, n = [], []  # per base arm (its twin DynaWMs averaged first): the mean is over base policies
-            for arm in by_base_arm([p for p in pairs if p.base.setting.ckpt == k]):
+            for arm in by_base_arm([p for p in pairs if p.base.setting.ckpt == k and condition(p.base.setting) == c]):
                 rates = [(family_rates(p.b_stats, p.tasks), family_rates(p.n_stats, p.tasks)) for p in arm]
                 rates = [(fb[fam], fn[fam]) for fb, fn in rates if fam in fb]
                 if rates:
@@ -438,8 +471,8 @@ def table_families(pairs: list[Pair]) -> tuple[str, dict]:
             if b:
                 mb, mn = _mean(b), _mean(n)
                 row += [fmt(mb), fmt(mn), fmt(mn - mb, sign=True)]
-                data.setdefault(fam, {})[k] = {"base_sr": pct(mb), "dynawm_sr": pct(mn), "gain": pct(mn - mb),
-                                               "base_policies": len(b)}
+                data.setdefault(fam, {})[key(k, c)] = {"base_sr": pct(mb), "dynawm_sr": pct(mn),
+                                                       "gain": pct(mn - mb), "base_policies": len(b)}
                 any_value = True
             else:
                 row += ["-", "-", "-"]

@@ -280,3 +280,26 @@ def test_the_means_count_a_base_arm_with_twin_dynawms_once(tmp_path):
     one = build_report([tmp_path / "b", tmp_path / "first", tmp_path / "second"], plots=False)
     assert not any(r["vla"] == "mean" for r in one.data["table1"])
     assert one.data["table2"]["base"]["coarse"]["base_policies"] == 1
+
+
+def test_means_and_families_never_average_two_latencies(tmp_path):
+    # act and reactive at K = 0, act alone at K = 3: the K = 0 mean is over the two policies, K = 3 has one policy and
+    # no mean; a mean of act's K = 0 and K = 3 rows would be no condition the paper reports
+    pair_results(tmp_path / "k0", "act", "coarse")
+    pair_results(tmp_path / "k0", "reactive", "coarse")
+    write(tmp_path / "k3" / "b", episodes("base-1", "base", 0, 3, latency_steps=3))
+    write(tmp_path / "k3" / "d", episodes("base-1", "base", 3, 3, latency_steps=3, arm="dynawm", variant="full",
+                                          dyn_hash="e" * 64, dynawm_name="retrained"))
+    rep = build_report([tmp_path / "k0", tmp_path / "k3"], plots=False)
+    means = [r for r in rep.data["table1"] if r["vla"] == "mean"]
+    assert [(m["latency_steps"], m["n_action_steps"]) for m in means] == [(0, 5)]
+    assert means[0]["base_sr"] == pytest.approx(100 * 5 / 12) and means[0]["dynawm_sr"] == pytest.approx(100 * 7 / 12)
+    fam = rep.data["table2"]["base"]
+    assert set(fam) == {"coarse K=0, M=5", "coarse K=3, M=5"}
+    assert fam["coarse K=0, M=5"]["base_policies"] == 2
+    assert (fam["coarse K=3, M=5"]["base_sr"], fam["coarse K=3, M=5"]["dynawm_sr"]) == (pytest.approx(0.0), pytest.approx(100.0))
+    md = rep.markdown
+    assert "Coarse-tuned (K=0, M=5): Base" in md and "Coarse-tuned (K=3, M=5): Base" in md
+    assert "**mean** (K=0, M=5)" in md
+    # act's two rows used two DynaWM trainings: each row names its own
+    assert "`retrained` `eeeeeeee`" in md and "`run-full` `h-full`" in md
