@@ -393,7 +393,8 @@ class Labels:
 def _variant_label(p: Pair, pairs: list[Pair]) -> str:
     """The DynaWM of a Table 1 row: its variant, and its run's name and hash where two DynaWM checkpoints of that
     variant are paired with the same base checkpoint, under one condition or two (two trainings of one recipe would
-    otherwise print alike), and its gripper execution where one checkpoint's arm was run both ways."""
+    otherwise print alike), its gripper execution where one checkpoint's arm was run both ways, and whether it waited
+    for its frame history (``--wait-history``, always named: the paper's arm regenerates from the first chunk)."""
     twins = [q.new for q in pairs if q.base is p.base and q.new.variant == p.new.variant and q.new is not p.new]
     policy = (p.base.setting.vla, p.base.setting.ckpt, p.base.setting.policy_hash)
     kin = [q.new for q in pairs if (q.base.setting.vla, q.base.setting.ckpt, q.base.setting.policy_hash) == policy
@@ -403,8 +404,10 @@ def _variant_label(p: Pair, pairs: list[Pair]) -> str:
         label += f" `{p.new.dynawm_name}` `{short_hash(p.new.dynawm_hash or '', 8)}`"
     if any(t.gripper != p.new.gripper for t in twins):  # one checkpoint, its gripper executed two ways
         label += ", " + gripper_name(p.new.gripper)
-    if any(t.wait_history != p.new.wait_history for t in twins):  # one checkpoint, with and without waiting
-        label += ", after its history" if p.new.wait_history else ", from the first chunk"
+    if p.new.wait_history:  # not the paper's arm (it regenerates every chunk): Table 1 says so
+        label += ", after its history"
+    elif any(t.wait_history for t in twins):  # one checkpoint, with and without waiting
+        label += ", from the first chunk"
     return label
 
 

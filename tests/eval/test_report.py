@@ -213,8 +213,10 @@ def test_dynawm_with_and_without_waiting_for_its_history_are_two_systems(tmp_pat
     only = tmp_path / "only"
     write(only / "base", episodes("base-1", "base", 1, 3))
     write(only / "wait", episodes("base-1", "base", 3, 3, arm="dynawm", variant="full", wait_history=True))
-    [t1] = build_report([only], plots=False).data["table1"]
+    rep = build_report([only], plots=False)
+    [t1] = rep.data["table1"]
     assert t1["dynawm_wait_history"] and t1["dynawm_sr"] == 100.0
+    assert "| full, after its history |" in rep.markdown  # Table 1 says its DynaWM arm waited
 
 
 def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(tmp_path):
