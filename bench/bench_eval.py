@@ -46,7 +46,7 @@ def main() -> None:
     from dynagrasp_data.features import FPS
     from dynagrasp_data.model import DynaWM, make_config
     from dynagrasp_data.policies.reactive import ReactivePolicy
-    from dynagrasp_data.seeds import EVAL_SEEDS
+    from dynagrasp_data.seeds import DEV_SEEDS
     from dynagrasp_data.sim.env import make_env
 
     torch.set_num_threads(args.threads)
@@ -68,11 +68,11 @@ def main() -> None:
     eps: dict[str, list] = {a: [] for a in arms}  # per episode: (wall s, steps, chunks, base s, DynaWM s, success)
     for t in tasks:  # warm-up: renderer contexts, torch kernels
         envs[t].render_images = True
-        run_episode(envs[t], base, EVAL_SEEDS.start, LoopConfig(), regen)
+        run_episode(envs[t], base, DEV_SEEDS.start, LoopConfig(), regen)
     t_all = time.perf_counter()
     for t in tasks:
         for i in range(args.episodes):
-            seed = EVAL_SEEDS.start + 1 + i
+            seed = DEV_SEEDS.start + 1 + i
             for arm, (render, rg, on_frame) in arms.items():
                 envs[t].render_images = render
                 t0 = time.perf_counter()

@@ -106,8 +106,11 @@ def eval_cmd(
     n_action_steps: int = typer.Option(5, "--n-action-steps", help="M: chunk actions executed before replanning (1-10)"),
     videos: int = typer.Option(0, "--videos", help="write rollout videos of the first N episodes of every task"),
     out: Path = typer.Option(None, "--out", "-o", help="results directory (default results/<vla>-<ckpt>-<arm>)"),
-    split: str = typer.Option("eval", "--split", help="eval (seeds 1,000,000..: report these) or val (900,000..: "
-                                                     "choose checkpoints and settings on these)"),
+    split: str = typer.Option("dev", "--split", help="val (seeds 900,000..: choose checkpoints and settings on "
+                              "these), dev (1,000,000..: development) or test (2,000,000..: final numbers, one run per "
+                              "setting, written to the results root's test ledger)"),
+    retest: str = typer.Option(None, "--retest", help="with --split test: the reason a base checkpoint's test run is "
+                               "repeated with another setting (written to the ledger)"),
     seed_start: int = typer.Option(None, "--seed-start", help="first seed (default: the split's first)"),
     flow_steps: int = typer.Option(None, "--flow-steps", help="DynaWM Euler steps (default: the checkpoint's)"),
     sampling: str = typer.Option("episode", "--sampling", help="DynaWM noise-start variants: episode (one noise per "
@@ -126,9 +129,13 @@ def eval_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace results of another setting in --out"),
     allow_base_mismatch: bool = typer.Option(False, "--allow-base-mismatch",
                                              help="evaluate a DynaWM trained on another base policy's chunks"),
+    allow_loop_mismatch: bool = typer.Option(False, "--allow-loop-mismatch",
+                                             help="evaluate a DynaWM under another latency K or M than it was "
+                                             "trained for (recorded in the results)"),
 ) -> None:
     """Closed-loop evaluation of a frozen base policy, with or without DynaWM regenerating its chunks (resumable)."""
     from dynagrasp_data.eval.job import EvalConfig, ResultsMismatchError, prepare_eval, run_eval
+    from dynagrasp_data.eval.ledger import LedgerRefusal
     from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
     from dynagrasp_data.sim.tasks import select_tasks
 
@@ -142,13 +149,14 @@ def eval_cmd(
                          wait_history=wait_history,
                          flow_steps=flow_steps,
                          max_steps=max_steps, torch_threads=torch_threads, overwrite=overwrite,
-                         allow_base_mismatch=allow_base_mismatch, device=device)
+                         allow_base_mismatch=allow_base_mismatch, allow_loop_mismatch=allow_loop_mismatch,
+                         retest=retest, device=device)
         plan = prepare_eval(cfg)
     except (UnknownNameError, MissingCheckpointError, FileNotFoundError, ValueError) as e:
         raise bad_input(str(e)) from None
     try:
         outcome = run_eval(cfg, plan, on_event=LiveTable(console))
-    except ResultsMismatchError as e:
+    except (ResultsMismatchError, LedgerRefusal) as e:
         raise bad_input(str(e)) from None
     except ChunkShapeError as e:
         console.print(f"[red]error:[/red] {e}", soft_wrap=True)
@@ -177,6 +185,9 @@ def report(
     out: Path = typer.Option(Path("reports/eval"), "--out", "-o", help="folder for report.md, report.json, PNG plots"),
     bins: int = typer.Option(6, "--bins", help="target-speed bins"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="write the PNG plots (matplotlib)"),
+    allow_cross_run: bool = typer.Option(False, "--allow-cross-run", help="pair a base arm and a DynaWM arm of two "
+                                         "runs (refused by default: a row's arms come from one eval --also-base run; "
+                                         "the row is marked)"),
 ) -> None:
     """The paper's tables (Markdown + JSON) and plots from `dynagrasp eval` results."""
     from rich.markdown import Markdown
@@ -187,8 +198,8 @@ def report(
         raise bad_input(f"--bins must be >= 1, got {bins}")
     check_out(out)
     try:
-        rep = build_report(results, out, speed_bins_n=bins, plots=plots)
-    except ResultsError as e:
+        rep = build_report(results, out, speed_bins_n=bins, plots=plots, allow_cross_run=allow_cross_run)
+    except (ResultsError, ValueError) as e:
         raise bad_input(str(e)) from None
     console.print(Markdown(rep.markdown))
     console.print("wrote " + ", ".join(str(f) for f in rep.files))

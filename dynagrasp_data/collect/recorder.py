@@ -18,7 +18,7 @@ Features (keys from :mod:`dynagrasp_data.features`), fps 30, the episode's instr
 Sidecar ``meta/dynagrasp.json`` (lerobot has no place for per-episode fields of our own)::
 
     format: 1                 task, family, repo_id, vcodec
-    seed_ranges: {collection: [lo, hi), validation: [lo, hi), evaluation: [lo, hi)}
+    seed_ranges: {collection: [lo, hi), validation: [lo, hi), development: [lo, hi), test: [lo, hi)}
     session: id of the last committed write session
     episodes: [{episode_index, seed, length, source, instruction,
                 target_speeds (m/s, one per target, drawn), rebounds_before_contact (one per target: velocity

@@ -1,8 +1,10 @@
 """``dynagrasp eval``: tasks x episodes of one base policy, with or without DynaWM, in parallel and resumable.
 
-Episodes. Episode ``i`` of every task uses seed ``seed_start + i`` from the evaluation range ``EVAL_SEEDS``
-(disjoint from the collection and validation ranges, :mod:`dynagrasp_data.seeds`), and both arms (the
-frozen base alone, ``base``, and base + DynaWM, ``dynawm``) use the same seeds, so they face the same draws.
+Episodes. Episode ``i`` of every task uses seed ``seed_start + i`` of the split's range (:mod:`dynagrasp_data.seeds`:
+``val`` for choices, ``dev`` for development, ``test`` for final numbers, each disjoint from the collection seeds), and
+both arms (the frozen base alone, ``base``, and base + DynaWM, ``dynawm``) use the same seeds, so they face the same
+draws. A run on the test split is written to the results root's test ledger first (:mod:`dynagrasp_data.eval.ledger`),
+which refuses a second choice for the same base checkpoint and condition unless ``retest`` says why.
 ``also_base`` runs both arms in one job; otherwise a job with ``dynawm`` runs the DynaWM arm and one without runs
 the base arm, and ``dynagrasp report`` pairs them.
 
@@ -52,13 +54,11 @@ from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConf
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
 from dynagrasp_data.progress import OnEvent, Reporter
-from dynagrasp_data.seeds import EVAL_SEEDS, SEED_RANGES, VALIDATION_SEEDS
+from dynagrasp_data.seeds import SEED_RANGES, SPLIT_NAMES, SPLITS, split_of
 from dynagrasp_data.settings import setting_diff
 from dynagrasp_data.sim.media import RolloutVideo
 
-SPLITS = {"eval": EVAL_SEEDS, "val": VALIDATION_SEEDS}
-SPLIT_NAMES = {"eval": "evaluation", "val": "validation"}
-RECORD_FIELDS = ("arm", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
+RECORD_FIELDS = ("arm", "split", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
                  "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
                  "gripper", "wait_history", "gripper_partial", "chunks", "dynawm_chunks", "base_ms", "dynawm_ms", "wall_s",
                  "instruction", "video")
@@ -95,9 +95,13 @@ class EvalConfig:
     videos: int = 0  # per task and arm, the first episodes
     out: Path | None = None  # default results/<vla>-<ckpt>-<base|dynawm-<run name>>[-k<K>][-m<M>]
     seed_start: int | None = None  # None: the first seed of ``split``
-    #: "eval": the evaluation seeds (1,000,000..), the only ones results are reported on; "val": the validation
-    #: seeds (900,000..), on which checkpoints, thresholds and variants are chosen
-    split: str = "eval"
+    #: "val": the validation seeds (900,000..), on which checkpoints, thresholds and variants are chosen; "dev": the
+    #: development seeds (1,000,000..), for diagnoses and comparisons; "test": the test seeds (2,000,000..), final
+    #: numbers, one run per final setting (the test ledger)
+    split: str = "dev"
+    retest: str | None = None  # the test split: why a base checkpoint's test run is repeated with another setting
+    #: evaluate a DynaWM under another loop than it was trained for (latency K, executed actions M)
+    allow_loop_mismatch: bool = False
     flow_steps: int | None = None  # DynaWM Euler steps (None: the checkpoint's)
     sampling: str = "episode"  # DynaWM noise-start variants: "episode" | "fresh" | "zero"
     gripper: str = "hysteresis"  # DynaWM's gripper at execution: "hysteresis" (a decision) | "raw" | "release"
@@ -151,8 +155,10 @@ class EvalConfig:
             self.seed_start = seeds.start
         if self.seed_start not in seeds or self.seed_start + self.episodes > seeds.stop:
             raise ValueError(f"seeds {self.seed_start}..{self.seed_start + self.episodes - 1} must lie in the "
-                             f"{SPLIT_NAMES[self.split]} "
-                             f"range [{seeds.start}, {seeds.stop}) (--split eval | val; collection seeds are reserved)")
+                             f"{SPLIT_NAMES[self.split]} range [{seeds.start}, {seeds.stop}) (--split "
+                             f"{' | '.join(SPLITS)}; collection seeds are reserved)")
+        if self.retest is not None and (self.split != "test" or not self.retest.strip()):
+            raise ValueError("--retest REASON is for the test split (--split test) and needs a reason")
         if self.wait_history and self.dynawm is None:
             raise ValueError("--wait-history is a DynaWM setting; pass --dynawm too")
         if self.also_base and self.dynawm is None:
@@ -169,7 +175,7 @@ class EvalConfig:
             tag += {"hysteresis": "-basegrip", "release": "-baserelease"}.get(self.base_gripper, "")
             tag += "-release" if self.dynawm is not None and self.gripper == "release" else ""
             tag += "-waithist" if self.wait_history else ""
-            tag += "-val" if self.split == "val" else ""
+            tag += "" if self.split == "dev" else f"-{self.split}"
             self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"
         self.out = Path(self.out)
 
@@ -192,19 +198,24 @@ class EvalPlan:
     torch_threads: int
     out: Path
     device: str = "cpu"
+    split: str = "dev"
+    loop_mismatch: tuple[str, ...] = ()  # how the loop differs from DynaWM's own, where --allow-loop-mismatch ran it
 
     def setting(self) -> dict:
         """What must match for two runs' records to share a results directory."""
         d = self.dynawm
         return {
-            "vla": self.base.vla, "ckpt": self.base.ckpt, "policy_path": self.base.path, "policy_hash": self.base.hash,
+            "split": self.split, "vla": self.base.vla, "ckpt": self.base.ckpt, "policy_path": self.base.path,
+            "policy_hash": self.base.hash,
             "dynawm": None if d is None else {"path": d.path, "hash": d.hash, "variant": d.variant, "size": d.size,
                                                "name": d.name, "trained_on": d.trained_on, "flow_steps": d.flow_steps,
                                                "frame_stride": d.frame_stride, "sampling": d.sampling,
-                                               "gripper": d.gripper, "wait_history": d.wait_history},
+                                               "gripper": d.gripper, "wait_history": d.wait_history,
+                                               "trained_for": {"latency_steps": d.trained_latency,
+                                                               "n_action_steps": d.trained_n_action_steps}},
             "arms": list(self.arms), "latency_steps": self.loop.latency_steps, "n_action_steps": self.loop.n_action_steps,
             "horizon": self.loop.horizon, "history": self.loop.history, "base_gripper": self.loop.base_gripper,
-            "max_steps": self.max_steps,
+            "max_steps": self.max_steps, "loop_mismatch": list(self.loop_mismatch),
             "torch_threads": self.torch_threads, "device": self.device,
         }
 
@@ -225,7 +236,12 @@ def prepare_eval(cfg: EvalConfig) -> EvalPlan:
                              "DynaWM's weights are per base policy (pass --allow-base-mismatch to evaluate it anyway)")
     loop = LoopConfig(n_action_steps=cfg.n_action_steps, latency_steps=cfg.latency_steps,
                       base_gripper=cfg.base_gripper)
-    return EvalPlan(base, dynawm, loop, cfg.arms, cfg.max_steps, cfg.torch_threads, cfg.out, cfg.device)
+    diff = dynawm.loop_mismatch(loop) if dynawm is not None else []
+    if diff and not cfg.allow_loop_mismatch:
+        raise ValueError(f"DynaWM at {dynawm.path} was trained for another loop ({'; '.join(diff)}); evaluate it "
+                         "under its own (--latency-steps / --n-action-steps) or pass --allow-loop-mismatch")
+    return EvalPlan(base, dynawm, loop, cfg.arms, cfg.max_steps, cfg.torch_threads, cfg.out, cfg.device, cfg.split,
+                    tuple(diff))
 
 
 # ---------------------------------------------------------------------------------------------- episodes
@@ -275,7 +291,7 @@ class EpisodeRunner:
         video_path = video.finish(r.success) if video is not None else None
         d = plan.dynawm if job.arm == "dynawm" else None
         record = {
-            "arm": job.arm, "task": r.task, "family": r.family, "seed": r.seed, "episode": job.episode,
+            "arm": job.arm, "split": plan.split, "task": r.task, "family": r.family, "seed": r.seed, "episode": job.episode,
             "success": r.success, "steps": r.steps, "target_speed": r.target_speed,
             "latency_steps": plan.loop.latency_steps, "n_action_steps": plan.loop.n_action_steps,
             "max_steps": plan.max_steps,  # the step-limit override (None: the task's own)
@@ -362,12 +378,17 @@ def _read_records(path: Path) -> list[dict]:
     return out
 
 
-def _identity(setting: dict) -> dict:
-    """The setting without where the checkpoints lie (they are identified by their hashes)."""
+def _identity(setting: dict, seed_start: int | None = None) -> dict:
+    """The setting without where the checkpoints lie (they are identified by their hashes); ``seed_start`` names the
+    split of a setting written before it carried one."""
     out = {k: v for k, v in setting.items() if k != "policy_path"}
+    if "split" not in out and seed_start is not None:
+        out["split"] = split_of(seed_start)
     out.setdefault("base_gripper", "raw")  # results written before the option existed executed the base's commands
+    out.setdefault("loop_mismatch", [])  # results written before the check ran DynaWM under the loop asked for
     if out.get("dynawm"):
-        out["dynawm"] = {k: v for k, v in out["dynawm"].items() if k not in ("path", "name")}
+        # the loop it was trained for is a property of its hash, recorded for the reader, not compared
+        out["dynawm"] = {k: v for k, v in out["dynawm"].items() if k not in ("path", "name", "trained_for")}
         out["dynawm"].setdefault("wait_history", False)  # results written before the option regenerated every chunk
     return out
 
@@ -382,7 +403,7 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
         shutil.rmtree(out / "videos", ignore_errors=True)
     if cfg_file.is_file():
         old = json.loads(cfg_file.read_text())
-        there, now = _identity(old["setting"]), _identity(plan.setting())
+        there, now = _identity(old["setting"], old.get("seed_start")), _identity(plan.setting())
         diff = setting_diff(there, now)
         if diff:
             what = ", ".join(diff)
@@ -466,7 +487,14 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
     ``{"event": "episode", "record": {...}}`` (the line written to ``episodes.jsonl``) before its ``advance``."""
     t0 = time.perf_counter()
     plan = plan or prepare_eval(cfg)
+    entry = None
+    if plan.split == "test":  # before anything is written: a refused run leaves no trace
+        from dynagrasp_data.eval.ledger import check_test_run, record_test_run
+
+        entry = check_test_run(_identity(plan.setting()), cfg.out, cfg.retest)
     done = _open_results(cfg, plan)
+    if entry is not None:
+        record_test_run(entry, cfg.out)
     have = {(r["arm"], r["task"], r["seed"]) for r in done}
     jobs = [j for j in jobs_for(cfg) if (j.arm, j.task, j.seed) not in have]
     if jobs:

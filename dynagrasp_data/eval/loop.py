@@ -169,6 +169,19 @@ class DynaWMRef:
     sampling: str = "episode"  # noise-start variants: "episode" | "fresh" | "zero" (see the module docstring)
     gripper: str = "hysteresis"  # "hysteresis" | "raw" | "release"
     wait_history: bool = False  # True: the base's chunks run until the frame history is real (module docstring)
+    #: the loop it was trained for, from ``dynagrasp train``'s provenance (None: not recorded): latency K (its
+    #: targets start K steps after the observation) and M (the executed actions of its closed-loop validation)
+    trained_latency: int | None = None
+    trained_n_action_steps: int | None = None
+
+    def loop_mismatch(self, loop: LoopConfig) -> list[str]:
+        """How ``loop`` differs from the loop this DynaWM was trained for (empty: it does not, or is not recorded)."""
+        out = []
+        if self.trained_latency is not None and self.trained_latency != loop.latency_steps:
+            out.append(f"latency K: trained {self.trained_latency}, now {loop.latency_steps}")
+        if self.trained_n_action_steps is not None and self.trained_n_action_steps != loop.n_action_steps:
+            out.append(f"executed actions M: trained {self.trained_n_action_steps}, now {loop.n_action_steps}")
+        return out
 
     @classmethod
     def resolve(cls, path: str | Path, flow_steps: int | None = None, sampling: str = "episode",
@@ -195,14 +208,19 @@ class DynaWMRef:
                              "reads no video; drop --wait-history")
         real = d.resolve()
         name = f"{real.parent.parent.name}@{real.name}" if real.parent.name == "checkpoints" else real.name
-        trained_on = None
+        trained_on = latency = n_action = None
         prov = d / "provenance.json"  # written beside the weights by `dynagrasp train`
         if prov.is_file():
-            policy = json.loads(prov.read_text()).get("store_provenance", {}).get("policy")
+            record = json.loads(prov.read_text())
+            policy = record.get("store_provenance", {}).get("policy")
             if policy:
                 trained_on = {k: policy.get(k) for k in ("name", "ckpt", "hash")}
+            loop = record.get("loop") or {}
+            if "recipe" in record:  # a run's recipe: K recorded since latency-trained runs exist, 0 before
+                latency = int(loop.get("latency_steps", record["recipe"].get("latency_steps", 0)))
+            n_action = loop.get("n_action_steps")
         return cls(str(d), checkpoint_hash(d), cfg.variant, cfg.size, cfg.variant_spec.vision, name, trained_on,
-                   flow_steps, cfg.video.frame_stride, sampling, gripper, bool(wait_history))
+                   flow_steps, cfg.video.frame_stride, sampling, gripper, bool(wait_history), latency, n_action)
 
 
 SAMPLING = ("episode", "fresh", "zero")
@@ -290,11 +308,11 @@ class EpisodeResult:
     actions: np.ndarray = field(repr=False)  # (steps, 7) float32, what was executed
 
 
-def planned_frames(offsets: tuple[int, ...], period: int) -> Callable[[int], bool]:
+def planned_frames(offsets: tuple[int, ...], period: int, fixed: tuple[int, ...] = ()) -> Callable[[int], bool]:
     """Whether the observation at control step ``t`` is read by some chunk: chunks are planned at steps 0,
     ``period``, 2 ``period``, ... (each plan is ``latency_steps`` holds + ``n_action_steps`` actions) and each reads
-    the observations at its step + ``offsets``."""
-    return lambda t: any((t - o) % period == 0 for o in offsets)
+    the observations at its step + ``offsets``, and the policy reads those of the steps ``fixed`` as well."""
+    return lambda t: t in fixed or any((t - o) % period == 0 for o in offsets)
 
 
 def hold(gripper: float) -> np.ndarray:
@@ -360,7 +378,8 @@ def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerato
     # observations a chunk is planned from (and those a base with a history reads back): rendering (most of a
     # control step on CPU) does not touch the physics, so the episode is the same step for step
     sparse = env.render_images and history is None and on_frame is None
-    wanted = planned_frames(frame_offsets(base), cfg.latency_steps + cfg.n_action_steps)
+    wanted = planned_frames(frame_offsets(base), cfg.latency_steps + cfg.n_action_steps,
+                            tuple(getattr(base, "fixed_frames", ())))
     try:
         while not done:
             plan, b_s, d_s = next_plan(env, obs, info, base, cfg, gripper, regenerator, history)

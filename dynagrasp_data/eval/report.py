@@ -10,10 +10,13 @@ paper computes them is reproduced literally:
   from the difference of the two rounded numbers printed beside it;
 * Up/Tie/Down counts the tasks whose unrounded rate went up, stayed exactly equal, or went down.
 
-A *system* is what one arm of an evaluation ran: base policy, checkpoint kind and hash, latency K, executed
-actions M, step-limit override, and for the DynaWM arm the DynaWM variant and checkpoint hash. Systems with the same
-base policy, checkpoint, K, M and step limit form a *setting*; within a setting the base arm is compared with each
-DynaWM arm over the tasks both evaluated. Tables:
+A *system* is what one arm of an evaluation ran: the split (``val``, ``dev`` or ``test``, from its seeds), base
+policy, checkpoint kind and hash, latency K, executed actions M, step-limit override, and for the DynaWM arm the DynaWM
+variant and checkpoint hash. Systems with the same split, base policy, checkpoint, K, M and step limit form a
+*setting*; within a setting the base arm is compared with each DynaWM arm over the tasks both evaluated, and only
+where both arms come from one run (one results directory, ``eval --also-base``): arms of two runs may differ in
+machine and code, so pairing them is refused unless ``allow_cross_run`` asks for it, and then the row says so. Splits
+are never pooled: every table is of one split and names it. Tables, per split:
 
 * Table 1 (main results): per checkpoint kind and base policy, base SR, +DynaWM SR, gain, Up/Tie/Down, for the
   ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean over
@@ -36,6 +39,7 @@ from pathlib import Path
 
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import short_hash
+from dynagrasp_data.seeds import SPLIT_NAMES, split_of
 from dynagrasp_data.sim.tasks.spec import FAMILIES
 
 CKPT_LABEL = {"fine": "Fine-tuned", "coarse": "Coarse-tuned"}
@@ -129,6 +133,11 @@ class SettingKey:
     latency_steps: int
     n_action_steps: int
     max_steps: int | None = None  # a step-limit override (None: every task's own)
+    split: str = "dev"  # the seeds' split: "val" | "dev" | "test"
+
+
+#: the order in which the report shows splits: final numbers first
+SPLIT_ORDER = ("test", "dev", "val", "collect")
 
 
 @dataclass
@@ -203,6 +212,12 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
                 raise ResultsError(f"{f}:{n} lacks {sorted(missing)}")
             if r.get("gripper") is None:
                 r["gripper"] = grippers[r["arm"] == "dynawm"]
+            try:
+                split = split_of(r["seed"])
+            except (ValueError, TypeError):
+                raise ResultsError(f"{f}:{n} has seed {r['seed']!r}, in no seed range") from None
+            if r.setdefault("split", split) != split:
+                raise ResultsError(f"{f}:{n} says split {r['split']!r} but its seed {r['seed']} is of {split!r}")
             key = (*_system_key(r), r["task"], r["seed"])
             if key in seen:
                 raise ResultsError(f"{r['task']} seed {r['seed']} of the same system is in both {seen[key]} and {f}")
@@ -227,7 +242,7 @@ def _setting_grippers(results_dir: Path) -> tuple[str, str]:
 
 def _setting(r: dict) -> SettingKey:
     return SettingKey(r["vla"], r["ckpt"], r.get("policy_hash", ""), int(r.get("latency_steps", 0)),
-                      int(r.get("n_action_steps", 0)), r.get("max_steps"))
+                      int(r.get("n_action_steps", 0)), r.get("max_steps"), r.get("split") or split_of(r["seed"]))
 
 
 def _system_key(r: dict) -> tuple:
@@ -245,6 +260,7 @@ def group_systems(records: list[dict]) -> list[System]:
         systems[k].records.append(r)
     order = {n: i for i, n in enumerate(_vla_order())}
     return sorted(systems.values(), key=lambda s: (
+        SPLIT_ORDER.index(s.setting.split) if s.setting.split in SPLIT_ORDER else 9,
         list(CKPT_LABEL).index(s.setting.ckpt) if s.setting.ckpt in CKPT_LABEL else 9, order.get(s.setting.vla, 99),
         s.setting.vla, s.setting.latency_steps, s.setting.n_action_steps, s.arm != "base", s.variant not in MAIN_VARIANTS,
         not s.main, s.variant or "", s.dynawm_hash or ""))
@@ -280,12 +296,29 @@ class Pair:
         self.b_rate, self.n_rate = macro(b, self.tasks), macro(n, self.tasks)
         self.gain = None if self.b_rate is None else self.n_rate - self.b_rate
         self.utd = up_tie_down(b, n, self.tasks)
-        bs = {(r["task"], r["seed"]) for r in self.base.records if r["task"] in self.tasks}
-        ns = {(r["task"], r["seed"]) for r in self.new.records if r["task"] in self.tasks}
-        self.same_seeds = bs == ns
+        bs = {(r["task"], r["seed"]): r["source"] for r in self.base.records if r["task"] in self.tasks}
+        ns = {(r["task"], r["seed"]): r["source"] for r in self.new.records if r["task"] in self.tasks}
+        self.same_seeds = set(bs) == set(ns)
+        #: both arms of every paired episode from one results directory (one ``eval --also-base`` run)
+        self.one_run = all(ns[k] == v for k, v in bs.items() if k in ns)
+        self.sources = sorted(set(bs.values()) | set(ns.values()))
 
 
-def make_pairs(systems: list[System]) -> list[Pair]:
+def make_pairs(systems: list[System], allow_cross_run: bool = False) -> list[Pair]:
+    """The Table 1 pairs: per setting, its base arm and its main DynaWM arms (and the gripper controls), each pair
+    from one run unless ``allow_cross_run`` (:class:`ResultsError` naming the two runs otherwise)."""
+    pairs = _pairs(systems)
+    crossed = [p for p in pairs if not p.one_run]
+    if crossed and not allow_cross_run:
+        p = crossed[0]
+        raise ResultsError(f"the base arm and the DynaWM arm of {p.base.setting.vla} {p.base.setting.ckpt} "
+                           f"({p.base.setting.split} split, K={p.base.setting.latency_steps}) come from two runs "
+                           f"({', '.join(p.sources)}): a row's arms come from one `dynagrasp eval --also-base` run; "
+                           "report them from one run, or pass --allow-cross-run to pair them anyway (the row is marked)")
+    return pairs
+
+
+def _pairs(systems: list[System]) -> list[Pair]:
     bases: dict[SettingKey, System] = {}
     for s in sorted((s for s in systems if s.arm == "base"), key=lambda s: not s.main):
         bases.setdefault(s.setting, s)  # the base as its policy commands it where it was run, else the control
@@ -427,12 +460,14 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
                          *([_variant_label(p, pairs)] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
-                         episodes + ("" if p.same_seeds else " (seeds differ)")])
+                         episodes + ("" if p.same_seeds else " (seeds differ)")
+                         + ("" if p.one_run else " (arms from two runs)")])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,
                          "dynawm_name": p.new.dynawm_name, "dynawm_gripper": p.new.gripper,
                          "dynawm_wait_history": p.new.wait_history,
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
-                         "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "base_gripper": p.base.gripper,
+                         "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "one_run": p.one_run,
+                         "split": p.base.setting.split, "base_gripper": p.base.gripper,
                          "control": p.control})
         conditions = list(dict.fromkeys(condition(p.base.setting) for p in group))
         for c in conditions:  # the paper's mean is over base policies under one condition (K, M, step limit)
@@ -547,13 +582,13 @@ def speed_curve(records: list[dict], edges: list[float]) -> list[dict]:
 
 
 def _key_json(k: SettingKey) -> dict:
-    return {"vla": k.vla, "ckpt": k.ckpt, "policy_hash": k.policy_hash, "latency_steps": k.latency_steps,
-            "n_action_steps": k.n_action_steps, "max_steps": k.max_steps}
+    return {"split": k.split, "vla": k.vla, "ckpt": k.ckpt, "policy_hash": k.policy_hash,
+            "latency_steps": k.latency_steps, "n_action_steps": k.n_action_steps, "max_steps": k.max_steps}
 
 
 def _system_name(s: System, labels: Labels) -> str:
     k = s.setting
-    return f"{labels.setting(k)} {k.ckpt} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}"
+    return f"{labels.setting(k)} {k.ckpt} {k.split} " + ("base" if s.arm == "base" else f"+DynaWM {s.variant}"
                                                + (" after its history" if s.wait_history else ""))
 
 
@@ -633,44 +668,75 @@ class Report:
 
 
 def build_report(paths: Iterable[str | Path], out: str | Path | None = None, speed_bins_n: int = 6,
-                 plots: bool = True) -> Report:
-    """Tables (and, with ``out``, ``report.md``, ``report.json`` and the PNG plots) from eval results."""
+                 plots: bool = True, allow_cross_run: bool = False) -> Report:
+    """Tables (and, with ``out``, ``report.md``, ``report.json`` and the PNG plots) from eval results, one set of
+    tables per split; ``allow_cross_run`` pairs arms of two runs (marked) instead of refusing them."""
+    from dynagrasp_data.eval.ledger import ledger_counts
+
     paths = list(paths)
     records = load_records(paths)
     systems = group_systems(records)
-    pairs = make_pairs(systems)
+    pairs = make_pairs(systems, allow_cross_run)
     labels = Labels.of(systems)
     settings = list(dict.fromkeys(s.setting for s in systems))
+    splits = list(dict.fromkeys(k.split for k in settings))
     md = ["# DynaGrasp-32 evaluation report", "",
           f"{len(records)} episodes, {len(systems)} systems, from: " + ", ".join(f"`{p}`" for p in paths), "",
-          "Success rates in %, the macro average over tasks; gains from unrounded rates; Up/Tie/Down over tasks.", ""]
-    data: dict = {"systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [], "speed": {}}
+          "Success rates in %, the macro average over tasks; gains from unrounded rates; Up/Tie/Down over tasks. "
+          "Splits: " + ", ".join(f"{s} ({SPLIT_NAMES.get(s, s)})" for s in splits) + ".", ""]
+    data: dict = {"splits": splits, "systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [],
+                  "speed": {}, "test_runs": []}
     for s in systems:
         data["systems"].append({**_key_json(s.setting), "arm": s.arm, "variant": s.variant, "dynawm_hash": s.dynawm_hash,
                                 "dynawm_name": s.dynawm_name, "gripper": s.gripper,
                                 "wait_history": s.wait_history, **summarize(s.records),
                                 "sources": sorted({r["source"] for r in s.records})})
-    if pairs:
-        t1, data["table1"] = table_main(pairs, labels)
-        t2, data["table2"] = table_families(pairs)
-        md += ["## Table 1: success rate, base policy vs + DynaWM", "", t1, "",
-               "## Table 2: success rate per family (averaged within the family, then over base policies)", "", t2, ""]
-        if not all(p.same_seeds for p in pairs):
-            md += ["**Note:** some pairs were evaluated on different seeds (marked); compare with care.", ""]
-        md += gripper_notes(pairs, labels)
-    else:
-        md += ["No setting has both a base arm and a DynaWM arm: Tables 1 and 2 need both "
-               "(`dynagrasp eval` without and with `--dynawm`, or with `--also-base`).", ""]
+    if "test" in splits:
+        md += ["## Test runs per base checkpoint (the test ledger)", ""]
+        counts = ledger_counts(sorted({Path(r["source"]) for r in records if r["split"] == "test"}))
+        tested = list(dict.fromkeys((k.vla, k.ckpt, k.policy_hash) for k in settings if k.split == "test"))
+        rows = []
+        for vla, ckpt, h in tested:
+            runs = counts.get((vla, ckpt, h))
+            rows.append([f"{vla} {ckpt} `{short_hash(h)}`", "-" if runs is None else str(len(runs)),
+                         "; ".join(r.reason for r in runs or [] if r.reason) or "-"])
+            data["test_runs"].append({"vla": vla, "ckpt": ckpt, "policy_hash": h,
+                                      "runs": None if runs is None else len(runs),
+                                      "retests": [r.reason for r in runs or [] if r.reason]})
+        md += [_md(["Base checkpoint", "Test runs", "Retest reasons"], rows, "lrl"), "",
+               "A test run is one setting of the base checkpoint under one loop condition; '-': no ledger was found "
+               "beside these results, so the count is unknown.", ""]
+    for split in splits:
+        name = f"{split} split ({SPLIT_NAMES.get(split, split)} seeds)"
+        mine = [p for p in pairs if p.base.setting.split == split]
+        if mine:
+            t1, rows1 = table_main(mine, labels)
+            t2, data["table2"][split] = table_families(mine)
+            for r in rows1:
+                r.setdefault("split", split)
+            data["table1"] += rows1
+            md += [f"## Table 1, {name}: success rate, base policy vs + DynaWM", "", t1, "",
+                   f"## Table 2, {name}: success rate per family (averaged within the family, then over base "
+                   "policies)", "", t2, ""]
+            if not all(p.same_seeds for p in mine):
+                md += ["**Note:** some pairs were evaluated on different seeds (marked); compare with care.", ""]
+            if not all(p.one_run for p in mine):
+                md += ["**Note:** some pairs' arms come from two runs (marked, `--allow-cross-run`): they may differ "
+                       "in machine and code as well as in DynaWM.", ""]
+            md += gripper_notes(mine, labels)
+        else:
+            md += [f"No setting of the {name} has both a base arm and a DynaWM arm: Tables 1 and 2 need both "
+                   "(`dynagrasp eval --dynawm ... --also-base`).", ""]
     md += ["## Ablations: frozen base and DynaWM variants, per setting", ""]
     for k in settings:
         t, d = table_ablation(systems, k)
         h = short_hash(k.policy_hash)
-        md += [f"### {labels.setting(k, with_hash=False)}, {k.ckpt} (`{h}`)", "", t, ""]
+        md += [f"### {labels.setting(k, with_hash=False)}, {k.ckpt} (`{h}`), {k.split} split", "", t, ""]
         data["ablations"].append({**_key_json(k), "rows": d})
     md += ["## Per task", ""]
     for k in settings:
         t, d = table_tasks(systems, k)
-        md += [f"### {labels.setting(k)}, {k.ckpt}", "", t, ""]
+        md += [f"### {labels.setting(k)}, {k.ckpt}, {k.split} split", "", t, ""]
         data["tasks"].append({**_key_json(k), "rates": d})
     edges = speed_bins(records, speed_bins_n)
     if edges:
@@ -681,7 +747,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
             curve = speed_curve(s.records, edges)
             rows.append([_system_name(s, labels), *[("-" if c["success_rate"] is None else
                                                       f"{c['success_rate']:.1f} ({c['episodes']})") for c in curve]])
-            data["speed"]["systems"].append({"system": _system_name(s, labels), "bins": curve})
+            data["speed"]["systems"].append({"system": _system_name(s, labels), "split": s.setting.split, "bins": curve})
         md += ["## Success against the first target's drawn speed (m/s; episodes in brackets)", "", _md(header, rows), ""]
     files: list[Path] = []
     if out is not None:
@@ -697,4 +763,3 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
         write_json(out / "report.json", data)
         files[:0] = [out / "report.md", out / "report.json"]
     return Report("\n".join(md), data, files)
-

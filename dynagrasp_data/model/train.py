@@ -630,7 +630,8 @@ class TrainJob:
         for name, n, names in (("action", self.model.action_norm, ACTION_NAMES), ("state", self.model.state_norm, STATE_NAMES)):
             norm[name] = {"names": list(names), "mean": n.mean.tolist(), "std": n.std.tolist()}
         write_json(tmp / NORM_FILE, norm, **_JSON)
-        write_json(tmp / PROVENANCE_FILE, {**self.data_record, "recipe": self.recipe, "step": self.step}, **_JSON)
+        write_json(tmp / PROVENANCE_FILE, {**self.data_record, "recipe": self.recipe, "step": self.step,
+                                           "loop": self.loop_record()}, **_JSON)
         state = {"step": self.step, "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                  "world_size": self.world, "stats_counts": self.stats_counts}
         if self.ema is not None:
@@ -655,6 +656,18 @@ class TrainJob:
             link.unlink()
         link.symlink_to(target.name)
         os.replace(link, ckpts / name)
+
+    def loop_record(self) -> dict[str, Any]:
+        """The closed loop this DynaWM is for, which ``eval`` checks: latency K (its targets), the frame stride of
+        its history, and the executed actions M of the closed-loop validation that chooses among its checkpoints
+        (None without one: M is then no property of the checkpoint, whose targets are whole chunks)."""
+        m = None
+        if self.cfg.closed_loop_every:
+            from dynagrasp_data.eval.job import EvalConfig
+
+            m = EvalConfig.__dataclass_fields__["n_action_steps"].default
+        return {"latency_steps": self.cfg.latency_steps, "frame_stride": self.model.config.video.frame_stride,
+                "n_action_steps": m}
 
     # ------------------------------------------------------------------ closed-loop validation
     def closed_loop(self, checkpoint: Path) -> dict[str, Any]:

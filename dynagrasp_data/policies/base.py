@@ -65,7 +65,8 @@ class BasePolicy(Protocol):
 
     # A policy that reads past observations (a lerobot checkpoint with an observation history) also has
     # ``frame_offsets`` ((T,) non-positive control-step offsets, oldest first) and ``observe(step, obs)``, which the
-    # evaluation loop calls with every observation those offsets reach (rendered for it): :func:`reads_history`.
+    # evaluation loop calls with every observation those offsets reach (rendered for it): :func:`reads_history`. A
+    # policy that also reads the observations of fixed steps of the episode lists them in ``fixed_frames``.
 
     def cache_shards(self, refs: list, store, shards: list[int], *, batch_size: int, num_workers: int,
                      on_rows: Callable[[int], None]) -> Iterator[tuple[int, np.ndarray]]:

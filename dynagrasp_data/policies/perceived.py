@@ -20,13 +20,16 @@ Checkpoint layout (``checkpoints/perceived/<fine|coarse>/pretrained_model/``, ma
 ``model.safetensors``, the processors) plus ``perception.safetensors`` (the net's weights) and ``perception.json``
 (:data:`PERCEPTION_FORMAT`: its architecture, input size, lag and the standardisation of its inputs and outputs, and
 ``gripper``: ``"binary"`` rounds the chunks' gripper commands at 0.5; ``basket``: ``"held"`` feeds the state policy,
-at every step, the median of the baskets perceived at the episode's observations of steps 0..:data:`BASKET_HOLD_STEPS`,
-absent or ``"per-frame"`` the basket perceived at each frame). The checkpoint hash covers both parts.
+at every step, the median of the baskets perceived at the observations of steps :data:`BASKET_HOLD_FRAMES` (0, 5, ...,
+20) the episode has reached, absent or ``"per-frame"`` the basket perceived at each frame). The checkpoint hash
+covers both parts.
 
 Why ``"held"``: the basket is static in an episode and perceived well before the arm moves (~10 mm median at step
 0), but once the arm carries the target the net's basket drifts by 15-20 cm or jumps to the other basket (~0.9 m) in
-closed loop (docs/results.md, session 38). Caching holds it the same way: the median over the recorded frames 0, 5,
-..., 20 a row's frame has reached (the observations a loop replanning every 5 steps makes).
+closed loop (docs/results.md). The frames are fixed steps, not "whatever was rendered": caching takes the recorded
+frames 0, 5, ..., 20 a row's frame has reached, and evaluation the same steps whatever else it renders (``fixed_frames``:
+the loop renders them for the base arm too, which otherwise renders only what its chunks read), so the base's inputs at
+every replan are the same in caching, in the base arm and in the DynaWM arm (which renders every step).
 
 Caching reads the recorded frames t - 2 lag, t - lag and t (clamped to the episode, as lerobot's delta indices are)
 through the same per-frame code evaluation runs on the rendered ones, so ``cache-chunks`` and DynaWM take this base
@@ -55,9 +58,8 @@ PERCEPTION_CONFIG = "perception.json"
 PERCEPTION_FORMAT = "dynagrasp-perception/1"
 GRIPPER = ACTION_NAMES.index("gripper")
 CONTROL_HZ = 30.0
-#: ``basket: "held"``: the basket is the median of those perceived at the observations of steps 0..this
+#: ``basket: "held"``: the basket is the median of those perceived at the observations of these steps (those reached)
 BASKET_HOLD_STEPS = 20
-#: caching's stand-in for a loop's observations up to :data:`BASKET_HOLD_STEPS`: the frames every 5 control steps
 BASKET_HOLD_FRAMES = tuple(range(0, BASKET_HOLD_STEPS + 1, 5))
 BASKET_MODES = ("per-frame", "held")
 
@@ -193,9 +195,11 @@ class PerceivedStateBase:
         self.basket = self.perception.config.get("basket", "per-frame")
         if self.basket not in BASKET_MODES:
             raise ValueError(f"{path}/{PERCEPTION_CONFIG}: basket {self.basket!r}, expected one of {BASKET_MODES}")
+        #: the absolute control steps whose observations it reads besides its ``frame_offsets`` (the loop renders them)
+        self.fixed_frames = BASKET_HOLD_FRAMES if self.basket == "held" else ()
         self._pos: dict[int, np.ndarray] = {}  # evaluation: control step -> perceived positions (4,)
         self._state: dict[int, np.ndarray] = {}  # evaluation: control step -> robot state (9,)
-        self._early: list[np.ndarray] = []  # evaluation: the baskets (2,) perceived at steps <= BASKET_HOLD_STEPS
+        self._early: list[np.ndarray] = []  # evaluation: the baskets (2,) perceived at the steps BASKET_HOLD_FRAMES
 
     @classmethod
     def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> PerceivedStateBase:
@@ -225,7 +229,7 @@ class PerceivedStateBase:
             state = np.asarray(obs["agent_pos"], np.float32)
             self._pos[step] = self.perception(views, state[None])[0]
             self._state[step] = state
-            if step <= BASKET_HOLD_STEPS:
+            if step in BASKET_HOLD_FRAMES:  # only these, however many others the loop renders
                 self._early.append(self._pos[step][2:].copy())
         for s in [s for s in self._pos if s < step + self.frame_offsets[0]]:
             del self._pos[s], self._state[s]
@@ -241,8 +245,8 @@ class PerceivedStateBase:
         pos = np.stack([self._pos[s] for s in want])[None]  # (1, 3, 4)
         if self.basket == "held":
             if not self._early:
-                raise RuntimeError(f"perceived policy at {self.path} holds the basket perceived at steps 0-"
-                                   f"{BASKET_HOLD_STEPS}, but none was observed (the loop must observe step 0)")
+                raise RuntimeError(f"perceived policy at {self.path} holds the basket perceived at steps "
+                                   f"{BASKET_HOLD_FRAMES}, but none was observed (the loop must observe step 0)")
             pos[..., 2:] = np.median(np.stack(self._early), axis=0)  # (2,) over the observations so far
         states = np.stack([self._state[s] for s in want])[None]  # (1, 3, 9)
         return self.chunks(pos, states, [info["instruction"]])

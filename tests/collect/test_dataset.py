@@ -60,7 +60,7 @@ def test_sidecar_records_seeds_speeds_and_events(tiny_base_root):
     sc = sidecar(tiny_base_root / "base-2")
     assert sc["task"] == "base-2" and sc["family"] == "base" and sc["vcodec"] == "h264"
     assert sc["seed_ranges"]["collection"][1] <= sc["seed_ranges"]["validation"][0]
-    assert sc["seed_ranges"]["validation"][1] <= sc["seed_ranges"]["evaluation"][0]
+    assert sc["seed_ranges"]["validation"][1] <= sc["seed_ranges"]["development"][0] < sc["seed_ranges"]["test"][0]
     eps = sc["episodes"]
     assert [e["episode_index"] for e in eps] == [0, 1]
     seeds = [e["seed"] for e in eps] + [f["seed"] for f in sc["failed"]]

@@ -17,7 +17,7 @@ from dynagrasp_data.collect.recorder import JOURNAL, TaskStore, read_info
 from dynagrasp_data.collect.rollout import run_episode
 from dynagrasp_data.collect.runner import CollectConfig, collect
 from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool
-from dynagrasp_data.seeds import COLLECT_SEEDS, EVAL_SEEDS, VALIDATION_SEEDS
+from dynagrasp_data.seeds import COLLECT_SEEDS, DEV_SEEDS, VALIDATION_SEEDS
 from tests.helpers import check_progress, episode_arrays, sidecar
 
 REPO = Path(__file__).resolve().parents[2]
@@ -51,9 +51,9 @@ def subprocess_env() -> dict:
 
 
 def test_seed_ranges_are_disjoint_and_checked():
-    assert COLLECT_SEEDS.stop <= VALIDATION_SEEDS.start and VALIDATION_SEEDS.stop <= EVAL_SEEDS.start
+    assert COLLECT_SEEDS.stop <= VALIDATION_SEEDS.start and VALIDATION_SEEDS.stop <= DEV_SEEDS.start
     with pytest.raises(ValueError, match="collection range"):
-        CollectConfig(tasks=["base-2"], seed_start=EVAL_SEEDS.start)
+        CollectConfig(tasks=["base-2"], seed_start=DEV_SEEDS.start)
     with pytest.raises(ValueError, match="workers"):
         CollectConfig(tasks=["base-2"], workers=0)
     with pytest.raises(ValueError, match="vcodec"):

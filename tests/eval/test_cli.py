@@ -36,7 +36,7 @@ def test_missing_dynawm_and_checkpoint(tmp_path):
     code, text = invoke(["eval", "--vla", "reactive", "--n-action-steps", "11"])
     assert code == 2 and "n_action_steps" in text
     code, text = invoke(["eval", "--vla", "reactive", "--seed-start", "5"])
-    assert code == 2 and "evaluation range" in text
+    assert code == 2 and "development range" in text
 
 
 def test_eval_then_report(tmp_path):

@@ -9,7 +9,7 @@ import pytest
 
 from dynagrasp_data.eval.job import RECORD_FIELDS, EvalConfig, ResultsMismatchError, comparable, prepare_eval, run_eval
 from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
-from dynagrasp_data.seeds import EVAL_SEEDS
+from dynagrasp_data.seeds import DEV_SEEDS
 from tests.helpers import check_progress, save_tiny_dynawm
 
 
@@ -23,7 +23,7 @@ def test_expert_succeeds_random_never(tmp_path):
     base = ok.summary["arms"]["base"]
     assert base["overall"]["successes"] >= 5 and base["overall"]["episodes"] == 6
     rs = records(tmp_path / "expert")
-    assert [r["seed"] for r in rs] == [EVAL_SEEDS.start, EVAL_SEEDS.start + 1] * 3
+    assert [r["seed"] for r in rs] == [DEV_SEEDS.start, DEV_SEEDS.start + 1] * 3
     assert set(rs[0]) == set(RECORD_FIELDS) and all(r["arm"] == "base" and r["vla"] == "expert" for r in rs)
     speeds = [r["target_speed"] for r in rs]
     assert all(0.0 < s < 0.5 for s in speeds) and len(set(speeds)) == 6
@@ -38,7 +38,7 @@ def test_videos_of_the_first_episodes_mark_the_outcome(tmp_path):
 
     out = run_eval(EvalConfig(vla="expert", tasks=["base-1"], episodes=2, videos=1, out=tmp_path / "v"))
     first, second = out.records
-    assert first["video"] == f"videos/base/base-1-{EVAL_SEEDS.start}-{'success' if first['success'] else 'failure'}.mp4"
+    assert first["video"] == f"videos/base/base-1-{DEV_SEEDS.start}-{'success' if first['success'] else 'failure'}.mp4"
     assert second["video"] is None and len(list((tmp_path / "v" / "videos" / "base").iterdir())) == 1
     with av.open(str(tmp_path / "v" / first["video"])) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
@@ -90,10 +90,10 @@ def test_resume_runs_only_what_is_missing_and_refuses_another_setting(tmp_path):
     assert run_eval(EvalConfig(**kw, episodes=2)).ran == 2
     events = []
     again = run_eval(EvalConfig(**kw, episodes=3), on_event=events.append)
-    assert again.ran == 1 and [r["seed"] for r in again.records] == [EVAL_SEEDS.start + i for i in range(3)]
+    assert again.ran == 1 and [r["seed"] for r in again.records] == [DEV_SEEDS.start + i for i in range(3)]
     start = check_progress(events, "eval")  # the resumed episodes are done from the start and handed to the display
     assert (start["done"], start["total"], len(start["records"])) == (2, 3, 2) and events[-1]["done"] == 3
-    assert [e["record"]["seed"] for e in events if e["event"] == "episode"] == [EVAL_SEEDS.start + 2]
+    assert [e["record"]["seed"] for e in events if e["event"] == "episode"] == [DEV_SEEDS.start + 2]
     assert run_eval(EvalConfig(**kw, episodes=3)).ran == 0
     with pytest.raises(ResultsMismatchError, match="latency_steps"):
         run_eval(EvalConfig(**kw, episodes=3, latency_steps=1))
@@ -155,7 +155,7 @@ def test_base_gripper_is_part_of_the_setting_and_older_results_were_raw(tmp_path
     with pytest.raises(ResultsMismatchError, match="base_gripper"):
         run_eval(EvalConfig(**kw, episodes=2, base_gripper="hysteresis"))
     grip = records(run_eval(EvalConfig(**{**kw, "out": tmp_path / "h"}, episodes=1, base_gripper="hysteresis")).out)
-    assert grip[0]["seed"] == EVAL_SEEDS.start and not grip[0]["success"] and grip[0]["gripper"] == "hysteresis"
+    assert grip[0]["seed"] == DEV_SEEDS.start and not grip[0]["success"] and grip[0]["gripper"] == "hysteresis"
     assert [r["gripper"] for r in records(tmp_path / "r")] == ["raw", "raw"]
     # a uniform random gripper is half-closed on almost every step; its decision never is
     assert records(tmp_path / "r")[1]["gripper_partial"] > 0.9 and grip[0]["gripper_partial"] == 0.0
@@ -179,7 +179,7 @@ def test_wait_history_is_part_of_the_setting_and_older_results_did_not_wait(tmp_
 
 
 def test_config_validation(tmp_path):
-    with pytest.raises(ValueError, match="evaluation range"):
+    with pytest.raises(ValueError, match="development range"):
         EvalConfig(vla="random", seed_start=0)
     with pytest.raises(ValueError, match="n_action_steps"):
         EvalConfig(vla="random", n_action_steps=0)
@@ -272,3 +272,33 @@ def test_resume_identifies_checkpoints_by_hash_not_path(tmp_path):
     save_tiny_dynawm(tmp_path / "other", variant="no-vision", seed=1)
     with pytest.raises(ResultsMismatchError, match="dynawm"):
         run_eval(EvalConfig(**kw, episodes=2, dynawm=tmp_path / "other"))
+
+
+def test_a_dynawm_is_evaluated_under_the_loop_it_was_trained_for_unless_told(tmp_path):
+    """The DynaWM's provenance records the latency K of its targets and the M of its closed-loop validation: another
+    K or M is refused, naming both; ``allow_loop_mismatch`` runs it and the results record the difference."""
+    d = save_tiny_dynawm(tmp_path / "k3")
+    (d / "provenance.json").write_text(json.dumps({"recipe": {"latency_steps": 3},
+                                                   "loop": {"latency_steps": 3, "n_action_steps": 5}}))
+    kw = dict(vla="reactive", tasks=["base-1"], episodes=1, max_steps=8, dynawm=d)
+    with pytest.raises(ValueError, match=r"trained for another loop \(latency K: trained 3, now 0\).*--allow-loop"):
+        prepare_eval(EvalConfig(**kw, out=tmp_path / "k0"))
+    with pytest.raises(ValueError, match=r"executed actions M: trained 5, now 10"):
+        prepare_eval(EvalConfig(**kw, latency_steps=3, n_action_steps=10, out=tmp_path / "m10"))
+    prepare_eval(EvalConfig(**kw, latency_steps=3, out=tmp_path / "k3"))
+    out = run_eval(EvalConfig(**kw, allow_loop_mismatch=True, out=tmp_path / "k0"))
+    setting = json.loads((tmp_path / "k0" / "config.json").read_text())["setting"]
+    assert setting["loop_mismatch"] == ["latency K: trained 3, now 0"] and out.records
+    assert setting["dynawm"]["trained_for"] == {"latency_steps": 3, "n_action_steps": 5}
+    # a run's recipe without the field was trained at K = 0
+    (d / "provenance.json").write_text(json.dumps({"recipe": {}}))
+    with pytest.raises(ValueError, match=r"latency K: trained 0, now 3"):
+        prepare_eval(EvalConfig(**kw, latency_steps=3, out=tmp_path / "old"))
+
+
+def test_one_results_directory_holds_one_split(tmp_path):
+    kw = dict(vla="reactive", tasks=["base-1"], episodes=1, max_steps=6, out=tmp_path / "r")
+    run_eval(EvalConfig(**kw, split="val"))
+    with pytest.raises(ResultsMismatchError, match="split: there 'val', now 'dev'"):
+        run_eval(EvalConfig(**kw))
+    assert [r["split"] for r in records(tmp_path / "r")] == ["val"]

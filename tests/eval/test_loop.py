@@ -218,6 +218,59 @@ def test_untrained_base_start_dynawm_reproduces_its_base_episode_by_episode(env_
         assert (dyn.success, dyn.steps) == (base.success, base.steps) and dyn.dynawm_ms > 0
 
 
+def _held_perceived(path):
+    import json
+
+    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG
+
+    save_tiny_perceived(path, 5)
+    cfg = json.loads((path / PERCEPTION_CONFIG).read_text())
+    (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "basket": "held"}))
+    return path
+
+
+#: a tiny checkpoint of every kind of cacheable base policy's loop path: one frame (act, as the VLAs smolvla, xvla,
+#: pi0 and pi0.5 read theirs through the same LeRobotPolicy), an observation history (diffusion), the perceived base
+#: per frame and with its held basket, and the reactive base (no weights, no pixels)
+DO_NO_HARM_BASES = {
+    "reactive": None,
+    "act": save_tiny_act,
+    "diffusion": lambda p: save_tiny_history_diffusion(p, 5),
+    "perceived": lambda p: save_tiny_perceived(p, 5),
+    "perceived-held": _held_perceived,
+}
+
+
+def test_every_cacheable_policy_has_a_do_no_harm_case():
+    from dynagrasp_data.policies import POLICIES
+
+    one_frame_vlas = {"smolvla", "xvla", "pi0", "pi05"}  # LeRobotPolicy on the current observation, as act
+    covered = {n.split("-")[0] for n in DO_NO_HARM_BASES} | one_frame_vlas
+    assert {n for n in POLICIES.names() if POLICIES.get(n).cacheable} <= covered
+
+
+@pytest.mark.parametrize("name", list(DO_NO_HARM_BASES))
+def test_an_untrained_dynawm_reproduces_every_base_episode_by_episode(env_cache, tmp_path, name):
+    """The same frozen base in both arms: the DynaWM arm renders every step (its frame history) while the base arm
+    renders only what its chunks read, and the base's inputs at every replan must not depend on that. With the
+    untrained default DynaWM (which returns the base chunk) and the same gripper execution in both arms (DynaWM's
+    decision), the two arms execute the same actions, step for step, for every kind of base, at K = 0 and at K = 3
+    (where the base arm's rendered steps are another set)."""
+    from dynagrasp_data.policies import resolve_policy
+
+    make = DO_NO_HARM_BASES[name]
+    vla = name.split("-")[0]
+    ref = resolve_policy(vla, "coarse", policy_path=make(tmp_path / name) if make else None)
+    regen = Regenerator(DynaWMRef.resolve(save_tiny_dynawm(tmp_path / "dynawm", variant=DEFAULT_VARIANT)))
+    env = env_cache("speed-1", render_images=True, max_steps=36)
+    for cfg in (LoopConfig(base_gripper="hysteresis"), LoopConfig(latency_steps=3, base_gripper="hysteresis")):
+        base_policy = ref.build()
+        base = run_episode(env, base_policy, SEED, cfg)
+        dyn = run_episode(env, base_policy, SEED, cfg, regen)
+        assert dyn.dynawm_chunks == dyn.chunks > 1
+        np.testing.assert_array_equal(dyn.actions, base.actions)
+
+
 @pytest.mark.parametrize("sampling", ["episode", "fresh", "zero"])
 def test_noise_start_sampling_modes(tiny_dynawm, sampling):
     """``episode`` and ``zero`` give every replan the same starting noise (the same inputs give the same chunk);

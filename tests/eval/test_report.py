@@ -2,17 +2,22 @@
 
 import json
 from fractions import Fraction
+from functools import partial
 
 import pytest
 
 from dynagrasp_data.eval.report import (
     ResultsError,
     TaskStat,
-    build_report,
     fmt,
     macro,
     up_tie_down,
 )
+from dynagrasp_data.eval.report import build_report as build_one_run_report
+
+#: the table arithmetic below pairs arms written to separate results directories; the refusal to pair two runs by
+#: default is tested on its own (test_arms_of_two_runs_are_paired_only_when_asked_and_then_marked)
+build_report = partial(build_one_run_report, allow_cross_run=True)
 
 
 def rec(task, family, seed, success, arm="base", vla="act", ckpt="coarse", variant=None, speed=0.1, dyn_hash=None, **kw):
@@ -39,13 +44,13 @@ def pair_results(tmp_path, vla="act", ckpt="coarse"):
     base = episodes("base-1", "base", 1, 3, vla=vla, ckpt=ckpt) + episodes("objects-1", "objects", 1, 2, vla=vla, ckpt=ckpt)
     new = episodes("base-1", "base", 2, 3, vla=vla, ckpt=ckpt, arm="dynawm", variant="full") + \
         episodes("objects-1", "objects", 1, 2, vla=vla, ckpt=ckpt, arm="dynawm", variant="full")
-    return write(tmp_path / f"{vla}-{ckpt}-base", base), write(tmp_path / f"{vla}-{ckpt}-dynawm", new)
+    return write(tmp_path / f"{vla}-{ckpt}", base + new)  # one `eval --also-base` run
 
 
 def test_gain_is_computed_from_unrounded_rates(tmp_path):
     # base (1/3 + 1/2) / 2 = 41.666..%, +DynaWM (2/3 + 1/2) / 2 = 58.333..%: the gain is 16.666..% -> +16.67, while
     # the rounded rates printed beside it differ by 58.33 - 41.67 = 16.66
-    rep = build_report(pair_results(tmp_path), plots=False)
+    rep = build_one_run_report([pair_results(tmp_path)], plots=False)
     row = rep.data["table1"][0]
     assert row["base_sr"] == pytest.approx(100 * 5 / 12) and row["dynawm_sr"] == pytest.approx(100 * 7 / 12)
     assert row["gain"] == pytest.approx(100 / 6)
@@ -78,7 +83,7 @@ def test_families_fine_vs_coarse_and_means(tmp_path):
     assert [(r["ckpt"], r["vla"]) for r in t1] == [("fine", "act"), ("coarse", "act"), ("coarse", "reactive"),
                                                     ("coarse", "mean")]
     assert (t1[0]["up"], t1[0]["tie"], t1[0]["down"]) == (1, 0, 1)
-    fam = rep.data["table2"]
+    fam = rep.data["table2"]["dev"]
     assert set(fam["base"]) == {"fine", "coarse"}
     assert fam["base"]["fine"]["base_sr"] == pytest.approx(100.0) and fam["base"]["fine"]["dynawm_sr"] == pytest.approx(200 / 3)
     assert fam["base"]["coarse"]["gain"] == pytest.approx(100 / 3) and fam["base"]["coarse"]["base_policies"] == 2
@@ -88,7 +93,7 @@ def test_families_fine_vs_coarse_and_means(tmp_path):
 
 
 def test_ablation_variants_and_main_table_uses_full(tmp_path):
-    base_dir, _ = pair_results(tmp_path)
+    base_dir = pair_results(tmp_path)
     nv = episodes("base-1", "base", 0, 3, arm="dynawm", variant="no-vision") + \
         episodes("objects-1", "objects", 2, 2, arm="dynawm", variant="no-vision")
     write(tmp_path / "nv", nv)
@@ -99,7 +104,8 @@ def test_ablation_variants_and_main_table_uses_full(tmp_path):
     assert rows[2]["all"] == pytest.approx(50.0) and rows[2]["families"] == {"base": 0.0, "objects": 100.0}
     # only a non-full variant evaluated: it becomes the main comparison, labelled
     only = tmp_path / "only"
-    write(only / "b", [json.loads(x) for x in (base_dir / "episodes.jsonl").read_text().splitlines()])
+    write(only / "b", [r for x in (base_dir / "episodes.jsonl").read_text().splitlines()
+                       if (r := json.loads(x))["arm"] == "base"])
     write(only / "n", nv)
     rep2 = build_report([only], plots=False)
     assert [r["variant"] for r in rep2.data["table1"]] == ["no-vision"] and "| DynaWM |" in rep2.markdown
@@ -152,7 +158,7 @@ def test_gripper_controls_are_their_own_systems_and_table_1_pairs_the_papers_arm
     assert ctl_row["control"] and ctl_row["base_gripper"] == "hysteresis" and ctl_row["base_sr"] == 100.0
     assert ctl_row["dynawm_sr"] == t1["dynawm_sr"] and (ctl_row["up"], ctl_row["down"]) == (0, 2)
     assert "| act + gripper decision |" in rep.markdown
-    assert rep.data["table2"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)  # Table 2: the paper's pair only
+    assert rep.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)  # Table 2: the paper's pair only
     rows = {r["system"]: r["all"] for r in rep.data["ablations"][0]["rows"]}
     assert rows == {"frozen base": pytest.approx(100 * (1 / 3 + 1 / 2) / 2), "frozen base + gripper decision": 100.0,
                     "+ DynaWM (full)": pytest.approx(100 * (2 / 3 + 1 / 2) / 2), "+ DynaWM (full, raw gripper)": 0.0}
@@ -191,10 +197,10 @@ def test_a_pair_with_only_the_decision_base_is_shown_but_not_averaged_with_the_p
     rep = build_report([tmp_path], plots=False)
     assert [(r["latency_steps"], r["control"]) for r in rep.data["table1"]] == [(0, False), (3, True)]
     assert not any(r.get("vla") == "mean" for r in rep.data["table1"])  # one pair of the paper's arms: no mean
-    assert rep.data["table2"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)
+    assert rep.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)
     # with the decision base alone, it is what there is to average
     alone = build_report([tmp_path / "k3-base", tmp_path / "k3-dynawm"], plots=False)
-    assert alone.data["table2"]["base"]["coarse"]["base_sr"] == 100.0
+    assert alone.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == 100.0
 
 
 def test_dynawm_with_and_without_waiting_for_its_history_are_two_systems(tmp_path):
@@ -228,7 +234,7 @@ def test_two_checkpoints_of_one_policy_and_budget_are_told_apart_by_their_hash(t
     md = build_report([tmp_path], plots=False).markdown
     assert f"| act `{scratch[:12]}` | 0.00 | 33.33 | +33.33 |" in md
     assert f"| act `{pre[:12]}` | 66.67 | 100.00 | +33.33 |" in md
-    assert f"### act `{scratch[:12]}`, coarse\n" in md and f"### act `{pre[:12]}`, coarse\n" in md  # per task
+    assert f"### act `{scratch[:12]}`, coarse, dev split\n" in md and f"### act `{pre[:12]}`, coarse, dev split\n" in md
     # the second checkpoint has only a DynaWM arm with its raw gripper (not a main arm): its row is still there
     write(tmp_path / "pre-n", episodes("base-1", "base", 3, 3, policy_hash=pre, arm="dynawm", variant="full",
                                        gripper="raw"))
@@ -275,13 +281,13 @@ def test_the_means_count_a_base_arm_with_twin_dynawms_once(tmp_path):
     rep = build_report([tmp_path], plots=False)
     mean = next(r for r in rep.data["table1"] if r["vla"] == "mean")
     assert mean["base_sr"] == pytest.approx(100 * 2 / 3) and mean["dynawm_sr"] == pytest.approx(100 * 1 / 3)
-    fam = rep.data["table2"]["base"]["coarse"]
+    fam = rep.data["table2"]["dev"]["base"]["coarse"]
     assert fam["base_policies"] == 2
     assert fam["base_sr"] == pytest.approx(100 * 2 / 3) and fam["dynawm_sr"] == pytest.approx(100 * 1 / 3)
     # one base arm with twin DynaWMs is one base policy: no mean row
     one = build_report([tmp_path / "b", tmp_path / "first", tmp_path / "second"], plots=False)
     assert not any(r["vla"] == "mean" for r in one.data["table1"])
-    assert one.data["table2"]["base"]["coarse"]["base_policies"] == 1
+    assert one.data["table2"]["dev"]["base"]["coarse"]["base_policies"] == 1
 
 
 def test_means_and_families_never_average_two_latencies(tmp_path):
@@ -296,7 +302,7 @@ def test_means_and_families_never_average_two_latencies(tmp_path):
     means = [r for r in rep.data["table1"] if r["vla"] == "mean"]
     assert [(m["latency_steps"], m["n_action_steps"]) for m in means] == [(0, 5)]
     assert means[0]["base_sr"] == pytest.approx(100 * 5 / 12) and means[0]["dynawm_sr"] == pytest.approx(100 * 7 / 12)
-    fam = rep.data["table2"]["base"]
+    fam = rep.data["table2"]["dev"]["base"]
     assert set(fam) == {"coarse K=0, M=5", "coarse K=3, M=5"}
     assert fam["coarse K=0, M=5"]["base_policies"] == 2
     assert (fam["coarse K=3, M=5"]["base_sr"], fam["coarse K=3, M=5"]["dynawm_sr"]) == (pytest.approx(0.0), pytest.approx(100.0))
@@ -305,3 +311,58 @@ def test_means_and_families_never_average_two_latencies(tmp_path):
     assert "**mean** (K=0, M=5)" in md
     # act's two rows used two DynaWM trainings: each row names its own
     assert "`retrained` `eeeeeeee`" in md and "`run-full` `h-full`" in md
+
+
+def test_arms_of_two_runs_are_paired_only_when_asked_and_then_marked(tmp_path):
+    """A row's two arms come from one `eval --also-base` run: a base arm in one results directory and a DynaWM arm
+    in another are refused, naming both and the flag; with it, the row is marked."""
+    write(tmp_path / "b", episodes("base-1", "base", 1, 3))
+    write(tmp_path / "n", episodes("base-1", "base", 2, 3, arm="dynawm", variant="full"))
+    with pytest.raises(ResultsError, match=r"come from two runs .*/b, .*/n.*--allow-cross-run"):
+        build_one_run_report([tmp_path], plots=False)
+    rep = build_one_run_report([tmp_path], plots=False, allow_cross_run=True)
+    [row] = rep.data["table1"]
+    assert not row["one_run"] and "(arms from two runs)" in rep.markdown
+    one = build_one_run_report([write(tmp_path / "one", episodes("base-1", "base", 1, 3) +
+                                      episodes("base-1", "base", 2, 3, arm="dynawm", variant="full"))], plots=False)
+    assert one.data["table1"][0]["one_run"] and "two runs" not in one.markdown
+
+
+def test_splits_are_never_pooled_and_every_table_names_its_split(tmp_path):
+    """Validation and development runs of one setting in one folder are two systems: two Table 1s, each naming its
+    split, neither averaging the other's episodes. A record whose split disagrees with its seed is refused."""
+    val = [rec("base-1", "base", 900_000 + i, i < 3, arm=a, variant="full" if a == "dynawm" else None)
+           for i in range(3) for a in ("base", "dynawm")]
+    write(tmp_path / "val", val)
+    write(tmp_path / "dev", episodes("base-1", "base", 0, 3) + episodes("base-1", "base", 1, 3, arm="dynawm",
+                                                                        variant="full"))
+    rep = build_one_run_report([tmp_path], plots=False)
+    assert rep.data["splits"] == ["dev", "val"]
+    assert [(r["split"], r["base_sr"], r["dynawm_sr"]) for r in rep.data["table1"]] == \
+        [("dev", 0.0, pytest.approx(100 / 3)), ("val", 100.0, 100.0)]
+    assert "## Table 1, dev split (development seeds)" in rep.markdown
+    assert "## Table 1, val split (validation seeds)" in rep.markdown
+    assert set(rep.data["table2"]) == {"dev", "val"}
+    write(tmp_path / "bad", [rec("base-1", "base", 900_000, True, split="test")])
+    with pytest.raises(ResultsError, match="says split 'test' but its seed 900000 is of 'val'"):
+        build_one_run_report([tmp_path / "bad"], plots=False)
+
+
+def test_the_report_counts_each_base_checkpoints_test_runs_from_the_ledger(tmp_path):
+    from dynagrasp_data.eval.ledger import check_test_run, record_test_run
+
+    test = [rec("base-1", "base", 2_000_000 + i, i < 1, arm=a, variant="full" if a == "dynawm" else None)
+            for i in range(2) for a in ("base", "dynawm")]
+    out = write(tmp_path / "results" / "act-coarse-test", test)
+    md = build_one_run_report([out], plots=False).markdown
+    assert "| act coarse `act-coarse-hash` | - | - |" in md  # no ledger beside it: unknown
+    setting = {"vla": "act", "ckpt": "coarse", "policy_hash": "act-coarse-hash", "latency_steps": 0,
+               "n_action_steps": 5, "max_steps": None, "base_gripper": "raw", "dynawm": {"hash": "h-full"}}
+    record_test_run(check_test_run(setting, out, None), out)
+    other = {**setting, "dynawm": {"hash": "h-other"}}
+    record_test_run(check_test_run(other, tmp_path / "results" / "again", "the first DynaWM was mis-trained"),
+                    tmp_path / "results" / "again")
+    rep = build_one_run_report([out], plots=False)
+    assert "| act coarse `act-coarse-hash` | 2 | the first DynaWM was mis-trained |" in rep.markdown
+    assert rep.data["test_runs"] == [{"vla": "act", "ckpt": "coarse", "policy_hash": "act-coarse-hash", "runs": 2,
+                                      "retests": ["the first DynaWM was mis-trained"]}]
