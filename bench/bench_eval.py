@@ -1,20 +1,24 @@
-"""Closed-loop evaluation speed: episodes/s of the reactive base alone and with DynaWM, and DynaWM's share of the loop.
+"""Where a closed-loop evaluation's time goes, and what stepping episodes in lockstep buys.
 
-Four loops over the same episodes (tasks x seeds, the reactive ``coarse`` base, M = 5 actions per chunk), run
-interleaved episode by episode so that load from other jobs hits all four alike:
+For two base policies, each with DynaWM regenerating its chunks (the DynaWM arm of ``dynagrasp eval``):
 
-  base          the base policy alone; nothing reads pixels, so the env does not render (the eval job's fast path)
-  base+views    the same, rendering the three views only for the observations a chunk is planned from (what the
-                base arm of a lerobot base policy costs in ``dynagrasp eval``)
-  base+frames   rendering the three views every step (what DynaWM's 5-frame history or a rollout video needs;
-                the base arm of a lerobot base cost this before the loop rendered only where it plans)
-  base+dynawm   with a DynaWM of ``--size`` (random weights, fitted normalisers: the cost, not the skill), which
-                reads the last 5 frames of the three views at every replanning point
+  reactive   the privileged reactive base (no network: its chunk costs nothing) + DynaWM
+  perceived  the learned vision-only base at its recipe's size (perception net 32 keypoints x 32 channels at 96 px,
+             Diffusion state policy (64, 128, 256) with 20 DDIM steps, held basket; random weights: the cost, not the
+             skill) + DynaWM
 
-It prints episodes/s and steps/s per loop, ms per chunk of the base and of DynaWM, DynaWM's share of the loop's
-wall time, and the slow-down of the DynaWM loop against the other two. An untrained DynaWM fails every episode,
-so its episodes run to ``--max-steps`` while the base loop's may end early on success: compare steps/s (and the
-ratios, which are per step), not episodes/s, across loops. Per core (one torch thread, Mesa on one thread)::
+it runs the same episodes (tasks x seeds) serially (E = 1, the loop of ``--envs-per-worker 1``) and with E = 4, 8, 16
+episodes in lockstep in one process (``--envs-per-worker E``: the base and DynaWM called once per control step for all
+episodes that replan), interleaved round by round so that load from other jobs hits every loop alike. DynaWM is of
+``--size`` with random weights and fitted normalisers. It prints, per loop:
+
+* episodes per core-second (one process, one torch thread, Mesa on one thread: run it pinned to one core),
+* the per-step split of the time: rendering the three views, physics + IK (the rest of ``env.step``), the base
+  policy and DynaWM (per step, over all steps of all episodes),
+* the share of episodes whose outcome and step count equal the serial loop's (a batched forward pass may sum in
+  another order than a batch of one),
+
+and the speed-up of the best E over the serial loop. Per core::
 
     LP_NUM_THREADS=1 taskset -c 0 .venv/bin/python bench/bench_eval.py
 """
@@ -22,97 +26,192 @@ ratios, which are per step), not episodes/s, across loops. Per core (one torch t
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def recipe_perceived(out: Path) -> Path:
+    """An untrained ``perceived`` checkpoint at the sizes ``finetune-base --vla perceived`` trains."""
+    import numpy as np
+    import torch
+
+    from dynagrasp_data.cache.perceived import INFERENCE_STEPS, PERCEPTION, STATE_POLICY
+    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception, PerceptionNet
+    from dynagrasp_data.testing.checkpoints import init_target_diffusion_checkpoint
+
+    def box(n, lo, hi):
+        return {"mean": np.full(n, (lo + hi) / 2, np.float32), "std": np.full(n, (hi - lo) / 4, np.float32),
+                "min": np.full(n, lo, np.float32), "max": np.full(n, hi, np.float32)}
+
+    stats = {"observation.state": box(9, -1.0, 1.0), "action": box(7, -0.02, 0.02)}
+    settings = {k: v for k, v in STATE_POLICY.items() if k not in ("n_obs_steps",)}
+    init_target_diffusion_checkpoint(stats, out, n_obs_steps=STATE_POLICY["n_obs_steps"],
+                                     num_inference_steps=INFERENCE_STEPS, **settings)
+    torch.manual_seed(0)
+    config = {"format": PERCEPTION_FORMAT, "size": 96, "keypoints": PERCEPTION["keypoints"],
+              "width": PERCEPTION["width"], "lag": STATE_POLICY["obs_stride"], "mean": [0.5, 0.0, 0.5, 0.2],
+              "std": [0.1] * 4, "state_mean": [0.0] * 9, "state_std": [1.0] * 9, "state_input": False,
+              "gripper": "binary", "basket": "held"}
+    Perception(PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"], state_input=False), config).save(out)
+    return out
+
+
+class Timers:
+    """Seconds in ``env.step`` and in ``render_camera`` (rendering happens inside the step)."""
+
+    def __init__(self):
+        from dynagrasp_data.sim.env import DynaGraspEnv
+
+        self.step = self.render = 0.0
+        step, render = DynaGraspEnv.step, DynaGraspEnv.render_camera
+        timers = self
+
+        def timed_step(env, action):
+            t0 = time.perf_counter()
+            try:
+                return step(env, action)
+            finally:
+                timers.step += time.perf_counter() - t0
+
+        def timed_render(env, cam):
+            t0 = time.perf_counter()
+            try:
+                return render(env, cam)
+            finally:
+                timers.render += time.perf_counter() - t0
+
+        DynaGraspEnv.step, DynaGraspEnv.render_camera = timed_step, timed_render
+
+    def read(self) -> tuple[float, float]:
+        return self.step, self.render
+
+
+def run_loop(envs, base, regen, episodes, slots, loop, timers) -> dict:
+    """``episodes`` ((task, seed) pairs) in lockstep ``slots`` at a time; wall seconds, per-step split, outcomes."""
+    from dynagrasp_data.eval.loop import Episode, run_lockstep
+    from dynagrasp_data.policies import fork_policy
+
+    todo = list(episodes)
+    free = {t: list(es) for t, es in envs.items()}
+    results: dict[tuple[str, int], tuple[bool, int]] = {}
+    acc = {"steps": 0, "base": 0.0, "dynawm": 0.0}
+
+    def next_episode(idle):
+        if not todo:
+            return None
+        task, seed = todo.pop(0)
+        env = free[task].pop()
+        env.render_images = True
+        return Episode(env, fork_policy(base), seed, loop, regen)
+
+    def done(ep, r):
+        free[r.task].append(ep.env)
+        results[(r.task, r.seed)] = (r.success, r.steps)
+        acc["steps"] += r.steps
+        acc["base"] += sum(ep.base_s)
+        acc["dynawm"] += sum(ep.dynawm_s)
+
+    step0, render0 = timers.read()
+    t0 = time.perf_counter()
+    run_lockstep(next_episode, slots, done)
+    wall = time.perf_counter() - t0
+    step1, render1 = timers.read()
+    render = render1 - render0
+    return {"wall": wall, "episodes": len(results), "steps": acc["steps"], "render": render,
+            "physics": (step1 - step0) - render, "base": acc["base"], "dynawm": acc["dynawm"], "results": results}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tasks", default="base-1,speed-3,obstacle-2")
-    ap.add_argument("--episodes", type=int, default=2, help="episodes (seeds) per task")
-    ap.add_argument("--max-steps", type=int, default=120, help="step limit per episode (0: the task's own)")
-    ap.add_argument("--size", default="small", help="DynaWM size (small, debug)")
-    ap.add_argument("--n-action-steps", type=int, default=5)
+    ap.add_argument("--bases", default="reactive,perceived")
+    ap.add_argument("--tasks", default="base-1,speed-3")
+    ap.add_argument("--episodes", type=int, default=8, help="episodes (seeds) per task")
+    ap.add_argument("--max-steps", type=int, default=90, help="step limit per episode (0: the task's own)")
+    ap.add_argument("--envs", default="1,4,8,16", help="episodes in lockstep per loop (1: the serial loop)")
+    ap.add_argument("--rounds", type=int, default=1, help="interleaved rounds (medians over rounds)")
+    ap.add_argument("--size", default="cpu", help="DynaWM size")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args()
 
     import torch
 
-    from dynagrasp_data.eval.loop import DynaWMRef, LoopConfig, Regenerator, run_episode
-    from dynagrasp_data.features import FPS
+    from dynagrasp_data.eval.loop import DynaWMRef, LoopConfig, Regenerator
     from dynagrasp_data.model import DynaWM, make_config
-    from dynagrasp_data.policies.reactive import ReactivePolicy
+    from dynagrasp_data.policies import resolve_policy
     from dynagrasp_data.seeds import DEV_SEEDS
     from dynagrasp_data.sim.env import make_env
 
     torch.set_num_threads(args.threads)
+    timers = Timers()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_eval_"))
     torch.manual_seed(0)
     model = DynaWM(make_config(args.size))
     g = torch.Generator().manual_seed(0)
     chunks = torch.randn(256, 10, 7, generator=g) * 0.01
     model.fit_normalizers(chunks, chunks, torch.randn(256, 9, generator=g) * 0.3)
-    tmp = tempfile.mkdtemp(prefix="bench_eval_")
-    regen = Regenerator(DynaWMRef.resolve(model.save_pretrained(f"{tmp}/dynawm")))
-    params = sum(p.numel() for p in regen.model.parameters())
-
-    loop = LoopConfig(n_action_steps=args.n_action_steps)
+    regen = Regenerator(DynaWMRef.resolve(model.save_pretrained(tmp / "dynawm")))
+    sizes = [int(e) for e in args.envs.split(",")]
     tasks = args.tasks.split(",")
-    envs = {t: make_env(t, render_images=False, max_steps=args.max_steps or None) for t in tasks}
-    base = ReactivePolicy(0.01)
-    arms = {"base": (False, None, None), "base+views": (True, None, None),
-            "base+frames": (True, None, lambda obs, info: None), "base+dynawm": (True, regen, None)}
-    eps: dict[str, list] = {a: [] for a in arms}  # per episode: (wall s, steps, chunks, base s, DynaWM s, success)
-    for t in tasks:  # warm-up: renderer contexts, torch kernels
-        envs[t].render_images = True
-        run_episode(envs[t], base, DEV_SEEDS.start, LoopConfig(), regen)
+    episodes = [(t, DEV_SEEDS.start + i) for t in tasks for i in range(args.episodes)]
+    envs = {t: [make_env(t, render_images=True, max_steps=args.max_steps or None) for _ in range(max(sizes))]
+            for t in tasks}
+    loop = LoopConfig()
+    bases = {}
+    for name in args.bases.split(","):
+        path = recipe_perceived(tmp / "perceived") if name == "perceived" else None
+        bases[name] = resolve_policy(name, "coarse", policy_path=path).build()
+    for name, base in bases.items():  # warm-up: renderer contexts, torch kernels
+        run_loop(envs, base, regen, episodes[:2], 2, loop, timers)
+
+    runs: dict[tuple[str, int], list[dict]] = {}
     t_all = time.perf_counter()
-    for t in tasks:
-        for i in range(args.episodes):
-            seed = DEV_SEEDS.start + 1 + i
-            for arm, (render, rg, on_frame) in arms.items():
-                envs[t].render_images = render
-                t0 = time.perf_counter()
-                r = run_episode(envs[t], base, seed, loop, rg, on_frame=on_frame)
-                eps[arm].append((time.perf_counter() - t0, r.steps, r.chunks, r.base_ms * r.chunks / 1e3,
-                                 (r.dynawm_ms or 0.0) * r.chunks / 1e3, r.success))
+    for _ in range(args.rounds):
+        for name, base in bases.items():
+            for e in sizes:
+                runs.setdefault((name, e), []).append(run_loop(envs, base, regen, episodes, e, loop, timers))
     total = time.perf_counter() - t_all
-    for e in envs.values():
-        e.close()
+    for es in envs.values():
+        for env in es:
+            env.close()
 
-    def med(xs):
-        return statistics.median(xs)
-
-    print(f"reactive coarse base, M={args.n_action_steps}, tasks {','.join(tasks)} x {args.episodes} episodes, step "
-          f"limit {args.max_steps or 'own'}; DynaWM {args.size} ({params / 1e6:.2f} M parameters), torch threads "
-          f"{args.threads}; {total:.1f} s in all")
-    print(f"{'loop':<12} {'episodes/s':>10} {'steps/s':>8} {'ms/step':>8} {'base ms/chunk':>14} {'DynaWM ms/chunk':>16} "
-          f"{'DynaWM share':>13} {'success':>8}")
-    per_step = {}
-    for arm, rows in eps.items():
-        wall, steps, chunks = (sum(r[k] for r in rows) for k in range(3))
-        per_step[arm] = [r[0] / r[1] for r in rows]
-        dyn = f"{med([1e3 * r[4] / r[2] for r in rows]):.1f}" if rows[0][4] else "-"
-        share = f"{100 * med([r[4] / r[0] for r in rows]):.0f} %" if rows[0][4] else "-"
-        print(f"{arm:<12} {len(rows) / wall:>10.2f} {steps / wall:>8.1f} {1e3 * med(per_step[arm]):>8.2f} "
-              f"{med([1e3 * r[3] / r[2] for r in rows]):>14.2f} {dyn:>16} {share:>13} "
-              f"{sum(r[5] for r in rows):>4}/{len(rows)}")
-
-    def ratio(a, b):  # median over episodes of the per-step time ratio (episodes paired by task and seed)
-        return med([x / y for x, y in zip(per_step[a], per_step[b], strict=True)])
-
-    print(f"per step (median over paired episodes): base+dynawm / base = {ratio('base+dynawm', 'base'):.1f}x, "
-          f"base+dynawm / base+frames = {ratio('base+dynawm', 'base+frames'):.2f}x, "
-          f"rendering every step: base+frames / base = {ratio('base+frames', 'base'):.1f}x, "
-          f"only where it plans: base+views / base = {ratio('base+views', 'base'):.1f}x "
-          f"(base+frames / base+views = {ratio('base+frames', 'base+views'):.2f}x)")
-    chunk_ms = med([1e3 * r[4] / r[2] for r in eps["base+dynawm"]])
-    budget = args.n_action_steps * 1000 / FPS
-    print(f"DynaWM {chunk_ms:.0f} ms per chunk against the {budget:.0f} ms its {args.n_action_steps} executed actions "
-          f"last at {FPS} Hz: ratio {chunk_ms / budget:.2f} (< 1 keeps up in real time on one core)")
+    print(f"{len(episodes)} episodes per loop ({','.join(tasks)} x {args.episodes}, step limit "
+          f"{args.max_steps or 'own'}), {args.rounds} round(s), DynaWM {args.size}, torch threads {args.threads}; "
+          f"{total:.0f} s in all")
+    print(f"{'base + DynaWM':<14} {'E':>3} {'episodes/core-s':>16} {'x serial':>9} {'ms/step':>8} {'render':>7} "
+          f"{'physics+IK':>11} {'base':>7} {'DynaWM':>7} {'same as serial':>15}")
+    out = []
+    for name in bases:
+        serial = statistics.median(r["episodes"] / r["wall"] for r in runs[(name, 1)]) if 1 in sizes else None
+        ref = runs[(name, 1)][0]["results"] if 1 in sizes else None
+        best = (0.0, None)
+        for e in sizes:
+            rs = runs[(name, e)]
+            rate = statistics.median(r["episodes"] / r["wall"] for r in rs)
+            r = rs[0]
+            per = {k: 1e3 * statistics.median(x[k] / x["steps"] for x in rs)
+                   for k in ("render", "physics", "base", "dynawm")}
+            same = sum(r["results"][k] == ref[k] for k in ref) if ref else None
+            speedup = rate / serial if serial else None
+            if speedup and speedup > best[0]:
+                best = (speedup, e)
+            print(f"{name:<14} {e:>3} {rate:>16.3f} {speedup or 0:>8.2f}x "
+                  f"{1e3 * statistics.median(x['wall'] / x['steps'] for x in rs):>8.2f} {per['render']:>7.2f} "
+                  f"{per['physics']:>11.2f} {per['base']:>7.2f} {per['dynawm']:>7.2f} "
+                  f"{same if same is not None else '-':>8}/{len(r['results'])}")
+            out.append({"base": name, "E": e, "episodes_per_core_s": rate, "speedup": speedup, "ms_per_step": per,
+                        "same_as_serial": same, "episodes": len(r["results"])})
+        if best[1] is not None:
+            print(f"{name} + DynaWM: best E = {best[1]}, {best[0]:.2f}x the serial loop's episodes per core-second "
+                  f"(ms per step: render / physics+IK / base / DynaWM as above)")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

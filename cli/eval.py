@@ -102,6 +102,9 @@ def eval_cmd(
     task: str = typer.Option("all", "--task", "-t", help="all, a family, a task, or a comma-separated list"),
     episodes: int = typer.Option(50, "--episodes", "-n", help="episodes per task (seeds seed-start, seed-start+1, ...)"),
     workers: int = typer.Option(1, "--workers", "-w", help="episode processes (results do not depend on it)"),
+    envs_per_worker: int = typer.Option(1, "--envs-per-worker", "-E", help="episodes each process steps in lockstep, "
+                                        "the base and DynaWM batched over those that replan (results do not depend "
+                                        "on it, up to a batched forward pass's floating point)"),
     latency_steps: int = typer.Option(0, "--latency-steps", help="K: hold steps before a chunk starts executing"),
     n_action_steps: int = typer.Option(5, "--n-action-steps", help="M: chunk actions executed before replanning (1-10)"),
     videos: int = typer.Option(0, "--videos", help="write rollout videos of the first N episodes of every task"),
@@ -144,7 +147,8 @@ def eval_cmd(
     try:
         cfg = EvalConfig(vla=vla, ckpt=ckpt, tasks=select_tasks(task), episodes=episodes, policy_path=policy_path,
                          checkpoint_root=checkpoints, dynawm=dynawm, also_base=also_base, latency_steps=latency_steps,
-                         n_action_steps=n_action_steps, workers=workers, videos=videos, out=out, seed_start=seed_start,
+                         n_action_steps=n_action_steps, workers=workers, envs_per_worker=envs_per_worker,
+                         videos=videos, out=out, seed_start=seed_start,
                          split=split, sampling=sampling, gripper=gripper, base_gripper=base_gripper,
                          wait_history=wait_history,
                          flow_steps=flow_steps,

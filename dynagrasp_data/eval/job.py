@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data import __version__
-from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, LoopConfig, Regenerator, run_episode
+from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, Episode, LoopConfig, Regenerator, run_lockstep
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
 from dynagrasp_data.progress import OnEvent, Reporter
@@ -92,6 +92,9 @@ class EvalConfig:
     latency_steps: int = 0
     n_action_steps: int = DEFAULT_N_ACTION_STEPS
     workers: int = 1
+    #: episodes each worker steps in lockstep, the base policy and DynaWM called once for all that replan at a step
+    #: (records do not depend on it, up to the floating point of a batched forward pass: docs/results.md)
+    envs_per_worker: int = 1
     videos: int = 0  # per task and arm, the first episodes
     out: Path | None = None  # default results/<vla>-<ckpt>-<base|dynawm-<run name>>[-k<K>][-m<M>]
     seed_start: int | None = None  # None: the first seed of ``split``
@@ -126,7 +129,7 @@ class EvalConfig:
         for t in self.tasks:
             get_task(t)
         LoopConfig(n_action_steps=self.n_action_steps, latency_steps=self.latency_steps)  # validates both
-        for name in ("episodes", "workers", "torch_threads"):
+        for name in ("episodes", "workers", "envs_per_worker", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.videos < 0:
@@ -256,43 +259,65 @@ class Job:
 
 
 class EpisodeRunner:
-    """Runs jobs in one process: the base policy and DynaWM are loaded once, environments kept per task."""
+    """Runs jobs in one process, ``slots`` episodes in lockstep (:func:`~dynagrasp_data.eval.loop.run_lockstep`):
+    the base policy and DynaWM are loaded once (each episode gets a fork of the base), environments kept per task
+    (one per episode running; the free ones of the last tasks stay open)."""
 
-    def __init__(self, plan: EvalPlan):
-        self.plan = plan
+    def __init__(self, plan: EvalPlan, slots: int = 1):
+        self.plan, self.slots = plan, slots
         self.base = plan.base.build(plan.device)
         self.regen = Regenerator(plan.dynawm, plan.device) if "dynawm" in plan.arms else None
-        self.envs: dict = {}
+        self.free: dict[str, list] = {}  # task -> environments no episode runs in, the last used last
 
-    def env(self, task: str):
+    def _env(self, task: str):
         from dynagrasp_data.sim.env import make_env
 
-        if task not in self.envs:
-            if len(self.envs) >= 2:
-                self.envs.pop(next(iter(self.envs))).close()
-            self.envs[task] = make_env(task, render_images=False, max_steps=self.plan.max_steps)
-        return self.envs[task]
+        envs = self.free.get(task)
+        if envs:
+            return envs.pop()
+        return make_env(task, render_images=False, max_steps=self.plan.max_steps)
 
-    def run(self, job: Job) -> dict:
+    def _release(self, env) -> None:
+        self.free.setdefault(env.spec_task.name, []).append(env)
+        self.free[env.spec_task.name] = self.free.pop(env.spec_task.name)  # the last used last
+        while sum(map(len, self.free.values())) > self.slots + 1:
+            oldest = next(iter(self.free))
+            self.free[oldest].pop(0).close()
+            if not self.free[oldest]:
+                del self.free[oldest]
+
+    def start(self, job: Job) -> Episode:
+        """The episode of ``job``, reset and ready to step, in an environment of its own."""
+        from dynagrasp_data.policies import fork_policy
+
         plan = self.plan
-        env = self.env(job.task)
+        env = self._env(job.task)
         regen = self.regen if job.arm == "dynawm" else None
-        env.render_images = bool(self.base.needs_images or (regen is not None and regen.needs_images) or job.video)
+        base = fork_policy(self.base)
+        env.render_images = bool(base.needs_images or (regen is not None and regen.needs_images) or job.video)
         video = None
         if job.video:
             path = plan.out / "videos" / job.arm / f"{job.task}-{job.seed}.mp4"
             video = RolloutVideo(path, f"{job.task} seed {job.seed} {plan.base.vla}-{plan.base.ckpt} {job.arm}")
         try:
-            r = run_episode(env, self.base, job.seed, plan.loop, regen, on_frame=video.add if video else None)
+            ep = Episode(env, base, job.seed, plan.loop, regen, on_frame=video.add if video else None)
         except BaseException:
             if video is not None:
                 video.abort()
+            self._release(env)
             raise
-        video_path = video.finish(r.success) if video is not None else None
+        ep.job, ep.video = job, video
+        return ep
+
+    def record(self, ep: Episode, r) -> dict:
+        """The job's result (``{"index", "record"}``) once its episode ended; its environment is free again."""
+        plan, job = self.plan, ep.job
+        video_path = ep.video.finish(r.success) if ep.video is not None else None
+        self._release(ep.env)
         d = plan.dynawm if job.arm == "dynawm" else None
         record = {
-            "arm": job.arm, "split": plan.split, "task": r.task, "family": r.family, "seed": r.seed, "episode": job.episode,
-            "success": r.success, "steps": r.steps, "target_speed": r.target_speed,
+            "arm": job.arm, "split": plan.split, "task": r.task, "family": r.family, "seed": r.seed,
+            "episode": job.episode, "success": r.success, "steps": r.steps, "target_speed": r.target_speed,
             "latency_steps": plan.loop.latency_steps, "n_action_steps": plan.loop.n_action_steps,
             "max_steps": plan.max_steps,  # the step-limit override (None: the task's own)
             "vla": plan.base.vla, "ckpt": plan.base.ckpt, "policy_hash": plan.base.hash,
@@ -309,35 +334,77 @@ class EpisodeRunner:
         }
         return {"index": job.index, "record": record}
 
+    def run_many(self, next_job: Callable[[bool], Job | None], consume: Callable[[Job, dict], None]) -> None:
+        """The jobs ``next_job(idle)`` gives (None: none now; the end when ``idle``), ``slots`` at a time in lockstep;
+        ``consume(job, result)`` as each episode ends. On an error, the videos of the episodes running are dropped."""
+        live: list[Episode] = []
+
+        def next_episode(idle: bool) -> Episode | None:
+            job = next_job(idle)
+            if job is None:
+                return None
+            live.append(self.start(job))
+            return live[-1]
+
+        def done(ep: Episode, r) -> None:
+            live.remove(ep)
+            consume(ep.job, self.record(ep, r))
+
+        try:
+            run_lockstep(next_episode, self.slots, done)
+        except BaseException:
+            for ep in live:
+                if ep.video is not None:
+                    ep.video.abort()
+                self._release(ep.env)
+            raise
+
+    def run(self, job: Job) -> dict:
+        out: list[dict] = []
+        jobs = [job]
+        self.run_many(lambda idle: jobs.pop() if jobs else None, lambda j, res: out.append(res))
+        return out[0]
+
     def close(self) -> None:
-        for e in self.envs.values():
-            e.close()
-        self.envs.clear()
+        for envs in self.free.values():
+            for e in envs:
+                e.close()
+        self.free.clear()
 
 
-def eval_worker(jobs, results, plan: EvalPlan) -> None:
-    """An episode process of :class:`~dynagrasp_data.collect.workers.WorkerPool`: :class:`Job` in,
-    ``("done", job, result)`` or ``("error", job, traceback)`` out (job None: its start-up failed); None ends it."""
+def eval_worker(jobs, results, plan: EvalPlan, slots: int = 1) -> None:
+    """An episode process of :class:`~dynagrasp_data.collect.workers.WorkerPool`: :class:`Job` in, ``slots`` run in
+    lockstep, ``("done", job, result)`` or ``("error", job, traceback)`` out (job None: its start-up failed); None
+    ends it once the episodes it runs are done."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software rasterizer on one core per worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's: it stops the workers
     job = runner = None
+    ended = False
+
+    def next_job(idle: bool) -> Job | None:
+        nonlocal job, ended
+        if ended or not (idle or jobs.poll()):
+            return None  # nothing now: the episodes running go on
+        try:
+            got = jobs.recv()
+        except EOFError:  # the parent is gone
+            got = None
+        if got is None:
+            ended = True
+            return None
+        job = got
+        return got
+
     try:
         import torch
 
         torch.set_num_threads(plan.torch_threads)
-        runner = EpisodeRunner(plan)
-        while True:
-            try:
-                job = jobs.recv()
-            except EOFError:
-                return  # the parent is gone
-            if job is None:
-                return
-            try:
-                results.send(("done", job, runner.run(job)))
-            except OSError:
-                return  # the parent is gone
+        runner = EpisodeRunner(plan, slots)
+        try:
+            runner.run_many(next_job, lambda j, result: results.send(("done", j, result)))
+        except OSError:
+            return  # the parent is gone
     except Exception:
         with contextlib.suppress(OSError):
             results.send(("error", job, traceback.format_exc()))
@@ -416,7 +483,8 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
     before = json.loads(cfg_file.read_text()) if cfg_file.is_file() else {}
     meta = {
         "setting": plan.setting(), "tasks": tasks, "episodes": episodes, "seed_start": cfg.seed_start,
-        "seed_ranges": SEED_RANGES, "workers": cfg.workers, "videos": cfg.videos, "code_version": __version__,
+        "seed_ranges": SEED_RANGES, "workers": cfg.workers, "envs_per_worker": cfg.envs_per_worker,
+        "videos": cfg.videos, "code_version": __version__,
     }
     if "machines" in before:  # run_eval adds this machine when it runs an episode here
         meta["machines"] = before["machines"]
@@ -517,9 +585,9 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
 
         try:
             if cfg.workers == 1 or len(jobs) <= 1:
-                _run_serial(plan, jobs, consume)
+                _run_serial(plan, jobs, cfg.envs_per_worker, consume)
             else:
-                _run_parallel(plan, jobs, min(cfg.workers, len(jobs)), consume)
+                _run_parallel(plan, jobs, min(cfg.workers, len(jobs)), cfg.envs_per_worker, consume)
         except KeyboardInterrupt:
             stopped = True
     order = {(j.arm, j.task, j.seed): j.index for j in jobs_for(cfg)}
@@ -536,29 +604,29 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
     return EvalOutcome(cfg.out, records, summary, len(records) - len(done), time.perf_counter() - t0, stopped)
 
 
-def _run_serial(plan: EvalPlan, jobs: list[Job], consume: Callable[[dict], None]) -> None:
+def _run_serial(plan: EvalPlan, jobs: list[Job], slots: int, consume: Callable[[dict], None]) -> None:
     if not jobs:
         return
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(plan.torch_threads)
-    runner = EpisodeRunner(plan)
+    runner = EpisodeRunner(plan, slots)
+    pending = list(jobs)
     try:
-        for job in jobs:
-            consume(runner.run(job))
+        runner.run_many(lambda idle: pending.pop(0) if pending else None, lambda job, result: consume(result))
     finally:
         runner.close()
         torch.set_num_threads(threads)
 
 
-def _run_parallel(plan: EvalPlan, jobs: list[Job], workers: int, consume: Callable[[dict], None]) -> None:
-    """``workers`` spawned processes (the collection's pool: a worker that dies is replaced and its episode rerun)
-    take the jobs in order, one at a time each; results are consumed as they come."""
+def _run_parallel(plan: EvalPlan, jobs: list[Job], workers: int, slots: int, consume: Callable[[dict], None]) -> None:
+    """``workers`` spawned processes (the collection's pool: a worker that dies is replaced and its episodes rerun)
+    take the jobs in order, ``slots`` at a time each; results are consumed as they come."""
     from dynagrasp_data.collect.workers import WorkerPool
 
     pending, remaining = list(jobs), len(jobs)
-    pool = WorkerPool(workers, eval_worker, (plan,), per_worker=1, name="eval")
+    pool = WorkerPool(workers, eval_worker, (plan, slots), per_worker=slots, name="eval")
     try:
         while remaining:
             while pending and pool.free_slots > 0:

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data.features import ACTION_DIM, CAMERAS, HISTORY, HORIZON
-from dynagrasp_data.policies import checkpoint_hash, frame_offsets, reads_history
+from dynagrasp_data.policies import checkpoint_hash, chunk_many, frame_offsets, reads_history
 
 DEFAULT_N_ACTION_STEPS = 5
 GRIPPER_MODES = ("hysteresis", "raw", "release")
@@ -250,8 +250,18 @@ def execute_gripper(chunk: np.ndarray, mode: str, gripper: float) -> np.ndarray:
     return chunk
 
 
+class RegenState:
+    """One episode's draws of DynaWM's flow noise: its generator, seeded from the episode's seed, and the noise of
+    ``sampling="episode"`` / ``"zero"`` (None for ``"fresh"``, drawn at every replan)."""
+
+    def __init__(self, generator, noise):
+        self.generator, self.noise = generator, noise
+
+
 class Regenerator:
-    """DynaWM at evaluation time: frozen, one torch generator seeded per episode for the flow's starting noise."""
+    """DynaWM at evaluation time: frozen, one torch generator seeded per episode for the flow's starting noise.
+    :meth:`regenerate_many` regenerates the chunks of several episodes in one forward pass, each with its own noise
+    (:class:`RegenState`), so an episode's draws do not depend on the others beside it."""
 
     def __init__(self, ref: DynaWMRef, device: str = "cpu"):
         import torch
@@ -262,30 +272,50 @@ class Regenerator:
         self.model = DynaWM.from_pretrained(ref.path, device=device).eval().requires_grad_(False)
         self.needs_images = ref.vision
         self.device = device
-        self.generator = torch.Generator(device=device)
         self._torch = torch
+        self._state: RegenState | None = None  # reset / regenerate: one episode at a time
 
-    def reset(self, seed: int) -> None:
-        self.generator.manual_seed(int(seed))
+    def new_state(self, seed: int) -> RegenState:
+        """The flow-noise draws of the episode of ``seed``."""
+        torch = self._torch
+        generator = torch.Generator(device=self.device)
+        generator.manual_seed(int(seed))
         cfg = self.model.config
         shape = (1, cfg.horizon, cfg.action_dim)
-        self.noise = None  # "fresh": drawn by generate at every replan
+        noise = None  # "fresh": drawn at every replan
         if self.ref.sampling == "episode":
-            self.noise = self._torch.randn(shape, generator=self.generator, device=self.device)
+            noise = torch.randn(shape, generator=generator, device=self.device)
         elif self.ref.sampling == "zero":
-            self.noise = self._torch.zeros(shape, device=self.device)
+            noise = torch.zeros(shape, device=self.device)
+        return RegenState(generator, noise)
+
+    def reset(self, seed: int) -> None:
+        self._state = self.new_state(seed)
 
     def regenerate(self, base_chunk: np.ndarray, video: np.ndarray | None, state: np.ndarray) -> np.ndarray:
-        """(1, H, 7) base chunk, (1, K, L, 3, H, W) uint8 video (None without vision), (9,) state -> (1, H, 7)."""
+        """(1, H, 7) base chunk, (1, K, L, 3, H, W) uint8 video (None without vision), (9,) state -> (1, H, 7), for
+        the episode of the last :meth:`reset`."""
+        return self.regenerate_many([self._state], base_chunk, video, np.asarray(state, np.float32)[None])
+
+    def regenerate_many(self, states: list[RegenState], base_chunks: np.ndarray, videos: np.ndarray | None,
+                        robot: np.ndarray) -> np.ndarray:
+        """(B, H, 7) base chunks, (B, K, L, 3, H, W) uint8 videos (None without vision), (B, 9) states -> (B, H, 7),
+        episode ``i`` starting from its own noise (``states[i]``)."""
         torch = self._torch
+        cfg = self.model.config
+        if self.model.variant.start == "base":
+            noise = None  # base-start variants draw nothing
+        else:
+            noise = torch.cat([s.noise if s.noise is not None else
+                               torch.randn((1, cfg.horizon, cfg.action_dim), generator=s.generator, device=self.device)
+                               for s in states])
         with torch.inference_mode():
             out = self.model.generate(
-                torch.from_numpy(np.asarray(base_chunk, np.float32)).to(self.device),
-                torch.from_numpy(video).to(self.device) if video is not None and self.needs_images else None,
-                torch.from_numpy(np.asarray(state, np.float32))[None].to(self.device),
+                torch.from_numpy(np.asarray(base_chunks, np.float32)).to(self.device),
+                torch.from_numpy(videos).to(self.device) if videos is not None and self.needs_images else None,
+                torch.from_numpy(np.asarray(robot, np.float32)).to(self.device),
                 steps=self.ref.flow_steps,
-                generator=self.generator,
-                noise=self.noise,
+                noise=noise,
             )
         return out.cpu().numpy().astype(np.float32)
 
@@ -324,102 +354,195 @@ def hold(gripper: float) -> np.ndarray:
 def next_plan(env, obs: dict, info: dict, base, cfg: LoopConfig, gripper: float,
               regenerator: Regenerator | None = None, history: FrameHistory | None = None
               ) -> tuple[list[np.ndarray], float, float | None]:
-    """The actions to execute from observation ``obs`` until the next replan: K holds (``gripper``, the last gripper
-    command) then the first M actions of the base chunk, regenerated by DynaWM when ``regenerator`` is given (its
-    gripper a decision unless the checkpoint's setting is ``raw``; without DynaWM the base's gripper is a decision
-    where ``cfg.base_gripper`` says so; with ``wait_history``, the base's chunk until ``history`` is full). Returns them
-    with the base's and DynaWM's seconds (None where DynaWM did not run)."""
+    """For a loop that steps itself (recovery collection): the actions to execute from observation ``obs`` until
+    the next replan, as :class:`Episode` plans them for one episode (``regenerator`` reset for this episode). Returns
+    them with the base's and DynaWM's seconds (None where DynaWM did not run)."""
     t0 = time.perf_counter()
     chunk = base.chunk(env, obs, info)  # (1, H, 7)
     base_s, dynawm_s = time.perf_counter() - t0, None
     if regenerator is not None:
         t0 = time.perf_counter()
-        if regenerator.ref.wait_history and not (history is not None and history.full):
-            chunk = np.array(chunk, np.float32)  # the base's chunk, its own array left as it returned it
-        else:
-            video = history.video() if history is not None else None
-            chunk = regenerator.regenerate(chunk, video, obs["agent_pos"])  # (1, H, 7)
-            dynawm_s = 0.0
-        chunk = execute_gripper(chunk, regenerator.ref.gripper, gripper)
-        if dynawm_s is not None:
+        if not (regenerator.ref.wait_history and not (history is not None and history.full)):
+            chunk = regenerator.regenerate(chunk, history.video() if history is not None else None, obs["agent_pos"])
             dynawm_s = time.perf_counter() - t0
+        chunk = execute_gripper(np.array(chunk, np.float32), regenerator.ref.gripper, gripper)
     else:
         chunk = execute_gripper(chunk, cfg.base_gripper, gripper)
     plan = [hold(gripper)] * cfg.latency_steps + [np.asarray(a, np.float32) for a in chunk[0, : cfg.n_action_steps]]
     return plan, base_s, dynawm_s
 
 
+class Episode:
+    """One closed-loop episode of ``base`` (a :class:`~dynagrasp_data.policies.BasePolicy`), regenerated by DynaWM
+    when ``regenerator`` is given, advanced one control step at a time: :func:`plan_chunks` gives it its next
+    plan when :attr:`replans`, :meth:`step` executes one action of it. Several episodes step in lockstep
+    (:func:`run_lockstep`), each with its own env and policy fork; one episode alone is :func:`run_episode`.
+    ``env.render_images`` must be on where the base, DynaWM or ``on_frame`` (called with every observation and
+    info, the first included) reads pixels."""
+
+    def __init__(self, env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerator: Regenerator | None = None,
+                 on_frame: Callable[[dict, dict], None] | None = None):
+        self.t_start = time.perf_counter()
+        self.env, self.base, self.seed, self.cfg, self.regenerator, self.on_frame = \
+            env, base, int(seed), cfg, regenerator, on_frame
+        self.obs, self.info = env.reset(seed=seed)
+        base.reset(env, seed)
+        self.observes = reads_history(base)
+        if self.observes:
+            base.observe(0, self.obs)
+        self.history = self.regen_state = None
+        if regenerator is not None:
+            self.regen_state = regenerator.new_state(seed)
+            if regenerator.needs_images:
+                self.history = FrameHistory(cfg.history, regenerator.ref.frame_stride)
+                self.history.reset(self.obs)
+        if on_frame is not None:
+            on_frame(self.obs, self.info)
+        target = env.spec_task.targets[0]
+        self.speed = float(self.info["episode"].objects[target].speed)
+        self.executed: list[np.ndarray] = []
+        self.base_s: list[float] = []
+        self.dynawm_s: list[float] = []
+        self.gripper = 0.0
+        self.done = False
+        self.plan: list[np.ndarray] = []
+        self.k = self.n_chunk = 0
+        self.observe_s = 0.0  # the base's seconds on observations since its last chunk (counted in its next)
+        # when only the base reads pixels (no DynaWM history, no video), the three views are rendered only for the
+        # observations a chunk is planned from (and those the base reads besides): rendering (most of a control step
+        # on CPU) does not touch the physics, so the episode is the same step for step
+        self.sparse = env.render_images and self.history is None and on_frame is None
+        self.wanted = planned_frames(frame_offsets(base), cfg.latency_steps + cfg.n_action_steps,
+                                     tuple(getattr(base, "fixed_frames", ())))
+
+    @property
+    def replans(self) -> bool:
+        return not self.done and self.k >= len(self.plan)
+
+    @property
+    def waits(self) -> bool:
+        """Whether DynaWM lets the base's chunk run now (``wait_history`` and a history not yet real)."""
+        r = self.regenerator
+        return r is not None and r.ref.wait_history and not (self.history is not None and self.history.full)
+
+    def take(self, chunk: np.ndarray, base_s: float, dynawm_s: float | None) -> None:
+        """The chunk (H, 7) this episode executes from now (DynaWM's where it ran): K holds (the last gripper
+        command) then its first M actions, its gripper executed as this arm executes it."""
+        mode = self.regenerator.ref.gripper if self.regenerator is not None else self.cfg.base_gripper
+        chunk = execute_gripper(np.asarray(chunk, np.float32)[None], mode, self.gripper)
+        self.plan = [hold(self.gripper)] * self.cfg.latency_steps + \
+            [np.asarray(a, np.float32) for a in chunk[0, : self.cfg.n_action_steps]]
+        self.k = self.n_chunk = 0
+        self.base_s.append(base_s + self.observe_s)
+        self.observe_s = 0.0
+        if dynawm_s is not None:
+            self.dynawm_s.append(dynawm_s)
+
+    def step(self) -> None:
+        """Execute the next action of the plan."""
+        env, a = self.env, self.plan[self.k]
+        if self.sparse:
+            env.render_images = self.wanted(env.steps + 1)  # a chunk is planned from (or reads) this observation
+        self.obs, _, terminated, truncated, self.info = env.step(a)
+        if self.observes and self.wanted(env.steps) and (env.render_images or not self.base.needs_images):
+            t0 = time.perf_counter()  # only the observations a chunk reads: the same in both arms
+            self.base.observe(env.steps, self.obs)
+            self.observe_s += time.perf_counter() - t0
+        self.executed.append(a)
+        self.gripper = float(np.clip(a[6], 0.0, 1.0))
+        self.n_chunk += self.k >= self.cfg.latency_steps
+        self.k += 1
+        if self.history is not None:
+            self.history.push(self.obs)
+        if self.on_frame is not None:
+            self.on_frame(self.obs, self.info)
+        self.done = bool(terminated or truncated)
+        if self.done or self.k >= len(self.plan):
+            self.base.advance(self.n_chunk)
+
+    def close(self) -> None:
+        if self.sparse:
+            self.env.render_images = True
+
+    def result(self) -> EpisodeResult:
+        self.close()
+        return EpisodeResult(
+            task=self.env.spec_task.name,
+            family=self.env.spec_task.family,
+            seed=self.seed,
+            success=bool(self.info["success"]),
+            steps=int(self.env.steps),
+            target_speed=self.speed,
+            chunks=len(self.base_s),
+            base_ms=1e3 * float(np.mean(self.base_s)),
+            dynawm_ms=1e3 * float(np.mean(self.dynawm_s)) if self.dynawm_s else None,
+            dynawm_chunks=len(self.dynawm_s),
+            wall_s=time.perf_counter() - self.t_start,
+            instruction=self.info["instruction"],
+            actions=np.stack(self.executed),
+        )
+
+
+def plan_chunks(episodes: list[Episode]) -> None:
+    """The next plan of every episode in ``episodes`` (all replanning now, their bases forks of one policy): the
+    base policy once for all of them, then DynaWM once for those of its arm whose turn it is. A batched call's
+    seconds are shared equally among its episodes."""
+    t0 = time.perf_counter()
+    chunks = chunk_many([e.base for e in episodes], [e.env for e in episodes], [e.obs for e in episodes],
+                        [e.info for e in episodes])  # (B, H, 7)
+    base_s = (time.perf_counter() - t0) / len(episodes)
+    dyn_s: dict[int, float] = {}
+    regen = [i for i, e in enumerate(episodes) if e.regenerator is not None and not e.waits]
+    if regen:
+        t0 = time.perf_counter()
+        r = episodes[regen[0]].regenerator
+        videos = [episodes[i].history.video() for i in regen] if r.needs_images else None
+        out = r.regenerate_many([episodes[i].regen_state for i in regen], chunks[regen],
+                                np.concatenate(videos) if videos else None,
+                                np.stack([np.asarray(episodes[i].obs["agent_pos"], np.float32) for i in regen]))
+        chunks = np.array(chunks, np.float32)  # the base's array left as it returned it
+        chunks[regen] = out
+        share = (time.perf_counter() - t0) / len(regen)
+        dyn_s = {i: share for i in regen}
+    for i, e in enumerate(episodes):
+        e.take(chunks[i], base_s, dyn_s.get(i))
+
+
+def run_lockstep(next_episode: Callable[[bool], Episode | None], slots: int,
+                 done: Callable[[Episode, EpisodeResult], None]) -> None:
+    """Up to ``slots`` episodes in lockstep: every control step the episodes that replan get their plans in one batch
+    (:func:`plan_chunks`) and each executes one action; ``done(episode, result)`` as each ends. A free slot asks
+    ``next_episode(idle)`` for the next episode: None means none now, and the end once ``idle`` (no episode running).
+    An episode's actions do not depend on the others beside it (each has its own env, policy fork and generators), up
+    to the floating point of a batched forward pass."""
+    running: list[Episode] = []
+    try:
+        while True:
+            while len(running) < slots:
+                ep = next_episode(not running)
+                if ep is None:
+                    break
+                running.append(ep)
+            if not running:
+                return
+            need = [e for e in running if e.replans]
+            if need:
+                plan_chunks(need)
+            for e in running:
+                e.step()
+            for e in [e for e in running if e.done]:
+                running.remove(e)
+                done(e, e.result())
+    finally:
+        for e in running:
+            e.close()
+
+
 def run_episode(env, base, seed: int, cfg: LoopConfig = LoopConfig(), regenerator: Regenerator | None = None,
                 on_frame: Callable[[dict, dict], None] | None = None) -> EpisodeResult:
-    """One closed-loop episode of ``base`` (a :class:`~dynagrasp_data.policies.BasePolicy`), regenerated by DynaWM
-    when ``regenerator`` is given. ``env.render_images`` must be on where the base, DynaWM or ``on_frame`` (called
-    with every observation and info, the first included) reads pixels."""
-    t_start = time.perf_counter()
-    obs, info = env.reset(seed=seed)
-    base.reset(env, seed)
-    observes = reads_history(base)
-    if observes:
-        base.observe(0, obs)
-    history = None
-    if regenerator is not None:
-        regenerator.reset(seed)
-        if regenerator.needs_images:
-            history = FrameHistory(cfg.history, regenerator.ref.frame_stride)
-            history.reset(obs)
-    if on_frame is not None:
-        on_frame(obs, info)
-    target = env.spec_task.targets[0]
-    speed = float(info["episode"].objects[target].speed)
-    executed: list[np.ndarray] = []
-    base_s, dynawm_s = [], []
-    gripper = 0.0
-    done = False
-    # when only the base reads pixels (no DynaWM history, no video), the three views are rendered only for the
-    # observations a chunk is planned from (and those a base with a history reads back): rendering (most of a
-    # control step on CPU) does not touch the physics, so the episode is the same step for step
-    sparse = env.render_images and history is None and on_frame is None
-    wanted = planned_frames(frame_offsets(base), cfg.latency_steps + cfg.n_action_steps,
-                            tuple(getattr(base, "fixed_frames", ())))
-    try:
-        while not done:
-            plan, b_s, d_s = next_plan(env, obs, info, base, cfg, gripper, regenerator, history)
-            base_s.append(b_s)
-            if d_s is not None:
-                dynawm_s.append(d_s)
-            n_chunk = 0
-            for k, a in enumerate(plan):
-                a = np.asarray(a, np.float32)
-                if sparse:
-                    env.render_images = wanted(env.steps + 1)  # a chunk is planned from (or reads) this observation
-                obs, _, terminated, truncated, info = env.step(a)
-                if observes and (env.render_images or not base.needs_images):
-                    base.observe(env.steps, obs)
-                executed.append(a)
-                gripper = float(np.clip(a[6], 0.0, 1.0))
-                n_chunk += k >= cfg.latency_steps
-                if history is not None:
-                    history.push(obs)
-                if on_frame is not None:
-                    on_frame(obs, info)
-                if terminated or truncated:
-                    done = True
-                    break
-            base.advance(n_chunk)
-    finally:
-        if sparse:
-            env.render_images = True
-    return EpisodeResult(
-        task=env.spec_task.name,
-        family=env.spec_task.family,
-        seed=int(seed),
-        success=bool(info["success"]),
-        steps=int(env.steps),
-        target_speed=speed,
-        chunks=len(base_s),
-        base_ms=1e3 * float(np.mean(base_s)),
-        dynawm_ms=1e3 * float(np.mean(dynawm_s)) if dynawm_s else None,
-        dynawm_chunks=len(dynawm_s),
-        wall_s=time.perf_counter() - t_start,
-        instruction=info["instruction"],
-        actions=np.stack(executed),
-    )
+    """One closed-loop episode of ``base``, regenerated by DynaWM when ``regenerator`` is given (:class:`Episode`;
+    the same code as episodes run side by side, one slot)."""
+    out: list[EpisodeResult] = []
+    first = [Episode(env, base, seed, cfg, regenerator, on_frame)]
+    run_lockstep(lambda idle: first.pop() if first else None, 1, lambda e, r: out.append(r))
+    return out[0]

@@ -111,6 +111,24 @@ class PolicySpec:
 POLICIES: Registry[PolicySpec] = Registry("base policy")
 
 
+def fork_policy(policy):
+    """A policy for another episode run beside ``policy``'s: the same frozen weights, its own episode state
+    (``policy.fork()`` where the policy defines it; a shallow copy otherwise, for policies whose ``reset`` replaces
+    every per-episode attribute)."""
+    import copy
+
+    return policy.fork() if hasattr(policy, "fork") else copy.copy(policy)
+
+
+def chunk_many(policies: list, envs: list, obss: list[dict], infos: list[dict]) -> np.ndarray:
+    """(B, H, 7): the chunk of every episode that replans now, ``policies`` being forks of one policy (one per
+    episode): one batched call where the policy's class has ``chunk_many``, else one ``chunk`` per episode."""
+    batched = getattr(type(policies[0]), "chunk_many", None)
+    if batched is not None:
+        return np.asarray(batched(policies, envs, obss, infos), np.float32)
+    return np.concatenate([p.chunk(e, o, i) for p, e, o, i in zip(policies, envs, obss, infos, strict=True)])
+
+
 def frame_offsets(policy) -> tuple[int, ...]:
     """The control-step offsets (oldest first) of the observations ``policy``'s chunk reads; (0,) for the current
     observation alone (every policy without ``frame_offsets``)."""

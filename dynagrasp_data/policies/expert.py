@@ -72,6 +72,10 @@ class ExpertPolicy:
     def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> ExpertPolicy:
         return cls()
 
+    def fork(self) -> ExpertPolicy:
+        """Another episode's expert, beside this one's (its own env, planner and snapshot)."""
+        return type(self)(self.horizon)
+
     def reset(self, env, seed: int) -> None:
         from dynagrasp_data.collect.experts import make_expert
 

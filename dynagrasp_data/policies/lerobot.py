@@ -24,6 +24,8 @@ diffusion  ``diffusion`` (from scratch) -                      4-5 / 0.5   (trai
 
 from __future__ import annotations
 
+import contextlib
+import copy
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -128,7 +130,10 @@ class LeRobotPolicy:
 
     Sampling policies (Diffusion, the flow-matching VLAs) draw their noise from torch's global generator: caching
     seeds it per batch (the batch's first row), evaluation per episode (``reset``), so a chunk is a function of
-    (checkpoint, frame, seed).
+    (checkpoint, frame, seed). In evaluation each episode keeps its own generator state (restored around its draws),
+    so episodes run side by side (:meth:`chunk_many`, one policy :meth:`fork` per episode) draw what each would draw
+    alone. :meth:`chunk_many` runs one forward pass for all of them where the type's noise can be handed in
+    (:data:`BATCHED_NOISE`: Diffusion with DDIM, SmolVLA) or it draws none (ACT), else one pass per episode.
 
     A checkpoint with an observation history (``n_obs_steps`` > 1: ``dynagrasp_diffusion``'s frames ``obs_stride``
     steps apart, or lerobot Diffusion's consecutive ones) reads the frames at ``frame_offsets``: caching stacks them
@@ -143,6 +148,8 @@ class LeRobotPolicy:
 
     #: lerobot types whose offline ``predict_action_chunk`` takes a stacked history (B, T, ...)
     HISTORY_TYPES = ("diffusion", "dynagrasp_diffusion")
+    #: lerobot types whose inference draws no random numbers: any batch of episodes is one forward pass
+    DETERMINISTIC = ("act",)
 
     def __init__(self, path: str | Path, device: str = "cpu", horizon: int = HORIZON):
         import torch
@@ -166,6 +173,7 @@ class LeRobotPolicy:
         self.needs_images = bool(cfg.image_features)
         self.reads_target = cfg.env_state_feature is not None
         self._env = None  # evaluation: the episode's env (a policy that reads the target's state reads it there)
+        self._rng = None  # evaluation: the episode's state of torch's global generator (set by reset)
         self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
         self.policy.eval()
         self.policy.requires_grad_(False)
@@ -179,11 +187,13 @@ class LeRobotPolicy:
         return cls(ref.path, device=device)
 
     # ------------------------------------------------------------------------------------------- one batch
-    def chunk_batch(self, batch: dict, seed: int | None = None) -> np.ndarray:
+    def chunk_batch(self, batch: dict, seed: int | None = None, noise=None) -> np.ndarray:
         """(B, H, 7) float32 chunks for a lerobot batch; raises ChunkShapeError on a wrong shape or NaN.
-        ``seed`` (if given) seeds torch's global generator first."""
+        ``seed`` (if given) seeds torch's global generator first; ``noise`` (B, *:meth:`noise_shape`) is where the
+        sampling starts (types of :data:`BATCHED_NOISE` only)."""
         if seed is not None:
             self._torch.manual_seed(seed)
+        kwargs = {} if noise is None else {"noise": noise}
         with self._torch.inference_mode():
             self.policy.reset()
             b = self.pre(dict(batch))
@@ -191,15 +201,58 @@ class LeRobotPolicy:
                 # lerobot's offline predict_action_chunk adds the observation-step axis to the images, not to the
                 # state it then reads n_obs_steps from: (B, 9) -> (B, 1, 9)
                 b["observation.state"] = b["observation.state"].unsqueeze(1)
-            actions = self.policy.predict_action_chunk(b)
+            actions = self.policy.predict_action_chunk(b, **kwargs)
             actions = self.post(actions)
         return check_chunk(actions, self.horizon, f"{self.type} policy at {self.path}")
 
     # ------------------------------------------------------------------------------------------- evaluation
+    def fork(self) -> LeRobotPolicy:
+        """Another episode's policy on the same frozen weights: its own history, env and generator state."""
+        other = copy.copy(self)
+        other._frames, other._env, other._rng = {}, None, None
+        return other
+
     def reset(self, env, seed: int) -> None:
         self._torch.manual_seed(seed)
+        self._rng = self._torch.get_rng_state()  # the episode's generator state (restored around its draws)
         self._frames = {}
         self._env = env
+
+    @contextlib.contextmanager
+    def _episode_rng(self):
+        """Torch's global generator in this episode's state while inside; the state it left is kept for the next."""
+        if self._rng is None:
+            yield
+            return
+        outer = self._torch.get_rng_state()
+        self._torch.set_rng_state(self._rng)
+        try:
+            yield
+        finally:
+            self._rng = self._torch.get_rng_state()
+            self._torch.set_rng_state(outer)
+
+    def noise_shape(self) -> tuple[int, int] | None:
+        """(steps, dims) of the noise one chunk's sampling starts from where it can be handed in (:data:`BATCHED_NOISE`),
+        else None."""
+        shape = BATCHED_NOISE.get(self.type)
+        if shape is None or (self.type in self.HISTORY_TYPES and self.config.noise_scheduler_type != "DDIM"):
+            return None  # DDPM also draws at every denoising step, from the global generator
+        return shape(self.config)
+
+    def _live_batch(self, env, obs: dict, info: dict) -> dict:
+        """The lerobot batch (batch size 1) of the live observation, with this episode's history where it reads one."""
+        if self.frame_offsets == (0,):
+            obs = with_target(obs, env) if self.reads_target else obs
+            return lerobot_batch(obs, info["instruction"], self.needs_images)
+        t = int(env.steps)
+        self.observe(t, obs)
+        want = history_frames(t, self.frame_offsets)
+        missing = [s for s in want if s not in self._frames]
+        if missing:
+            raise RuntimeError(f"{self.type} policy at {self.path} reads the observations of steps {want}; steps "
+                               f"{missing} were not observed (the loop must render them and call observe)")
+        return lerobot_batch([self._frames[s] for s in want], info["instruction"], self.needs_images)
 
     def observe(self, step: int, obs: dict) -> None:
         """A rendered observation at control step ``step`` (the reset's is 0); only the frames a later chunk reads
@@ -209,17 +262,36 @@ class LeRobotPolicy:
             del self._frames[s]
 
     def chunk(self, env, obs: dict, info: dict) -> np.ndarray:
-        if self.frame_offsets == (0,):
-            obs = with_target(obs, env) if self.reads_target else obs
-            return self.chunk_batch(lerobot_batch(obs, info["instruction"], self.needs_images))
-        t = int(env.steps)
-        self.observe(t, obs)
-        want = history_frames(t, self.frame_offsets)
-        missing = [s for s in want if s not in self._frames]
-        if missing:
-            raise RuntimeError(f"{self.type} policy at {self.path} reads the observations of steps {want}; steps "
-                               f"{missing} were not observed (the loop must render them and call observe)")
-        return self.chunk_batch(lerobot_batch([self._frames[s] for s in want], info["instruction"], self.needs_images))
+        return self.chunk_many([self], [env], [obs], [info])
+
+    @staticmethod
+    def chunk_many(policies: list[LeRobotPolicy], envs: list, obss: list[dict], infos: list[dict]) -> np.ndarray:
+        """(B, H, 7): the chunk of each episode (``policies`` forks of one checkpoint, one per episode), in one
+        forward pass where the noise can be handed in or none is drawn, else one pass per episode; each episode's
+        noise comes from its own generator state either way."""
+        torch = policies[0]._torch
+        batches = [p._live_batch(e, o, i) for p, e, o, i in zip(policies, envs, obss, infos, strict=True)]
+        first = policies[0]
+        shape = first.noise_shape()
+        if len(policies) > 1 and shape is None and first.type not in first.DETERMINISTIC:
+            out = []
+            for p, b in zip(policies, batches, strict=True):
+                with p._episode_rng():
+                    out.append(p.chunk_batch(b))
+            return np.concatenate(out)
+        noise = None
+        if shape is not None:
+            draws = []
+            for p in policies:
+                with p._episode_rng():
+                    draws.append(torch.randn((1, *shape)))
+            noise = torch.cat(draws).to(first.config.device)
+        batch = {k: torch.cat([b[k] for b in batches]) for k in batches[0] if k != "task"}
+        batch["task"] = [t for b in batches for t in b["task"]]
+        if noise is None:
+            with first._episode_rng():  # deterministic types draw nothing; one episode's state, should one draw
+                return first.chunk_batch(batch)
+        return first.chunk_batch(batch, noise=noise)
 
     def advance(self, n: int) -> None:
         pass
@@ -273,6 +345,16 @@ def iter_shard_chunks(refs: list[DatasetRef], store, shards: list[int], offsets:
             n = spans[k][1] - spans[k][0]
             yield shards[k], done[:n]
             pending, have, k = [done[n:]], have - n, k + 1
+
+
+#: lerobot type -> (steps, dims) of the noise its sampling starts from, for types whose ``predict_action_chunk`` takes
+#: it (``noise=``): Diffusion's (horizon, action dims) (with DDIM, which draws nothing else), SmolVLA's (chunk size,
+#: padded action dims). pi0, pi0.5 and X-VLA draw inside; they run one forward pass per episode.
+BATCHED_NOISE: dict[str, Callable] = {
+    "diffusion": lambda c: (c.horizon, c.output_features["action"].shape[0]),
+    "dynagrasp_diffusion": lambda c: (c.horizon, c.output_features["action"].shape[0]),
+    "smolvla": lambda c: (c.chunk_size, c.max_action_dim),
+}
 
 
 # ---------------------------------------------------------------------------------------------- the registry

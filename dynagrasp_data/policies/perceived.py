@@ -38,6 +38,7 @@ like any other.
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -205,19 +206,28 @@ class PerceivedStateBase:
     def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> PerceivedStateBase:
         return cls(ref.path, device=device)
 
-    def chunks(self, positions: np.ndarray, states: np.ndarray, tasks: list[str], seed: int | None = None) -> np.ndarray:
-        """(B, 3, 4) perceived positions and (B, 3, 9) states at t - 2 lag, t - lag, t -> (B, H, 7) chunks."""
+    def chunks(self, positions: np.ndarray, states: np.ndarray, tasks: list[str], seed: int | None = None,
+               noise=None) -> np.ndarray:
+        """(B, 3, 4) perceived positions and (B, 3, 9) states at t - 2 lag, t - lag, t -> (B, H, 7) chunks
+        (``seed`` / ``noise``: as :meth:`LeRobotPolicy.chunk_batch`)."""
         lag = self.perception.lag
         target = np.stack([task_state(positions[:, 1], positions[:, 0], lag),
                            task_state(positions[:, 2], positions[:, 1], lag)], axis=1)  # (B, 2, 6)
         batch = {OBS_STATE: torch.from_numpy(np.ascontiguousarray(states[:, 1:], np.float32)),  # (B, 2, 9)
                  OBS_TARGET: torch.from_numpy(target), "task": list(tasks)}
-        chunk = self.policy.chunk_batch(batch, seed=seed)  # (B, H, 7)
+        chunk = self.policy.chunk_batch(batch, seed=seed, noise=noise)  # (B, H, 7)
         if self.gripper == "binary":
             chunk[..., GRIPPER] = (chunk[..., GRIPPER] >= 0.5).astype(chunk.dtype)
         return chunk
 
     # ------------------------------------------------------------------------------------------- evaluation
+    def fork(self) -> PerceivedStateBase:
+        """Another episode's base on the same frozen parts: its own observations and generator state."""
+        other = copy.copy(self)
+        other.policy = self.policy.fork()
+        other._pos, other._state, other._early = {}, {}, []
+        return other
+
     def reset(self, env, seed: int) -> None:
         self.policy.reset(env, seed)  # seeds the sampler's noise from the episode's seed
         self._pos, self._state, self._early = {}, {}, []
@@ -234,7 +244,9 @@ class PerceivedStateBase:
         for s in [s for s in self._pos if s < step + self.frame_offsets[0]]:
             del self._pos[s], self._state[s]
 
-    def chunk(self, env, obs: dict, info: dict) -> np.ndarray:
+    def _inputs(self, env, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+        """(3, 4) perceived positions (the basket held where the checkpoint says) and (3, 9) states at t - 2 lag,
+        t - lag and t."""
         t = int(env.steps)
         self.observe(t, obs)
         want = history_frames(t, self.frame_offsets)
@@ -242,14 +254,36 @@ class PerceivedStateBase:
         if missing:
             raise RuntimeError(f"perceived policy at {self.path} reads the observations of steps {want}; steps "
                                f"{missing} were not observed (the loop must render them and call observe)")
-        pos = np.stack([self._pos[s] for s in want])[None]  # (1, 3, 4)
+        pos = np.stack([self._pos[s] for s in want])  # (3, 4)
         if self.basket == "held":
             if not self._early:
                 raise RuntimeError(f"perceived policy at {self.path} holds the basket perceived at steps "
                                    f"{BASKET_HOLD_FRAMES}, but none was observed (the loop must observe step 0)")
-            pos[..., 2:] = np.median(np.stack(self._early), axis=0)  # (2,) over the observations so far
-        states = np.stack([self._state[s] for s in want])[None]  # (1, 3, 9)
-        return self.chunks(pos, states, [info["instruction"]])
+            pos[:, 2:] = np.median(np.stack(self._early), axis=0)  # (2,) over the observations so far
+        return pos, np.stack([self._state[s] for s in want])
+
+    def chunk(self, env, obs: dict, info: dict) -> np.ndarray:
+        return self.chunk_many([self], [env], [obs], [info])
+
+    @staticmethod
+    def chunk_many(bases: list[PerceivedStateBase], envs: list, obss: list[dict], infos: list[dict]) -> np.ndarray:
+        """(B, H, 7): each episode's chunk (``bases`` forks of one checkpoint), the state policy run once for all
+        with each episode's noise from its own generator state (as :meth:`LeRobotPolicy.chunk_many`)."""
+        pos, states = zip(*(b._inputs(e, o) for b, e, o in zip(bases, envs, obss, strict=True)), strict=True)
+        first = bases[0]
+        shape = first.policy.noise_shape()
+        if shape is None:  # a sampler that draws inside: one episode at a time
+            out = []
+            for b, p, s, i in zip(bases, pos, states, infos, strict=True):
+                with b.policy._episode_rng():
+                    out.append(b.chunks(p[None], s[None], [i["instruction"]]))
+            return np.concatenate(out)
+        draws = []
+        for b in bases:
+            with b.policy._episode_rng():
+                draws.append(torch.randn((1, *shape)))
+        return first.chunks(np.stack(pos), np.stack(states), [i["instruction"] for i in infos],
+                            noise=torch.cat(draws).to(first.policy.config.device))
 
     def advance(self, n: int) -> None:
         pass

@@ -302,3 +302,26 @@ def test_one_results_directory_holds_one_split(tmp_path):
     with pytest.raises(ResultsMismatchError, match="split: there 'val', now 'dev'"):
         run_eval(EvalConfig(**kw))
     assert [r["split"] for r in records(tmp_path / "r")] == ["val"]
+
+
+@pytest.mark.parametrize("vla", ["reactive", "expert", "random"])
+def test_episodes_in_lockstep_give_the_serial_records(tmp_path, vla):
+    """E episodes stepped side by side in one process (and in two worker processes) give the records of the
+    serial loop, field for field but the timings, for the bases that run no network."""
+    kw = dict(vla=vla, tasks=["base-1", "speed-2"], episodes=3, max_steps=70)
+    serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
+    assert len({r["steps"] for r in serial.records}) > 1 or vla != "reactive"  # the episodes end at different steps
+    for e, workers in ((4, 1), (3, 2)):
+        vec = run_eval(EvalConfig(**kw, envs_per_worker=e, workers=workers, out=tmp_path / f"e{e}w{workers}"))
+        assert [comparable(r) for r in vec.records] == [comparable(r) for r in serial.records]
+
+
+def test_lockstep_with_dynawm_and_latency_gives_the_serial_records_in_both_arms(tmp_path, tiny_dynawm):
+    kw = dict(vla="reactive", tasks=["base-2", "speed-1"], episodes=3, max_steps=40, dynawm=tiny_dynawm,
+              also_base=True, latency_steps=2)
+    serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
+    vec = run_eval(EvalConfig(**kw, envs_per_worker=5, out=tmp_path / "vec"))
+    assert [comparable(r) for r in vec.records] == [comparable(r) for r in serial.records]
+    assert {r["arm"] for r in vec.records} == {"base", "dynawm"}
+    with pytest.raises(ValueError, match="--envs-per-worker must be >= 1"):
+        EvalConfig(**kw, envs_per_worker=0)

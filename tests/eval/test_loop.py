@@ -143,13 +143,13 @@ def test_wait_history_runs_the_base_chunks_until_the_history_is_real(env_cache, 
 
     def spied(wait):
         regen = Regenerator(DynaWMRef.resolve(tiny, gripper="raw", wait_history=wait))
-        calls, real = [], regen.regenerate
+        calls, real = [], regen.regenerate_many
 
-        def regenerate(chunk, video, state):
-            calls.append((env.steps, video))
-            return real(chunk, video, state)
+        def regenerate_many(states, chunks, videos, robot):
+            calls.append((env.steps, videos))
+            return real(states, chunks, videos, robot)
 
-        regen.regenerate = regenerate
+        regen.regenerate_many = regenerate_many
         return run_episode(env, ReactivePolicy(0.0), SEED, LoopConfig(n_action_steps=2), regen), calls
 
     waited, calls = spied(True)
@@ -398,7 +398,8 @@ def test_a_base_on_the_target_state_reads_it_at_the_frames_of_its_history_and_re
         seen.append(np.concatenate([target, info["baskets"][goal]["pos"][:2]]).astype(np.float32))
 
     chunk_batch = base.chunk_batch
-    monkeypatch.setattr(base, "chunk_batch", lambda b, seed=None: fed.append(b[OBS_TARGET][0].numpy()) or chunk_batch(b))
+    monkeypatch.setattr(base, "chunk_batch",
+                        lambda b, seed=None, **kw: fed.append(b[OBS_TARGET][0].numpy()) or chunk_batch(b, **kw))
     monkeypatch.setattr(type(env), "render_camera", lambda self, cam: pytest.fail("rendered a view"))
     out = run_episode(env, base, SEED, LoopConfig(n_action_steps=4), on_frame=follow)
     assert out.chunks == len(fed) == 6 and out.steps == 23

@@ -33,7 +33,7 @@ def test_the_cached_chunk_is_the_one_the_evaluation_computes_from_the_views_it_w
     assert isinstance(policy, PerceivedStateBase) and policy.needs_images and policy.frame_offsets == (-8, -4, 0)
     fed = []
     chunk_batch = policy.policy.chunk_batch
-    policy.policy.chunk_batch = lambda b, seed=None: fed.append(b) or chunk_batch(b, seed)
+    policy.policy.chunk_batch = lambda b, seed=None, **kw: fed.append(b) or chunk_batch(b, seed, **kw)
     [(shard, cached)] = policy.cache_shards(dataset_refs(tiny_root, ["speed-1"]), _OneRowStore(25), [0],
                                             batch_size=1, num_workers=0, on_rows=lambda n: None)
     assert shard == 0 and cached.shape == (1, 10, 7)
@@ -133,7 +133,7 @@ def test_a_held_basket_checkpoint_feeds_the_early_median_in_caching_and_evaluati
     assert policy.basket == "held" and BASKET_HOLD_FRAMES == (0, 5, 10, 15, 20)
     fed = []
     chunk_batch = policy.policy.chunk_batch
-    policy.policy.chunk_batch = lambda b, seed=None: fed.append(b) or chunk_batch(b, seed)
+    policy.policy.chunk_batch = lambda b, seed=None, **kw: fed.append(b) or chunk_batch(b, seed, **kw)
     [(_, cached)] = policy.cache_shards(dataset_refs(tiny_root, ["speed-1"]), _OneRowStore(28), [0],
                                         batch_size=2, num_workers=0, on_rows=lambda n: None)
 
