@@ -167,7 +167,7 @@ def main() -> None:
     for name in args.bases.split(","):
         path = recipe_perceived(tmp / "perceived") if name == "perceived" else None
         bases[name] = resolve_policy(name, "coarse", policy_path=path).build()
-    for name, base in bases.items():  # warm-up: renderer contexts, torch kernels
+    for base in bases.values():  # warm-up: renderer contexts, torch kernels
         run_loop(envs, base, regen, episodes[:2], 2, loop, timers)
 
     runs: dict[tuple[str, int], list[dict]] = {}
