@@ -16,7 +16,6 @@ finalises it after a barrier.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -72,15 +71,9 @@ class CacheConfig:
 
 # ---------------------------------------------------------------------------------------------- the job
 def _dist() -> tuple[int, int, Callable[[], None]]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    if world == 1:
-        return 0, 1, lambda: None
-    import torch.distributed as dist
+    from dynagrasp_data.distributed import ranks
 
-    if not dist.is_initialized():
-        dist.init_process_group("gloo")
-    return rank, world, dist.barrier
+    return ranks()
 
 
 def resolve(cfg: CacheConfig) -> PolicyRef:

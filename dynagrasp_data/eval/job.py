@@ -225,7 +225,13 @@ class EvalPlan:
 
 def prepare_eval(cfg: EvalConfig) -> EvalPlan:
     """Resolve the base checkpoint and DynaWM (``MissingCheckpointError`` / ``MissingDynaWMError`` / ``ValueError``
-    saying what is wrong) without loading weights."""
+    saying what is wrong) without loading weights; under a launcher, check that every rank gets a unit."""
+    from dynagrasp_data.distributed import world_size
+
+    units = len(cfg.tasks) * cfg.episodes
+    if world_size() > units:
+        raise ValueError(f"{world_size()} ranks for {units} (task, seed) units: every rank needs one; launch at most "
+                         f"{units} (--nproc-per-node x --nnodes) or evaluate more episodes")
     base = resolve_policy(cfg.vla, cfg.ckpt, cfg.policy_path, cfg.checkpoint_root)
     dynawm = DynaWMRef.resolve(cfg.dynawm, cfg.flow_steps, cfg.sampling, cfg.gripper,
                                                         cfg.wait_history) if cfg.dynawm is not None else None
@@ -460,6 +466,19 @@ def _identity(setting: dict, seed_start: int | None = None) -> dict:
     return out
 
 
+def _check_results(cfg: EvalConfig, plan: EvalPlan) -> None:
+    """:class:`ResultsMismatchError` where ``out`` holds another setting's results (and ``overwrite`` is off); reads
+    only."""
+    cfg_file = cfg.out / "config.json"
+    if cfg.overwrite or not cfg_file.is_file():
+        return
+    old = json.loads(cfg_file.read_text())
+    diff = setting_diff(_identity(old["setting"], old.get("seed_start")), _identity(plan.setting()))
+    if diff:
+        raise ResultsMismatchError(f"{cfg.out} holds results of another setting ({', '.join(diff)}); pass --overwrite "
+                                   "or another --out")
+
+
 def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
     """Create ``out`` or check that it holds this setting's results; returns the records already there."""
     out = cfg.out
@@ -468,6 +487,7 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
         for name in ("config.json", "episodes.jsonl", "summary.json"):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "videos", ignore_errors=True)
+        shutil.rmtree(out / PARTS, ignore_errors=True)
     if cfg_file.is_file():
         old = json.loads(cfg_file.read_text())
         there, now = _identity(old["setting"], old.get("seed_start")), _identity(plan.setting())
@@ -496,12 +516,13 @@ def _open_results(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
     return _read_records(out / "episodes.jsonl")
 
 
-def _add_machine(cfg_file: Path) -> None:
+def _add_machine(cfg_file: Path, part: bool = False) -> None:
     """List this machine in ``config.json``'s ``machines`` (once) before it runs episodes there: a row resumed on
-    another CPU or torch holds episodes of both (their floating point may differ; :func:`~dynagrasp_data.devices.machine`)."""
+    another CPU or torch holds episodes of both (their floating point may differ; :func:`~dynagrasp_data.devices.machine`).
+    ``part``: a rank's own file beside its part (merged into ``config.json`` at the end)."""
     from dynagrasp_data.devices import machine
 
-    config = json.loads(cfg_file.read_text())
+    config = json.loads(cfg_file.read_text()) if not part or cfg_file.is_file() else {}
     here = machine()
     if here not in config.setdefault("machines", []):
         config["machines"].append(here)
@@ -546,35 +567,88 @@ def _summary(plan: EvalPlan, records: list[dict], config: dict) -> dict:
     return summary
 
 
+PARTS = "parts"  # out/parts/rank-<r>.jsonl: the episodes of rank r of a sharded run, merged at its end
+#: the record fields that must agree with the setting for a part's episode to be merged (the rest vary per episode)
+PART_KEYS = ("split", "vla", "ckpt", "policy_hash", "latency_steps", "n_action_steps", "max_steps")
+
+
+def unit_of(job: Job) -> tuple[str, int]:
+    """The unit a sharded run hands out: one (task, seed), both arms together."""
+    return job.task, job.seed
+
+
+def _part_records(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
+    """The episodes in the parts of a sharded run not yet merged; a part's episode of another setting is refused."""
+    want = {"split": plan.split, "vla": plan.base.vla, "ckpt": plan.base.ckpt, "policy_hash": plan.base.hash,
+            "latency_steps": plan.loop.latency_steps, "n_action_steps": plan.loop.n_action_steps,
+            "max_steps": plan.max_steps}
+    out = []
+    for part in sorted((cfg.out / PARTS).glob("rank-*.jsonl")):
+        for r in _read_records(part):
+            diff = setting_diff({k: r.get(k) for k in PART_KEYS}, want)
+            if r.get("arm") == "dynawm" and plan.dynawm is not None and r.get("dynawm_hash") != plan.dynawm.hash:
+                diff.append(f"dynawm_hash: there {r.get('dynawm_hash')!r}, now {plan.dynawm.hash!r}")
+            if diff:
+                raise ResultsMismatchError(f"{part} holds episodes of another setting ({', '.join(diff)}); remove "
+                                           f"{cfg.out / PARTS} or pass --overwrite")
+            out.append(r)
+    return out
+
+
 def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | None = None) -> EvalOutcome:
     """Run (or resume) the evaluation ``cfg`` describes; ``plan`` from :func:`prepare_eval` (made if None).
 
-    ``on_event`` gets the job's progress (:mod:`dynagrasp_data.progress`; units are episodes of all arms): ``start``
-    also carries ``tasks``, ``arms``, ``episodes`` (per task and arm), ``vla``, ``ckpt``, ``latency_steps``,
-    ``n_action_steps`` and ``records`` (the episodes a resumed run found); each finished episode is an
-    ``{"event": "episode", "record": {...}}`` (the line written to ``episodes.jsonl``) before its ``advance``."""
+    Under a launcher (``torchrun``: :mod:`dynagrasp_data.distributed`) each rank runs the (task, seed) units with
+    ``unit % world == rank`` and writes them to ``parts/rank-<rank>.jsonl``; every rank checks the setting before any
+    writes, rank 0 opens the results directory, and once all are done rank 0 merges the parts into
+    ``episodes.jsonl`` and ``summary.json``, which then equal a one-process run's (timings aside). A killed rank's
+    part is kept: the same command resumes it (with any world size).
+
+    ``on_event`` gets the job's progress (:mod:`dynagrasp_data.progress`; units are episodes of all arms; rank 0's
+    share under a launcher): ``start`` also carries ``tasks``, ``arms``, ``episodes`` (per task and arm), ``vla``,
+    ``ckpt``, ``latency_steps``, ``n_action_steps`` and ``records`` (the episodes a resumed run found); each finished
+    episode is an ``{"event": "episode", "record": {...}}`` (the line written) before its ``advance``."""
+    from dynagrasp_data.distributed import ranks
+
     t0 = time.perf_counter()
     plan = plan or prepare_eval(cfg)
+    all_jobs = jobs_for(cfg)
+    units = list(dict.fromkeys(unit_of(j) for j in all_jobs))
+    rank, world, barrier = ranks()
     entry = None
     if plan.split == "test":  # before anything is written: a refused run leaves no trace
         from dynagrasp_data.eval.ledger import check_test_run, record_test_run
 
         entry = check_test_run(_identity(plan.setting()), cfg.out, cfg.retest)
-    done = _open_results(cfg, plan)
-    if entry is not None:
-        record_test_run(entry, cfg.out)
-    have = {(r["arm"], r["task"], r["seed"]) for r in done}
-    jobs = [j for j in jobs_for(cfg) if (j.arm, j.task, j.seed) not in have]
-    if jobs:
-        _add_machine(cfg.out / "config.json")
+    if world > 1:
+        _check_results(cfg, plan)  # every rank, before any writes: a refusal stops them all alike
+    if rank == 0:
+        _open_results(cfg, plan)
+        if entry is not None:
+            record_test_run(entry, cfg.out)
+    barrier()
     results_file = cfg.out / "episodes.jsonl"
+    done = _read_records(results_file)
+    if world > 1:
+        done += _part_records(cfg, plan)
+    have = {(r["arm"], r["task"], r["seed"]) for r in done}
+    mine = {u for i, u in enumerate(units) if i % world == rank}
+    jobs = [j for j in all_jobs if (j.arm, j.task, j.seed) not in have and unit_of(j) in mine]
+    if jobs and world == 1:
+        _add_machine(cfg.out / "config.json")
+    out_file = results_file
+    if world > 1:
+        (cfg.out / PARTS).mkdir(exist_ok=True)
+        out_file = cfg.out / PARTS / f"rank-{rank}.jsonl"
+        if jobs:
+            _add_machine(cfg.out / PARTS / f"rank-{rank}.json", part=True)
     records = list(done)
     stopped = False
-    n_all = len(jobs_for(cfg))
-    report = Reporter("eval", on_event, n_all, n_all - len(jobs), tasks=list(cfg.tasks), arms=list(cfg.arms),
-                      episodes=cfg.episodes, vla=cfg.vla, ckpt=cfg.ckpt, latency_steps=cfg.latency_steps,
-                      n_action_steps=cfg.n_action_steps, records=list(done))
-    with results_file.open("a") as fh, report:
+    n_all = len(all_jobs)
+    report = Reporter("eval", on_event if rank == 0 else None, n_all, n_all - len(jobs), tasks=list(cfg.tasks),
+                      arms=list(cfg.arms), episodes=cfg.episodes, vla=cfg.vla, ckpt=cfg.ckpt,
+                      latency_steps=cfg.latency_steps, n_action_steps=cfg.n_action_steps, records=list(done))
+    with out_file.open("a") as fh, report:
 
         def consume(res: dict) -> None:
             fh.write(json.dumps(res["record"]) + "\n")
@@ -590,18 +664,55 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
                 _run_parallel(plan, jobs, min(cfg.workers, len(jobs)), cfg.envs_per_worker, consume)
         except KeyboardInterrupt:
             stopped = True
+    barrier()
+    if world > 1:
+        if rank == 0:
+            records = _merge_parts(cfg, plan)
+        barrier()
+        records = _read_records(results_file)
+        done_n = len(records)
+        return EvalOutcome(cfg.out, records, json.loads((cfg.out / "summary.json").read_text()),
+                           done_n - len(done), time.perf_counter() - t0, stopped)
+    return _finish(cfg, plan, records, len(done), t0, stopped)
+
+
+def _finish(cfg: EvalConfig, plan: EvalPlan, records: list[dict], before: int, t0: float, stopped: bool) -> EvalOutcome:
+    """Write ``episodes.jsonl`` in job order and ``summary.json`` over ``records``."""
+    results_file = cfg.out / "episodes.jsonl"
     order = {(j.arm, j.task, j.seed): j.index for j in jobs_for(cfg)}
     records.sort(key=lambda r: (order.get((r["arm"], r["task"], r["seed"]), len(order)), r["task"], r["seed"], r["arm"]))
     tmp = results_file.with_suffix(".jsonl.tmp")
     tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
     tmp.replace(results_file)
     config = json.loads((cfg.out / "config.json").read_text())
-    if len(records) > len(done):  # the results changed: stamp when
+    if len(records) > before:  # the results changed: stamp when
         config["updated"] = _now()
         write_json(cfg.out / "config.json", config)
     summary = _summary(plan, records, config)
     write_json(cfg.out / "summary.json", summary)
-    return EvalOutcome(cfg.out, records, summary, len(records) - len(done), time.perf_counter() - t0, stopped)
+    return EvalOutcome(cfg.out, records, summary, len(records) - before, time.perf_counter() - t0, stopped)
+
+
+def _merge_parts(cfg: EvalConfig, plan: EvalPlan) -> list[dict]:
+    """Rank 0, once every rank is done: the parts' episodes and machines into the results directory, the parts
+    removed (records written first, so a kill in between loses nothing: the parts are read again)."""
+    done = _read_records(cfg.out / "episodes.jsonl")
+    seen = {(r["arm"], r["task"], r["seed"]) for r in done}
+    records = list(done)
+    for r in _part_records(cfg, plan):
+        if (r["arm"], r["task"], r["seed"]) not in seen:
+            seen.add((r["arm"], r["task"], r["seed"]))
+            records.append(r)
+    config_file = cfg.out / "config.json"
+    config = json.loads(config_file.read_text())
+    for part in sorted((cfg.out / PARTS).glob("rank-*.json")):
+        for m in json.loads(part.read_text()).get("machines", []):
+            if m not in config.setdefault("machines", []):
+                config["machines"].append(m)
+    write_json(config_file, config)
+    _finish(cfg, plan, records, len(done), time.perf_counter(), False)
+    shutil.rmtree(cfg.out / PARTS, ignore_errors=True)
+    return records
 
 
 def _run_serial(plan: EvalPlan, jobs: list[Job], slots: int, consume: Callable[[dict], None]) -> None:

@@ -325,3 +325,63 @@ def test_lockstep_with_dynawm_and_latency_gives_the_serial_records_in_both_arms(
     assert {r["arm"] for r in vec.records} == {"base", "dynawm"}
     with pytest.raises(ValueError, match="--envs-per-worker must be >= 1"):
         EvalConfig(**kw, envs_per_worker=0)
+
+
+def _torchrun(args, nproc=2, env=None):
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}", "--master-addr=127.0.0.1",
+           f"--master-port={port}", "-m", "cli.main", "eval", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[2],
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+
+
+@pytest.mark.slow
+def test_a_torchrun_sharded_eval_merges_to_the_one_process_records(tmp_path, tiny_dynawm):
+    """Two ranks take disjoint (task, seed) units and write their parts; rank 0 merges them into the episodes and
+    summary a one-process run writes (timings aside). A killed run resumes its parts; more ranks than units and a
+    part of another setting are refused, exit 2."""
+    args = ["--vla", "reactive", "--task", "base-1,speed-2", "--episodes", "2", "--max-steps", "30",
+            "--dynawm", str(tiny_dynawm), "--also-base"]
+    one = run_eval(EvalConfig(vla="reactive", tasks=["base-1", "speed-2"], episodes=2, max_steps=30, dynawm=tiny_dynawm,
+                              also_base=True, out=tmp_path / "one"))
+    r = _torchrun([*args, "--out", str(tmp_path / "two")])
+    assert r.returncode == 0, r.stderr[-3000:]
+    two = records(tmp_path / "two")
+    assert [comparable(x) for x in two] == [comparable(x) for x in one.records]
+    s1, s2 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
+    assert s2["arms"]["dynawm"]["overall"] == s1["arms"]["dynawm"]["overall"] and s2["comparison"] == s1["comparison"]
+    assert not (tmp_path / "two" / "parts").exists()
+    # a part left by a killed run: its episodes are kept, the rest run, the merge equals the one-process run
+    (tmp_path / "three" / "parts").mkdir(parents=True)
+    r = _torchrun([*args, "--out", str(tmp_path / "three"), "--episodes", "1"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    kept = records(tmp_path / "three")
+    (tmp_path / "three" / "parts").mkdir()
+    (tmp_path / "three" / "parts" / "rank-1.jsonl").write_text(json.dumps(two[-1]) + "\n")
+    r = _torchrun([*args, "--out", str(tmp_path / "three")])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert [comparable(x) for x in records(tmp_path / "three")] == [comparable(x) for x in one.records]
+    assert kept and not (tmp_path / "three" / "parts").exists()
+    # refusals
+    r = _torchrun([*args, "--episodes", "1", "--task", "base-1", "--out", str(tmp_path / "few")], nproc=2)
+    assert r.returncode != 0 and "2 ranks for 1 (task, seed) units" in r.stdout + r.stderr
+    assert not (tmp_path / "few").exists()
+    (tmp_path / "four" / "parts").mkdir(parents=True)
+    (tmp_path / "four" / "parts" / "rank-0.jsonl").write_text(json.dumps({**two[0], "latency_steps": 3}) + "\n")
+    r = _torchrun([*args, "--out", str(tmp_path / "four")])
+    assert r.returncode != 0 and "holds episodes of another setting (latency_steps" in r.stdout + r.stderr
+    assert "Traceback" not in r.stdout
+
+
+def test_more_ranks_than_units_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    monkeypatch.setenv("RANK", "0")
+    with pytest.raises(ValueError, match=r"3 ranks for 2 \(task, seed\) units"):
+        run_eval(EvalConfig(vla="reactive", tasks=["base-1"], episodes=2, max_steps=5, out=tmp_path / "o"))
+    assert not (tmp_path / "o").exists()
