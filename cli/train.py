@@ -32,6 +32,9 @@ def train(
                                      help="control steps between history frames (default: the size's, 1 = the paper)"),
     motion: str = typer.Option(None, "--motion", help="video input per frame: none (RGB, the paper) or diff (RGB and "
                                "the difference from the oldest history frame; from-scratch encoders; default: the size's)"),
+    video_weights: str = typer.Option(None, "--video-weights", help="the video encoder's starting weights: the "
+                                      "size's (default; paper: the pretrained V-JEPA 2 ViT-L hub id), random (the "
+                                      "architecture, random weights, no download), or a local V-JEPA 2 directory"),
     frames: Path = typer.Option(None, "--frames", help="frame cache (default frames-<S>px.zarr beside --cache, if "
                                                        "there; else frames are decoded from the videos)"),
     latency_steps: int = typer.Option(0, "--latency-steps", help="K of the closed loop to train for: targets start K "
@@ -85,7 +88,8 @@ def train(
         check_out(out)
     try:
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
-                          variant=variant, frame_stride=frame_stride, motion=motion, frames=frames,
+                          variant=variant, frame_stride=frame_stride, motion=motion, video_weights=video_weights,
+                          frames=frames,
                           frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay, ema=ema, takeover_skip=takeover_skip,
                           aux_target=aux_target, targets=targets,

@@ -287,11 +287,15 @@ SIZES.add("debug", DynaWMConfig(
 
 
 def make_config(size: str = "small", variant: str = DEFAULT_VARIANT, frame_stride: int | None = None,
-                motion: str | None = None, **overrides: Any) -> DynaWMConfig:
+                motion: str | None = None, video_weights: str | None = None, **overrides: Any) -> DynaWMConfig:
     """The ``size`` config with ``variant``, the video history's ``frame_stride`` and ``motion`` input (None: the
-    size's) and any top-level field overrides (validated)."""
+    size's), its video encoder's starting weights (``video_weights``: None, the size's; ``"random"``, its architecture
+    with random weights; else a local path or hub id of a V-JEPA 2 checkpoint of that architecture) and any top-level
+    field overrides (validated)."""
     cfg = SIZES.get(size)
     video = {k: v for k, v in (("frame_stride", frame_stride), ("motion", motion)) if v is not None}
+    if video_weights is not None:
+        video["pretrained"] = None if video_weights == "random" else str(video_weights)
     if video:
         overrides["video"] = dataclasses.replace(cfg.video, **video)
     return dataclasses.replace(cfg, variant=VARIANTS.get(variant).name, **overrides)

@@ -105,11 +105,12 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "steps) together with the demonstrated chunks (unpadded steps); state: the states; training episodes "
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
-RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0, "motion": "none", "aux_target": 0.0}
+RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0, "motion": "none", "aux_target": 0.0,
+                "video_weights": None}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "motion", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
-          "norm_eps", "init_from", "ema", "takeover_skip", "aux_target")
+          "norm_eps", "init_from", "ema", "takeover_skip", "aux_target", "video_weights")
 
 
 @dataclass
@@ -131,6 +132,10 @@ class TrainConfig:
     #: the video encoder's per-frame input: ``none`` (RGB, the paper) or ``diff`` (RGB and the difference from the
     #: oldest history frame; from-scratch encoders); None: the size's
     motion: str | None = None
+    #: the video encoder's starting weights: None, the size's (the paper size's pretrained V-JEPA 2 ViT-L, by hub id;
+    #: from scratch for the others); "random", the size's architecture with random weights (no download); or a
+    #: local path or hub id of a V-JEPA 2 checkpoint of that architecture
+    video_weights: str | None = None
     #: the frame cache (``dynagrasp cache-frames``); None: ``frames-<crop>px.zarr`` beside the chunk store when it
     #: exists, else frames are decoded from the videos
     frames: Path | None = None
@@ -270,7 +275,7 @@ class TrainConfig:
 
     def model_config(self) -> DynaWMConfig:
         return make_config(self.size, self.variant, frame_stride=self.frame_stride, motion=self.motion,
-                           norm_eps=self.norm_eps)
+                           norm_eps=self.norm_eps, video_weights=self.video_weights)
 
     def targets_path(self) -> Path:
         """The target-state store ``aux_target`` reads (see ``targets``)."""

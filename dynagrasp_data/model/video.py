@@ -23,6 +23,8 @@ learned view embedding, LayerNorm-ed and concatenated over views.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -41,6 +43,36 @@ _ARCH_FIELDS = {"hidden_size": "hidden_size", "num_hidden_layers": "num_layers",
                 "in_chans": "in_channels"}
 
 
+class MissingPretrainedError(FileNotFoundError):
+    """A pretrained V-JEPA 2 checkpoint that is neither a local directory nor to be had from the Hub."""
+
+
+def _offline() -> bool:
+    return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def pretrained_source(name: str) -> str:
+    """A local directory for the V-JEPA 2 checkpoint ``name`` (a path, or a hub id in the Hugging Face cache), or the
+    hub id itself where the Hub may be reached; :class:`MissingPretrainedError` at once, naming the ways out, where it
+    is offline (``HF_HUB_OFFLINE=1``) and the checkpoint is not in the cache."""
+    if Path(name).exists():
+        return name
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    try:
+        return snapshot_download(name, local_files_only=True)
+    except (LocalEntryNotFoundError, ValueError, OSError):
+        pass
+    if _offline():
+        raise MissingPretrainedError(
+            f"the video encoder's pretrained weights {name!r} are not in the Hugging Face cache and the Hub is offline "
+            f"(HF_HUB_OFFLINE=1): download them where the Hub is reachable (`huggingface-cli download {name}`), or "
+            "pass --video-weights <local directory> (a V-JEPA 2 checkpoint of this architecture) or --video-weights "
+            "random (the architecture with random weights)")
+    return name
+
+
 def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | None) -> tuple[nn.Module, Any]:
     """(the V-JEPA 2 encoder, its VJEPA2Config). transformers is imported only here."""
     from transformers import VJEPA2Config, VJEPA2Model
@@ -48,7 +80,14 @@ def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | N
     if backbone_config is not None:  # rebuilding a saved DynaWM: weights come from its own checkpoint
         model = VJEPA2Model(VJEPA2Config.from_dict(backbone_config))
     elif cfg.pretrained is not None:
-        model = VJEPA2Model.from_pretrained(cfg.pretrained)
+        try:
+            model = VJEPA2Model.from_pretrained(pretrained_source(cfg.pretrained))
+        except OSError as e:
+            if isinstance(e, MissingPretrainedError):
+                raise
+            raise MissingPretrainedError(f"the video encoder's pretrained weights {cfg.pretrained!r} could not be "
+                                         f"loaded ({str(e).splitlines()[0]}); pass --video-weights <local directory> "
+                                         "or --video-weights random (the architecture with random weights)") from None
     else:
         model = VJEPA2Model(VJEPA2Config(
             hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,

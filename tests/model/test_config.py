@@ -108,3 +108,24 @@ def test_frozen_backbone_is_not_trainable():
 
     counts = parameter_counts(DynaWM(frozen))
     assert counts["trainable"] == counts["total"] - counts["video_backbone"] > 0
+
+
+def test_the_paper_size_builds_with_random_video_weights_and_fails_at_once_offline(monkeypatch):
+    """``video_weights="random"`` keeps the paper size's ViT-L architecture and drops only the hub id; offline, the
+    pretrained default is refused at once (no download retries), naming the options."""
+    import dataclasses
+    import time
+
+    from dynagrasp_data.model import make_config
+    from dynagrasp_data.model.video import MissingPretrainedError, _build_backbone
+
+    paper, random = make_config("paper"), make_config("paper", video_weights="random")
+    assert paper.video.pretrained == "facebook/vjepa2-vitl-fpc64-256" and random.video.pretrained is None
+    assert dataclasses.replace(random.video, pretrained=paper.video.pretrained) == paper.video
+    assert make_config("paper", video_weights="/models/vjepa2").video.pretrained == "/models/vjepa2"
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HOME", "/nonexistent-hf-home")
+    t0 = time.perf_counter()
+    with pytest.raises(MissingPretrainedError, match=r"offline.*--video-weights random"):
+        _build_backbone(paper.video, None)
+    assert time.perf_counter() - t0 < 5
