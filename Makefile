@@ -18,6 +18,7 @@ demo: setup
 ## the ones this process may run on (nproc: cpusets and taskset count; OMP_NUM_THREADS, which nproc also obeys, not).
 TEST_JOBS ?= $(shell env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo auto)
 test: setup
+	$(VENV)/lint-imports --no-cache
 	$(VENV)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 test-fast: setup
@@ -25,6 +26,7 @@ test-fast: setup
 
 lint: setup
 	$(VENV)/ruff check .
+	$(VENV)/lint-imports --no-cache
 
 bench: setup
 	taskset -c 0 $(VENV)/python bench/bench_env.py

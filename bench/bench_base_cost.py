@@ -1,5 +1,5 @@
 """What a learned base costs on this CPU, per configuration: the evaluation's chunk (ms) and a training step (ms per
-sample), side by side, for the knobs ``finetune-base`` exposes (issue 18: the measured choice of a learned base).
+sample), side by side, for the knobs ``finetune-base`` exposes (the measured choice of a learned base).
 
 Each configuration is an *untrained* checkpoint of the shape ``finetune-base`` trains (random weights cost what
 trained ones do: the same layers, the same number of denoising steps), fed what ``dynagrasp eval`` feeds it: one live
@@ -7,7 +7,7 @@ observation of ``--task`` (three 256 px views, the 9-D state) through :meth:`LeR
 step is lerobot's own ``policy.forward`` (the loss ``lerobot-train`` minimises) and its backward pass on a batch of
 ``--batch`` copies of a dataset frame with a 16-step action target. Configurations alternate for ``--rounds`` rounds
 (load from other jobs hits all alike); each figure is the median over rounds, and the ratios are to the first
-configuration (session 10's Diffusion coarse/fine setting). One torch thread, as the evaluation workers run.
+configuration (the Diffusion coarse/fine setting). One torch thread, as the evaluation workers run.
 
     .venv/bin/python bench/bench_base_cost.py
 """

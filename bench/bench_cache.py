@@ -34,9 +34,9 @@ def main() -> None:
     a = p.parse_args()
 
     from dynagrasp_data.cache.job import CacheConfig, run_cache
-    from dynagrasp_data.cache.store import ChunkStore
     from dynagrasp_data.datasets import dataset_refs
     from dynagrasp_data.policies.lerobot import FrameSource, LeRobotPolicy
+    from dynagrasp_data.stores.chunks import ChunkStore
     from dynagrasp_data.testing.checkpoints import init_act_checkpoint
 
     work = Path(tempfile.mkdtemp(prefix="bench_cache_"))

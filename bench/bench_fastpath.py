@@ -39,7 +39,7 @@ from bench_train import TASKS, build, frames, peak_rss  # noqa: E402
 def frame_cache(root: Path, size: int) -> Path:
     """The frame cache of ``root``, kept away from the chunk store (``train`` would find it there and the video arm
     would read it too); the cache arm names it explicitly."""
-    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
+    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
 
     return run_cache_frames(FramesConfig(size=size, root=root, tasks=TASKS, out=root.parent / f"{root.name}-frames")).store
 

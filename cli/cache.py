@@ -106,8 +106,8 @@ def cache_chunks(
 ) -> None:
     """Run a frozen base policy once over every frame; cache its H=10 chunks in a Zarr store."""
     from dynagrasp_data.cache.job import CacheConfig, run_cache
-    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
     from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
+    from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
 
     check_out(out)
     try:
@@ -144,8 +144,8 @@ def cache_frames(
                                           "zstd: ~5x smaller, read through Zarr"),
 ) -> None:
     """Decode every frame's three views once, resized to the model's input size, into a Zarr frame cache."""
-    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
-    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
 
     check_out(out)
     try:
@@ -175,8 +175,8 @@ def cache_targets(
 ) -> None:
     """Replay every episode (physics only) and store the target's x, y, vx, vy at each frame: privileged labels
     for ``train --aux-target``; never an input of a policy."""
-    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
-    from dynagrasp_data.cache.targets import ReplayMismatchError, TargetsConfig, run_cache_targets
+    from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
+    from dynagrasp_data.stores.targets import ReplayMismatchError, TargetsConfig, run_cache_targets
 
     check_out(out)
     try:

@@ -81,8 +81,8 @@ def train(
 ) -> None:
     """Train DynaWM on one base policy's cached chunks and the demonstrations (resumable; multi-process with
     `torchrun --nproc-per-node N -m cli.main train ...`)."""
-    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
     from dynagrasp_data.model.train import TrainConfig, TrainJob, resolve_tasks
+    from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
 
     if out is not None:
         check_out(out)
@@ -100,7 +100,9 @@ def train(
                           stop_after=stop_after,
                           closed_loop_every=closed_loop_every, closed_loop_episodes=closed_loop_episodes,
                           closed_loop_latency=closed_loop_latency, closed_loop_workers=closed_loop_workers)
-        job = TrainJob(cfg)
+        from dynagrasp_data.eval.job import closed_loop_validation
+
+        job = TrainJob(cfg, closed_loop_validation if cfg.closed_loop_every else None)
     except (UnknownNameError, StoreMismatchError, StoreSchemaError, ValueError, FileNotFoundError, FileExistsError) as e:
         raise bad_input(str(e)) from None
     if not job.is_main:
@@ -159,11 +161,11 @@ def probe(
     """Linear probe: do DynaWM's visual tokens carry the target's position and velocity (vs the state alone)?"""
     import json
 
-    from dynagrasp_data.cache.store import StoreMismatchError, StoreSchemaError
     from dynagrasp_data.datasets import dataset_refs
-    from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
+    from dynagrasp_data.model.dynawm import MissingDynaWMError, find_dynawm_dir
     from dynagrasp_data.model.probe import FEATURES, TARGETS, collect, run_probe
     from dynagrasp_data.model.train import resolve_tasks
+    from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
 
     if every < 1:
         raise bad_input(f"--every must be >= 1, got {every}")

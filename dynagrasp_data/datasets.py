@@ -15,6 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
+from dynagrasp_data.problems import Problem, raise_if
+
 REPO_PREFIX = "dynagrasp"
 SIDECAR = "meta/dynagrasp.json"
 
@@ -56,11 +59,9 @@ def dataset_fingerprint(root: Path) -> str:
 
 
 def dataset_refs(root: Path, tasks: list[str]) -> list[DatasetRef]:
-    """The task datasets under ``root``, each checked first (:func:`dynagrasp_data.verify.check_dataset` without
-    opening the videos): a damaged one raises :class:`~dynagrasp_data.verify.DamagedError` naming the file."""
+    """The task datasets under ``root``, each checked first (:func:`check_dataset` without opening the videos): a
+    damaged one raises :class:`~dynagrasp_data.problems.DamagedError` naming the file."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    from dynagrasp_data.verify import check_dataset, raise_if
 
     refs = []
     for t in tasks:
@@ -77,11 +78,165 @@ def dataset_refs(root: Path, tasks: list[str]) -> list[DatasetRef]:
     return refs
 
 
+def read_sidecar(root: Path) -> dict[str, Any] | None:
+    """A dataset's sidecar record (``meta/dynagrasp.json``), None where it has none: the one sidecar reader."""
+    p = Path(root) / SIDECAR
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
 def sidecar(root: Path) -> dict[str, Any]:
-    """A dataset's sidecar record (``meta/dynagrasp.json``)."""
-    return json.loads((Path(root) / SIDECAR).read_text())
+    """A dataset's sidecar record (``meta/dynagrasp.json``); FileNotFoundError where it has none."""
+    side = read_sidecar(root)
+    if side is None:
+        raise FileNotFoundError(f"{Path(root) / SIDECAR} does not exist")
+    return side
 
 
 def episode_seeds(root: Path) -> list[int]:
     """The seed each episode of a dataset was collected from, in episode order."""
     return [int(e["seed"]) for e in sidecar(root)["episodes"]]
+
+
+# ---------------------------------------------------------------------------------------------- datasets
+def _recollect(ds: Path) -> str:
+    return (f"re-collect it: move {ds} away and run `dynagrasp collect --task {ds.name} --root {ds.parent}` "
+            "(the seeds are deterministic, so the same episodes come back)")
+
+
+def check_dataset(ds: str | Path, decode: bool = False, open_videos: bool = True) -> list[Problem]:
+    """A LeRobot v3 task dataset as ``dynagrasp collect`` writes it: ``meta/info.json`` (fps, counts), the episodes
+    table, every data file's parquet footer and row count, every video file present and non-empty (``open_videos``:
+    its header read and its frame count checked; ``decode``: the last frame of each episode decoded
+    too), and our sidecar's episode count. An empty dataset (no episode yet) is intact."""
+    import pyarrow.parquet as pq
+
+    ds = Path(ds)
+    fix = _recollect(ds)
+    info_path = ds / "meta" / "info.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except FileNotFoundError:
+        return [Problem(str(info_path), "missing (not a LeRobot dataset)", fix)]
+    except (OSError, ValueError) as e:
+        return [Problem(str(info_path), f"unreadable ({e})", fix)]
+    problems: list[Problem] = []
+    if info.get("fps") != FPS:
+        problems.append(Problem(str(info_path), f"fps is {info.get('fps')!r}, DynaGrasp-32 records at {FPS}",
+                                f"restore fps {FPS} in it, or {fix}"))
+    missing = [OBS_IMAGES[c] for c in CAMERAS if OBS_IMAGES[c] not in info.get("features", {})]
+    if missing:
+        problems.append(Problem(str(info_path), f"features {missing} missing", fix))
+    ep_files = sorted((ds / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not ep_files and info.get("total_episodes") == 0:
+        return problems
+    if not ep_files:
+        return problems + [Problem(str(ds / "meta" / "episodes"), "no episodes table", fix)]
+    tables = []
+    for f in ep_files:
+        try:
+            tables.append(pq.read_table(f))
+        except Exception as e:  # pyarrow raises several types for a damaged file
+            problems.append(Problem(str(f), f"unreadable parquet ({type(e).__name__}: {e})", fix))
+    if problems:
+        return problems
+    import pyarrow as pa
+
+    eps = pa.concat_tables(tables, promote_options="default").to_pydict()
+    n_eps, lengths = len(eps["episode_index"]), [int(x) for x in eps["length"]]
+    if n_eps != info.get("total_episodes") or sum(lengths) != info.get("total_frames"):
+        problems.append(Problem(str(info_path), f"says {info.get('total_episodes')} episodes / "
+                                f"{info.get('total_frames')} frames, the episodes table {n_eps} / {sum(lengths)}", fix))
+    # data files: footer readable, rows as the episodes table says
+    rows: dict[Path, int] = {}
+    for k in range(n_eps):
+        f = ds / info["data_path"].format(chunk_index=eps["data/chunk_index"][k], file_index=eps["data/file_index"][k])
+        rows[f] = rows.get(f, 0) + lengths[k]
+    for f, want in rows.items():
+        if not f.is_file():
+            problems.append(Problem(str(f), "missing", fix))
+            continue
+        try:
+            have = pq.ParquetFile(f).metadata.num_rows
+        except Exception as e:
+            problems.append(Problem(str(f), f"unreadable parquet ({type(e).__name__}: {e})", fix))
+            continue
+        if have != want:
+            problems.append(Problem(str(f), f"{have} rows, the episodes table says {want}", fix))
+    # videos: present, readable, long enough for their episodes
+    for c in CAMERAS:
+        key = OBS_IMAGES[c]
+        ends: dict[Path, list[float]] = {}
+        for k in range(n_eps):
+            f = ds / info["video_path"].format(video_key=key, chunk_index=eps[f"videos/{key}/chunk_index"][k],
+                                               file_index=eps[f"videos/{key}/file_index"][k])
+            ends.setdefault(f, []).append(float(eps[f"videos/{key}/to_timestamp"][k]))
+        for f, to in ends.items():
+            problems += _check_video(f, to, decode, fix, open_videos)
+    side = None
+    try:
+        side = read_sidecar(ds)
+    except (OSError, ValueError) as e:
+        problems.append(Problem(str(ds / "meta" / "dynagrasp.json"), f"unreadable ({e})", fix))
+    if side is not None and len(side.get("episodes", [])) != n_eps:
+        problems.append(Problem(str(ds / "meta" / "dynagrasp.json"), f"lists {len(side.get('episodes', []))} "
+                                f"episodes, the dataset has {n_eps}", fix))
+    return problems
+
+
+def _check_video(f: Path, to_timestamps: list[float], decode: bool, fix: str, open_it: bool) -> list[Problem]:
+    if not f.is_file():
+        return [Problem(str(f), "missing (lerobot would try to download it from the Hub)", fix)]
+    if f.stat().st_size == 0:
+        return [Problem(str(f), "empty", fix)]
+    broken = _mp4_structure(f)
+    if broken:
+        return [Problem(str(f), broken, fix)]
+    if not open_it and not decode:
+        return []
+    try:
+        from torchcodec.decoders import VideoDecoder
+
+        dec = VideoDecoder(str(f), seek_mode="exact" if decode else "approximate")
+        n, fps = dec.metadata.num_frames, dec.metadata.average_fps
+        need = max(round(t * fps) for t in to_timestamps)  # frames the last episode in the file needs
+        if n is None or n < need:
+            return [Problem(str(f), f"{n} frames, its episodes need {need} (truncated)", fix)]
+        if decode:
+            dec.get_frames_at(indices=sorted({max(0, round(t * fps) - 1) for t in to_timestamps}))
+    except Exception as e:  # torchcodec raises RuntimeError/ValueError for a damaged file
+        return [Problem(str(f), f"unreadable video ({type(e).__name__}: {str(e).splitlines()[0][:200]})", fix)]
+    return []
+
+
+def _mp4_structure(f: Path) -> str | None:
+    """What is wrong with the top-level box structure of the MP4 ``f`` (ISO/IEC 14496-12: boxes of a 32-bit size,
+    or 1 and a 64-bit size, then a 4-byte type; 0 = to the end of the file), or None. A truncated file ends inside a
+    box (usually ``mdat``, whose header still declares the full size); a file without ``moov`` has no index.
+    Reads a few bytes per box, not the media."""
+    import struct
+
+    size, types = f.stat().st_size, []
+    with open(f, "rb") as fh:
+        at = 0
+        while at < size:
+            fh.seek(at)
+            head = fh.read(16)
+            if len(head) < 8:
+                return f"truncated: {size - at} stray bytes at offset {at}"
+            n, kind = struct.unpack(">I4s", head[:8])
+            if n == 1:
+                if len(head) < 16:
+                    return f"truncated inside a box header at offset {at}"
+                n = struct.unpack(">Q", head[8:16])[0]
+            elif n == 0:
+                n = size - at
+            if n < 8:
+                return f"damaged: box {kind!r} at offset {at} declares {n} bytes"
+            if at + n > size:
+                return f"truncated: box {kind.decode(errors='replace')!r} at offset {at} declares {n} bytes, " \
+                       f"the file ends {at + n - size} bytes early"
+            types.append(kind)
+            at += n
+    if b"moov" not in types:
+        return "damaged: no 'moov' box (no index of the frames)"
+    return None

@@ -5,6 +5,7 @@ from __future__ import annotations
 FPS = 30
 HORIZON = 10  # H: actions per chunk (10 control steps at 30 Hz = 333 ms), the paper's
 HISTORY = 5  # L: frames per view in DynaWM's video clip, the paper's
+DEFAULT_N_ACTION_STEPS = 5  # M: chunk actions executed before the closed loop replans (why 5: eval/loop.py)
 IMAGE_SIZE = 256
 CAMERAS = ("front", "side", "wrist")
 

@@ -2,7 +2,7 @@
 
 A job takes ``on_event: Callable[[dict], None] | None`` and calls it with plain dicts whose ``"event"`` key names the
 kind. Every job (:func:`~dynagrasp_data.collect.runner.collect`, :func:`~dynagrasp_data.cache.job.run_cache`,
-:func:`~dynagrasp_data.cache.frames.run_cache_frames`, :meth:`~dynagrasp_data.model.train.TrainJob.run`,
+:func:`~dynagrasp_data.stores.frames.run_cache_frames`, :meth:`~dynagrasp_data.model.train.TrainJob.run`,
 :func:`~dynagrasp_data.eval.job.run_eval`) emits, in this order:
 
 - ``{"event": "start", "job": name, "total": N, "done": d, ...}`` once, before any work: ``total`` units of work

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Issue 18's learned, vision-only base on Base + Speed, end to end, stage by stage (docs/results.md, sessions 14-23):
+# The learned, vision-only Diffusion base on Base + Speed, end to end, stage by stage (docs/results.md):
 #   collect 50 demos per task -> finetune-base Diffusion at the CPU setting (64 px, U-Net 64/128/256, 2 observation
 #   steps 10 apart, DDIM 5, batch 16; the instruction as a bag of words) -> where it fails a placing task
 #   (scripts/diag_base_place.py, validation seeds) -> the base alone, 50 per task, gripper as a decision and raw ->
-#   its chunks cached -> DynaWM (the recipe of the DynaWM issue: size cpu, direct-start, 1,500 of 4,500 steps x 32)
+#   its chunks cached -> DynaWM (size cpu, direct-start, 1,500 of 4,500 steps x 32)
 #   -> base vs base + DynaWM at every latency (both arms with the decision) -> report -> the success curve (last: it
-#   informs, the issue's rows do not depend on it).
+#   informs, the reported rows do not depend on it).
 # Every stage resumes: run the script again after an interruption and it continues where it stopped (lerobot-train
 # from its last whole checkpoint, eval from its episodes.jsonl, cache-chunks from its last shard); a finished stage
 # costs seconds. The weights of every KEEP_EVERY-th fine-tune step are copied to $W/keep/$NAME/ (lerobot keeps only
@@ -21,7 +21,7 @@
 #   PRETRAIN_STEPS=0 (> 0: first pretrain the same setting, blind to the instruction, for that many steps on the
 #     other four families (objects, obstacle, amount, environment: 1,200 demos, none of Base + Speed) and start from
 #     it, as the paper's coarse and fine checkpoints share one pretrained model; sets INIT. Measured: collection 41
-#     min, lerobot's aggregate of the 24 datasets 10 min, ~1.05 s a step; session 20 started from step 3,000)
+#     min, lerobot's aggregate of the 24 datasets 10 min, ~1.05 s a step)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -96,9 +96,8 @@ if [ ! -s "$log" ]; then
   mv "$log.tmp" "$log"
 fi
 evalb() { dg eval --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" "$@"; }
-stage "the base alone, latency 0: gripper as a decision, then raw (the paper's base arm)"
-evalb --episodes "$EPISODES" --latency-steps 0 --base-gripper hysteresis --out "$res/$NAME-basegrip-K0"
-evalb --episodes "$EPISODES" --latency-steps 0 --out "$res/$NAME-K0"
+stage "the base alone, latency 0, raw (the paper's base arm)"
+evalb --episodes "$EPISODES" --latency-steps 0 --out "$W/results-base/$NAME-K0"  # beside the paired rows below
 
 stage "cache-chunks -> $W/caches-$NAME"
 dg cache-chunks --vla diffusion --ckpt "$CKPT" --checkpoints "$ckpts" --root "$W/data" --task "$TASKS" \
@@ -122,9 +121,10 @@ if [ ! -d "$run/checkpoints/step-0001500" ]; then
 fi
 for K in $LATENCIES; do
   stage "base + DynaWM vs the base, both with the gripper decision, latency $K"
-  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --out "$res/d$NAME-K$K"
-  [ "$K" = 0 ] || evalb --episodes "$EPISODES" --latency-steps "$K" --base-gripper hysteresis \
-    --out "$res/$NAME-basegrip-K$K"
+  # both arms in one run (--also-base); the DynaWM trained for K = 0 runs under every latency (--allow-loop-mismatch)
+  mismatch=(); [ "$K" = 0 ] || mismatch=(--allow-loop-mismatch)
+  evalb --episodes "$EPISODES" --latency-steps "$K" --dynawm "$run/checkpoints/step-0001500" --also-base \
+    --base-gripper hysteresis "${mismatch[@]}" --out "$res/d$NAME-K$K"
 done
 dg report --results "$res" --out "$W/report-$NAME"
 if [ "$CURVE" = 1 ]; then

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The measured protocol of docs/results.md (issue 6) for one frozen base policy, stage by stage:
+# The measured protocol of docs/results.md for one frozen base policy, stage by stage:
 #   collect demos -> [finetune-base, lerobot policies only] -> cache-chunks -> cache-frames -> train DynaWM (size
 #   cpu, variant residual, closed-loop validation on the validation seeds choosing checkpoints/best) -> eval both
 #   arms at every latency -> report.
@@ -66,8 +66,10 @@ $dg train --vla "$VLA" --ckpt "$CKPT" --root "$W/data" --task "$TASKS" --cache "
   --closed-loop-episodes 10 --num-workers 0 --out "$run" ${resume:+"$resume"}
 for K in $LATENCIES; do
   stage "eval $tag, both arms, $EPISODES episodes per task, latency $K"
+  # the DynaWM trained for K = 0 under every latency: --allow-loop-mismatch says so (and the results record it)
+  mismatch=(); [ "$K" = 0 ] || mismatch=(--allow-loop-mismatch)
   $dg eval --vla "$VLA" --ckpt "$CKPT" --checkpoints "$W/checkpoints" --dynawm "$run" --also-base --task "$TASKS" \
-    --episodes "$EPISODES" --latency-steps "$K" --workers "$WORKERS" --device "$DEVICE" \
+    --episodes "$EPISODES" --latency-steps "$K" --workers "$WORKERS" --device "$DEVICE" "${mismatch[@]}" \
     --out "$W/results/$tag-dynawm-K$K"
   $dg report --results "$W/results/$tag-dynawm-K$K" --out "$W/report-$tag-K$K"
 done

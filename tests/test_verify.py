@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from dynagrasp_data.cache.job import CacheConfig, run_cache
-from dynagrasp_data.cache.store import ChunkStore
 from dynagrasp_data.datasets import dataset_refs
+from dynagrasp_data.stores.chunks import ChunkStore
 from dynagrasp_data.verify import DamagedError, check_chunk_store, check_dataset, check_frame_store, check_path
 
 TASKS = ["base-2", "speed-1"]
@@ -34,7 +34,7 @@ def _shard_file(path, s):
 
 
 def test_undamaged_inputs_verify_clean(copy, tmp_path):
-    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
+    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
 
     store = _store(copy, tmp_path / "c").store
     frames = run_cache_frames(FramesConfig(size=16, root=copy, tasks=TASKS, out=tmp_path / "f")).store
@@ -122,7 +122,7 @@ def test_damaged_datasets_are_found_and_refused(copy, tmp_path, damage):
 
 @pytest.mark.parametrize("damage", ["deleted", "truncated"])
 def test_a_damaged_frame_cache_is_found(copy, tmp_path, damage):
-    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
+    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
 
     frames = run_cache_frames(FramesConfig(size=16, root=copy, tasks=TASKS, out=tmp_path / "f")).store
     f = next(p for p in (frames / "speed-1" / "frames").rglob("*") if p.is_file() and p.name != "zarr.json")

@@ -87,7 +87,7 @@ class FinetuneConfig:
     obs_stride: int | None = None
     #: condition the policy on the episode's instruction (its words, ``instruction_vocab`` of the policy's
     #: ``history_type``; Diffusion: ``dynagrasp_diffusion``): a multi-task policy that reads only images and state
-    #: cannot tell which basket an instruction asks for (docs/results.md, session 21)
+    #: cannot tell which basket an instruction asks for (docs/results.md)
     instruction: bool = False
     lr: float | None = None  # lerobot's peak learning rate (``--policy.optimizer_lr``; None: the policy's default)
     #: closed-loop success during training, by lerobot-train itself on DynaGrasp-32 (``--env.type=dynagrasp`` of the
@@ -407,7 +407,10 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         return model_dir
     spec = POLICIES.get(cfg.vla)
     if spec.trainer is not None:  # a policy dynagrasp trains itself (perceived)
-        return spec.trainer(cfg, dest, log)
+        import importlib
+
+        module, name = spec.trainer.split(":")
+        return getattr(importlib.import_module(module), name)(cfg, dest, log)
 
     tasks = cfg.tasks or select_tasks("all")
     refs = dataset_refs(cfg.root, tasks)

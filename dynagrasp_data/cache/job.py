@@ -5,7 +5,7 @@ The policy (:mod:`dynagrasp_data.policies`) makes the chunks itself, shard by sh
 deployed there (the three current images, the state, the instruction) through lerobot's own pre- and
 post-processors, in batches; the privileged ``reactive`` policy replays each recorded episode from its seed and plans
 from the simulator state at every frame. The first H = 10 actions of each chunk are written (see
-:mod:`dynagrasp_data.cache.store` for the layout).
+:mod:`dynagrasp_data.stores.chunks` for the layout).
 
 Once only: re-running with the same checkpoint and datasets finds a complete store with the same provenance and
 does nothing; a different checkpoint or dataset is refused unless ``overwrite``; a killed run resumes at the first
@@ -21,17 +21,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dynagrasp_data.cache.store import (
+from dynagrasp_data.datasets import dataset_refs
+from dynagrasp_data.features import HORIZON
+from dynagrasp_data.policies import PolicyRef, cacheable_spec, check_ckpt_kind, resolve_policy
+from dynagrasp_data.progress import OnEvent, Reporter
+from dynagrasp_data.stores.chunks import (
     ROWS_PER_CHUNK,
     ROWS_PER_SHARD,
     ChunkStore,
     StoreMismatchError,
     provenance_diff,
 )
-from dynagrasp_data.datasets import dataset_refs
-from dynagrasp_data.features import HORIZON
-from dynagrasp_data.policies import PolicyRef, cacheable_spec, check_ckpt_kind, resolve_policy
-from dynagrasp_data.progress import OnEvent, Reporter
 
 
 @dataclass

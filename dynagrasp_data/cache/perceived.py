@@ -1,4 +1,4 @@
-"""``dynagrasp finetune-base --vla perceived``: train both parts of the ``perceived`` base (issue 18).
+"""``dynagrasp finetune-base --vla perceived``: train both parts of the ``perceived`` base.
 
 :mod:`dynagrasp_data.policies.perceived` describes the base. Its two parts are trained here, one after the other,
 from the recorded datasets, without ``lerobot-train``: neither reads a decoded video at training time, so a loop over
@@ -9,8 +9,8 @@ arrays held in memory costs milliseconds a step where lerobot-train would decode
 2. **state policy**: lerobot's ``dynagrasp_diffusion`` class in the CPU setting of the learned base
    (:data:`STATE_POLICY`: U-Net 64/128/256, horizon 16, 2 observation steps ``lag`` apart, the instruction as a bag of
    words, DDIM 5) on the robot state plus the true task state (``observation.environment_state``; trained on the
-   finite-difference velocity the base computes at inference instead, :func:`finite_velocity`, it did worse on
-   validation: docs/results.md, session 28), with lerobot's
+   finite-difference velocity the base computes at inference instead, :func:`finite_velocity`, it does worse on
+   validation: docs/results.md), with lerobot's
    optimiser, schedule and processors, sampled as lerobot-train samples (every frame but each episode's last
    ``drop_n_last_frames``, shuffled per epoch, windows clamped to the episode, actions past its end padded). The step
    budget is the checkpoint kind's epochs (fine 4.5, coarse 0.5) of ``--batch-size``. The checkpoint keeps the
@@ -74,8 +74,8 @@ from dynagrasp_data.policies.perceived import (
 STATE_POLICY = {"horizon": 16, "n_action_steps": 10, "n_obs_steps": 2, "obs_stride": 10, "down_dims": (64, 128, 256),
                 "noise_scheduler_type": "DDIM"}
 #: the DDIM denoising steps a chunk is sampled with (``--inference-steps``): not a training setting, so it is written
-#: into the checkpoint as it is assembled. 20, not 5: on validation (160 paired episodes, the same weights) 24.38 %
-#: vs 21.25, at ~3x the cost a chunk (~250 ms with perception in closed loop; docs/results.md, session 32)
+#: into the checkpoint as it is assembled. 20, not 5: more successes on validation at ~3x the cost a chunk
+#: (docs/results.md)
 INFERENCE_STEPS = 20
 NUM_TRAIN_TIMESTEPS = 100  # lerobot Diffusion's default, which the state policy keeps: the most steps it can sample
 DROP = STATE_POLICY["horizon"] - STATE_POLICY["n_action_steps"] - STATE_POLICY["n_obs_steps"] + 1
@@ -83,18 +83,16 @@ STATE_SEED = 1000  # lerobot-train's default seed
 #: the exponential moving average of the state policy's weights that the checkpoint keeps (Diffusion Policy's, Chi et
 #: al. 2023; lerobot's port has none): decay 1 - (1 + step) ^ -power, at most max_decay
 EMA = {"power": 0.75, "max_decay": 0.9999}
-#: the perception net's setting; ``state_input`` False: views only (reading the robot state, it places a missed ball
-#: in the gripper; on validation a views-only net on session 29's state policy got 31.25 % vs 18.75, but the
-#: checkpoint this recipe makes from scratch got 18.75: docs/results.md, session 30)
+#: the perception net's setting; ``state_input`` False: views only (trained on demonstrations, where the ball is
+#: always at the closing gripper, a net that reads the robot state places a missed ball in the gripper)
 PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0,
               "state_input": False}
 #: the checkpoint's gripper output (``perception.json``'s ``gripper``): the demonstrations' commands are 0 or 1, so the
-#: chunks' are rounded at 0.5 ("raw" before session 30)
+#: chunks' are rounded at 0.5 (``"raw"``: as the state policy samples them)
 GRIPPER_OUTPUT = "binary"
 #: the basket the state policy reads (``perception.json``'s ``basket``, an inference field like the sampler's steps:
-#: not part of the training setting): "held", the median of the baskets perceived at steps 0-20 (per frame before
-#: session 38). On validation, with the eval's ``--base-gripper release``, the fine base went 39 -> 82 of 160 (44
-#: won, 1 lost; docs/results.md, session 38)
+#: not part of the training setting): "held", the median of the baskets perceived at steps 0, 5, ..., 20 (once the
+#: arm carries the target, the basket perceived per frame drifts or jumps to the other basket: docs/results.md)
 BASKET_INPUT = "held"
 FINE_PERCEPTION_EPOCHS = 8
 HELD_OUT = 5  # episodes per dataset the perception net does not train on (its reported error)
@@ -115,9 +113,9 @@ def load_table(refs: list[DatasetRef], targets: Path) -> dict:
     the episode's basket x, y), action (N, 7), instruction (N,), each frame's episode bounds start/end (N,)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from dynagrasp_data.cache.targets import TargetStore
     from dynagrasp_data.policies.lerobot import goal_basket_xy
     from dynagrasp_data.sim.env import make_env
+    from dynagrasp_data.stores.targets import TargetStore
 
     store = TargetStore.open(targets)
     state, target, action, text, start, end = [], [], [], [], [], []
@@ -305,7 +303,7 @@ def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out
     """Train the perception net ``epochs`` epochs on the cached views (resuming ``out/train_state.pt`` at its last
     epoch), its weights started from the ``init`` checkpoint's (standardised by this data, as the state policy is
     normalised); returns it and what the training record keeps of it (the held-out errors after every epoch)."""
-    from dynagrasp_data.cache.frames import FrameStore
+    from dynagrasp_data.stores.frames import FrameStore
 
     store = FrameStore.open(frames_store)
     size = store.size
@@ -446,9 +444,9 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
     """Train both parts of a ``perceived`` checkpoint into ``dest`` (a ``FinetuneConfig`` run, ``dest`` its
     ``checkpoints/perceived/<ckpt>/``, made and cleared by the caller); return its ``pretrained_model``."""
     from dynagrasp_data.cache.finetune import _content, instruction_vocab
-    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
-    from dynagrasp_data.cache.targets import TargetsConfig, run_cache_targets
     from dynagrasp_data.sim.tasks import select_tasks
+    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
+    from dynagrasp_data.stores.targets import TargetsConfig, run_cache_targets
 
     t0 = time.time()
     tasks = cfg.tasks or select_tasks("all")
@@ -473,7 +471,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         before = json.loads(setting_file.read_text())
         before.get("perception", {}).setdefault("state_input", True)  # runs from before the fields: they read the
         before.setdefault("gripper", "raw")  # state and output the raw gripper command
-        before.get("state_policy", {}).pop("num_inference_steps", None)  # sampling, kept in runs before session 32
+        before.get("state_policy", {}).pop("num_inference_steps", None)  # a sampling field, not a training one
         if before != json.loads(json.dumps(setting)):
             raise ValueError(f"{run} holds a run of another setting or other datasets; pass --overwrite to start over")
     run.mkdir(parents=True, exist_ok=True)

@@ -61,7 +61,7 @@ from typing import Any
 
 import numpy as np
 
-from dynagrasp_data.datasets import SIDECAR, repo_id
+from dynagrasp_data.datasets import SIDECAR, read_sidecar, repo_id
 from dynagrasp_data.features import ACTION, ACTION_NAMES, CAMERAS, FPS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_NAMES
 from dynagrasp_data.files import fsync_dir, write_json
 from dynagrasp_data.settings import setting_diff
@@ -226,11 +226,6 @@ def dir_size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def read_sidecar(ds_dir: Path) -> dict | None:
-    p = ds_dir / SIDECAR
-    return json.loads(p.read_text()) if p.is_file() else None
-
-
 def read_info(ds_dir: Path) -> dict | None:
     p = ds_dir / "meta/info.json"
     return json.loads(p.read_text()) if p.is_file() else None
@@ -369,7 +364,7 @@ class TaskStore:
                 f"{path}: meta/info.json counts {info['total_episodes']} episodes but {SIDECAR} records "
                 f"{len(sidecar['episodes'])}; the dataset was changed outside dynagrasp collect"
             )
-        from dynagrasp_data.verify import check_dataset
+        from dynagrasp_data.datasets import check_dataset
 
         damaged = check_dataset(path)  # appending to a damaged dataset would bury the damage under new episodes
         if damaged:

@@ -50,7 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from dynagrasp_data import __version__
-from dynagrasp_data.eval.loop import DEFAULT_N_ACTION_STEPS, DynaWMRef, Episode, LoopConfig, Regenerator, run_lockstep
+from dynagrasp_data.eval.loop import DynaWMRef, Episode, LoopConfig, Regenerator, run_lockstep
+from dynagrasp_data.features import DEFAULT_N_ACTION_STEPS
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
 from dynagrasp_data.progress import OnEvent, Reporter
@@ -755,10 +756,20 @@ def _run_parallel(plan: EvalPlan, jobs: list[Job], workers: int, slots: int, con
         pool.close()
 
 
+def closed_loop_validation(checkpoint: Path, *, vla: str, ckpt: str, tasks: list[str], episodes: int,
+                           policy_path: str | None, latency_steps: int, workers: int, out: Path) -> tuple[list[dict], float]:
+    """``train``'s closed-loop validation (:data:`dynagrasp_data.model.train.ClosedLoop`): both arms of the DynaWM
+    ``checkpoint`` on ``episodes`` validation seeds per task, into the results directory ``out`` (replaced)."""
+    outcome = run_eval(EvalConfig(vla=vla, ckpt=ckpt, tasks=tasks, episodes=episodes, policy_path=policy_path,
+                                  dynawm=checkpoint, also_base=True, latency_steps=latency_steps, workers=workers,
+                                  split="val", out=out, overwrite=True))
+    return outcome.records, outcome.seconds
+
+
 def comparable(record: dict) -> dict:
     """A record without its timings: what must be equal between two runs of the same seeds."""
     return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
 
 
 __all__ = ["EvalConfig", "EvalOutcome", "EvalPlan", "Job", "RECORD_FIELDS", "ResultsMismatchError",
-           "comparable", "prepare_eval", "run_eval"]
+           "closed_loop_validation", "comparable", "prepare_eval", "run_eval"]

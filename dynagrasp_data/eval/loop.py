@@ -20,7 +20,7 @@ Timeline, with latency ``K`` and ``M`` executed actions per chunk (H = 10 action
   ``"release"`` (either arm) is the decision plus: a chunk that starts closed and plans to open later within its H
   actions (a command at or below 0.4) opens from its first action. A chunk-predicting policy can defer its release
   at every replan when the opening sits past the M executed actions (measured on the ``perceived`` base: carried
-  over the basket, chunk after chunk closes for 4 actions and opens from the 5th; docs/results.md, session 38).
+  over the basket, chunk after chunk closes for 4 actions and opens from the 5th; docs/results.md).
 * ``wait_history`` (``--wait-history``, off by default): DynaWM regenerates only once its frame history holds real
   frames, ``(L - 1) * frame_stride`` steps into the episode (12 for L = 5 at stride 3); the chunks planned before
   that run as the base made them (the gripper executed as DynaWM's arm executes it). Without it the first chunks
@@ -50,10 +50,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dynagrasp_data.features import ACTION_DIM, CAMERAS, HISTORY, HORIZON
+from dynagrasp_data.features import ACTION_DIM, CAMERAS, DEFAULT_N_ACTION_STEPS, HISTORY, HORIZON
+from dynagrasp_data.model.dynawm import find_dynawm_dir
 from dynagrasp_data.policies import checkpoint_hash, chunk_many, frame_offsets, reads_history
 
-DEFAULT_N_ACTION_STEPS = 5
 GRIPPER_MODES = ("hysteresis", "raw", "release")
 
 
@@ -111,48 +111,6 @@ class FrameHistory:
 
 
 # ---------------------------------------------------------------------------------------------- DynaWM
-class MissingDynaWMError(FileNotFoundError):
-    """No DynaWM checkpoint where ``--dynawm`` points; the message says what was looked for."""
-
-
-#: Where a checkpoint may sit inside a ``dynagrasp train`` run directory, in order of preference: a run's
-#: ``checkpoints/best`` (chosen by closed-loop validation on the validation seeds) before its ``checkpoints/last``.
-RUN_SUBDIRS = ("model", "checkpoint", "final", "best", "last", "checkpoints/best", "checkpoints/last")
-
-
-def _is_dynawm_dir(d: Path) -> bool:
-    from dynagrasp_data.model.dynawm import CHECKPOINT_FORMAT, CONFIG_FILE, WEIGHTS_FILE
-
-    if not ((d / CONFIG_FILE).is_file() and (d / WEIGHTS_FILE).is_file()):
-        return False
-    try:
-        return json.loads((d / CONFIG_FILE).read_text()).get("format") == CHECKPOINT_FORMAT
-    except (json.JSONDecodeError, OSError):
-        return False
-
-
-def find_dynawm_dir(path: str | Path) -> Path:
-    """The DynaWM checkpoint directory (``config.json`` of format ``dynawm/1`` + ``model.safetensors``) at ``path``:
-    ``path`` itself, one of :data:`RUN_SUBDIRS` of a run directory, or the only checkpoint anywhere below it."""
-    p = Path(path)
-    if not p.exists():
-        raise MissingDynaWMError(f"--dynawm {p} does not exist; point it at a DynaWM checkpoint directory or a "
-                                 "`dynagrasp train` run directory")
-    if not p.is_dir():
-        raise MissingDynaWMError(f"--dynawm {p} is a file; point it at a directory")
-    for sub in ("", *RUN_SUBDIRS):
-        if _is_dynawm_dir(p / sub):
-            return p / sub if sub else p
-    found = sorted({c.parent for c in p.rglob("config.json") if _is_dynawm_dir(c.parent)})
-    if len(found) == 1:
-        return found[0]
-    if found:
-        shown = ", ".join(str(f) for f in found[:6])
-        raise MissingDynaWMError(f"--dynawm {p} holds {len(found)} DynaWM checkpoints ({shown}); point it at one")
-    raise MissingDynaWMError(f"--dynawm {p} holds no DynaWM checkpoint (a directory with config.json of format "
-                             f"'dynawm/1' and model.safetensors, itself or in {', '.join(RUN_SUBDIRS)})")
-
-
 @dataclass(frozen=True)
 class DynaWMRef:
     """A resolved DynaWM checkpoint: where it is and what it is, read without loading the weights."""

@@ -19,7 +19,7 @@ encoder's depth and width, z_s and the state-MLP width are our choices (the pape
 frame, 960 visual tokens over 3 views x 5 frames), tubelet 1 keeps all five frames as separate token slices, and one
 chunk (vision + 10 Euler steps, batch 1) takes well under the chunk's own 333 ms on one CPU core
 (``bench/bench_model.py`` measures it); 64 px would leave a 4 x 4 grid, too coarse to localise a small moving object.
-``cpu`` is the recipe that trains for many epochs on two cores (issue 14): the same structure (Mamba-3, V-JEPA 2,
+``cpu`` is the recipe that trains for many epochs on two cores: the same structure (Mamba-3, V-JEPA 2,
 state MLP, adaLN + cross-attention DiT) at the same 128 px input as ``small``, with tubelet 2 (each token's patch
 embedding sees two consecutive frames, so a frame-to-frame change is one convolution away; 192 tokens per view),
 narrow layers and a 2-block DiT; ``bench/bench_train.py`` measures its speed against ``small`` side by side.
@@ -203,8 +203,8 @@ for _v in (
 ):
     VARIANTS.add(_v.name, _v)
 
-#: The variant ``train`` builds unless told otherwise: the one that raised its base most in closed loop here
-#: (validation seeds, then evaluation seeds; docs/results.md, session 13), against the paper's Table 4b.
+#: The variant ``train`` builds unless told otherwise: the one that raised its base most in closed loop here, chosen
+#: on validation seeds (docs/results.md), against the paper's Table 4b.
 DEFAULT_VARIANT = "direct-start"
 
 

@@ -45,7 +45,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from dynagrasp_data.cache.store import (
+from dynagrasp_data.datasets import repo_id
+from dynagrasp_data.features import ACTION, CAMERAS, FPS, HISTORY, OBS_IMAGES, OBS_STATE, STATE_DIM
+from dynagrasp_data.stores.chunks import (
     HORIZON,
     ChunkStore,
     DatasetRef,
@@ -53,8 +55,6 @@ from dynagrasp_data.cache.store import (
     provenance_diff,
     rebuild_command,
 )
-from dynagrasp_data.datasets import repo_id
-from dynagrasp_data.features import ACTION, CAMERAS, FPS, HISTORY, OBS_IMAGES, OBS_STATE, STATE_DIM
 
 BASE_CHUNK = "base_chunk"
 VIDEO = "video"
@@ -183,7 +183,7 @@ def expert_from(ref: DatasetRef) -> np.ndarray | None:
     """Per episode of ``ref``, the first frame whose action is the expert's (0 for a demonstration, ``T`` for a
     recovery episode, :mod:`dynagrasp_data.eval.recovery`); None when every episode is a demonstration. A sample at
     frame t trains on the actions t .. t+H-1, so rows before it are history only, never a target."""
-    from dynagrasp_data.collect.recorder import read_sidecar
+    from dynagrasp_data.datasets import read_sidecar
 
     side = read_sidecar(Path(ref.root)) or {}
     firsts = [int(e.get("expert_from") or 0) for e in side.get("episodes", [])]
@@ -252,7 +252,7 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def _open(self) -> tuple[ChunkStore, dict[int, _DatasetHandle]]:
         if self._opened is None or self._opened[0] != os.getpid():
-            from dynagrasp_data.cache.frames import FrameStore
+            from dynagrasp_data.stores.frames import FrameStore
 
             store = ChunkStore.open(self.store_path)
             decode = self.vision and self.frames is None

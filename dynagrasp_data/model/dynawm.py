@@ -287,3 +287,44 @@ def size_parameter_counts(size: str, variant: str = "full") -> dict[str, int]:
 
 def format_parameter_counts(counts: dict[str, int]) -> str:
     return "  ".join(f"{k} {v / 1e6:.3f}M" for k, v in counts.items())
+
+
+# ---------------------------------------------------------------------------------------------- finding one
+class MissingDynaWMError(FileNotFoundError):
+    """No DynaWM checkpoint where ``--dynawm`` points; the message says what was looked for."""
+
+
+#: Where a checkpoint may sit inside a ``dynagrasp train`` run directory, in order of preference: a run's
+#: ``checkpoints/best`` (chosen by closed-loop validation on the validation seeds) before its ``checkpoints/last``.
+RUN_SUBDIRS = ("model", "checkpoint", "final", "best", "last", "checkpoints/best", "checkpoints/last")
+
+
+def _is_dynawm_dir(d: Path) -> bool:
+    if not ((d / CONFIG_FILE).is_file() and (d / WEIGHTS_FILE).is_file()):
+        return False
+    try:
+        return json.loads((d / CONFIG_FILE).read_text()).get("format") == CHECKPOINT_FORMAT
+    except (json.JSONDecodeError, OSError):
+        return False
+
+
+def find_dynawm_dir(path: str | Path) -> Path:
+    """The DynaWM checkpoint directory (``config.json`` of format ``dynawm/1`` + ``model.safetensors``) at ``path``:
+    ``path`` itself, one of :data:`RUN_SUBDIRS` of a run directory, or the only checkpoint anywhere below it."""
+    p = Path(path)
+    if not p.exists():
+        raise MissingDynaWMError(f"--dynawm {p} does not exist; point it at a DynaWM checkpoint directory or a "
+                                 "`dynagrasp train` run directory")
+    if not p.is_dir():
+        raise MissingDynaWMError(f"--dynawm {p} is a file; point it at a directory")
+    for sub in ("", *RUN_SUBDIRS):
+        if _is_dynawm_dir(p / sub):
+            return p / sub if sub else p
+    found = sorted({c.parent for c in p.rglob("config.json") if _is_dynawm_dir(c.parent)})
+    if len(found) == 1:
+        return found[0]
+    if found:
+        shown = ", ".join(str(f) for f in found[:6])
+        raise MissingDynaWMError(f"--dynawm {p} holds {len(found)} DynaWM checkpoints ({shown}); point it at one")
+    raise MissingDynaWMError(f"--dynawm {p} holds no DynaWM checkpoint (a directory with config.json of format "
+                             f"'dynawm/1' and model.safetensors, itself or in {', '.join(RUN_SUBDIRS)})")

@@ -81,10 +81,10 @@ def pooled_tokens(model, video) -> np.ndarray:
 
 def collect(checkpoint: str | Path, refs: list[DatasetRef], frames: str | Path, every: int = 4,
             max_episodes: int | None = None) -> ProbeData:
-    from dynagrasp_data.cache.frames import FrameStore
     from dynagrasp_data.features import OBS_STATE
     from dynagrasp_data.model.data import history_offsets
     from dynagrasp_data.model.dynawm import DynaWM
+    from dynagrasp_data.stores.frames import FrameStore
 
     model = DynaWM.from_pretrained(checkpoint).eval()
     if model.video_encoder is None:

@@ -68,7 +68,7 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -79,7 +79,7 @@ import torch
 from torch import nn
 
 from dynagrasp_data.devices import machine
-from dynagrasp_data.features import ACTION, ACTION_NAMES, OBS_STATE, STATE_NAMES
+from dynagrasp_data.features import ACTION, ACTION_NAMES, DEFAULT_N_ACTION_STEPS, OBS_STATE, STATE_NAMES
 from dynagrasp_data.files import write_json
 from dynagrasp_data.model.config import DEFAULT_VARIANT, MOTIONS, SIZES, VARIANTS, DynaWMConfig, make_config
 from dynagrasp_data.model.data import (
@@ -98,6 +98,10 @@ from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.settings import setting_diff
 
 RUN_FORMAT = "dynawm-run/1"
+#: a closed-loop validator: validator(checkpoint, *, vla, ckpt, tasks, episodes, policy_path, latency_steps, workers,
+#: out) -> (the episode records of both arms on the validation seeds, seconds); training never imports evaluation,
+#: which is handed in (:func:`dynagrasp_data.eval.job.closed_loop_validation`)
+ClosedLoop = Callable[..., tuple[list[dict], float]]
 _JSON = {"indent": 1, "default": str, "durable": False}  # how the run's JSON files are written (write_json)
 RUN_FILE, METRICS_FILE, CHECKPOINTS = "run.json", "metrics.jsonl", "checkpoints"
 STATE_FILE, NORM_FILE, PROVENANCE_FILE = "training_state.pt", "normalization.json", "provenance.json"
@@ -269,7 +273,7 @@ class TrainConfig:
 
     def init_dir(self) -> Path:
         """The DynaWM checkpoint directory ``init_from`` names (``MissingDynaWMError`` saying what is wrong)."""
-        from dynagrasp_data.eval.loop import find_dynawm_dir
+        from dynagrasp_data.model.dynawm import find_dynawm_dir
 
         return find_dynawm_dir(self.init_from)
 
@@ -279,13 +283,13 @@ class TrainConfig:
 
     def targets_path(self) -> Path:
         """The target-state store ``aux_target`` reads (see ``targets``)."""
-        from dynagrasp_data.cache.targets import default_targets_path
+        from dynagrasp_data.stores.targets import default_targets_path
 
         return Path(self.targets) if self.targets is not None else default_targets_path(Path(self.cache).parent)
 
     def frames_path(self) -> Path | None:
         """The frame cache to read (see ``frames``), or None to decode the videos."""
-        from dynagrasp_data.cache.frames import default_frames_path
+        from dynagrasp_data.stores.frames import default_frames_path
 
         if not self.frame_cache:
             return None
@@ -442,12 +446,16 @@ class TrainResult:
 class TrainJob:
     """Set up (everything that can be refused is checked here) and :meth:`run` one training run."""
 
-    def __init__(self, cfg: TrainConfig):
+    def __init__(self, cfg: TrainConfig, closed_loop: ClosedLoop | None = None):
         from accelerate import Accelerator
 
         from dynagrasp_data.datasets import dataset_refs
 
         self.cfg = cfg
+        if cfg.closed_loop_every and closed_loop is None:
+            raise ValueError("closed_loop_every needs a closed-loop validator: TrainJob(cfg, closed_loop=...), e.g. "
+                             "dynagrasp_data.eval.job.closed_loop_validation (the CLI passes it)")
+        self.validator = closed_loop
         if cfg.torch_threads is not None:
             torch.set_num_threads(cfg.torch_threads)
         cuda = torch.cuda.is_available()
@@ -462,7 +470,7 @@ class TrainJob:
         self.data_record = self.sources.describe()
         self.frames = cfg.frames_path() if VARIANTS.get(cfg.variant).vision else None
         if self.frames is not None:
-            from dynagrasp_data.cache.frames import FrameStore
+            from dynagrasp_data.stores.frames import FrameStore
             from dynagrasp_data.verify import check_frame_store, raise_if
 
             FrameStore.open(self.frames).check(self.sources.refs, size=cfg.model_config().video.crop_size)
@@ -523,7 +531,7 @@ class TrainJob:
 
     def _target_labels(self) -> dict[int, np.ndarray]:
         """The target-state store's labels of the training datasets (refused unless it matches them)."""
-        from dynagrasp_data.cache.targets import TargetStore
+        from dynagrasp_data.stores.targets import TargetStore
 
         path = self.cfg.targets_path()
         try:
@@ -666,34 +674,26 @@ class TrainJob:
         """The closed loop this DynaWM is for, which ``eval`` checks: latency K (its targets), the frame stride of
         its history, and the executed actions M of the closed-loop validation that chooses among its checkpoints
         (None without one: M is then no property of the checkpoint, whose targets are whole chunks)."""
-        m = None
-        if self.cfg.closed_loop_every:
-            from dynagrasp_data.eval.job import EvalConfig
-
-            m = EvalConfig.__dataclass_fields__["n_action_steps"].default
         return {"latency_steps": self.cfg.latency_steps, "frame_stride": self.model.config.video.frame_stride,
-                "n_action_steps": m}
+                "n_action_steps": DEFAULT_N_ACTION_STEPS if self.cfg.closed_loop_every else None}
 
     # ------------------------------------------------------------------ closed-loop validation
     def closed_loop(self, checkpoint: Path) -> dict[str, Any]:
-        """Both arms (frozen base, base + this checkpoint) on ``closed_loop_episodes`` validation seeds per task;
-        the results go to ``closed_loop/<checkpoint>/`` (a ``dynagrasp eval --split val`` results directory)."""
-        from dynagrasp_data.eval.job import EvalConfig, run_eval
-
+        """Both arms (frozen base, base + this checkpoint) on ``closed_loop_episodes`` validation seeds per task,
+        run by the validator handed in (:data:`ClosedLoop`); its results go to ``closed_loop/<checkpoint>/``."""
         cfg = self.cfg
         policy = self.data_record["store_provenance"].get("policy", {})
-        ev = EvalConfig(vla=cfg.vla, ckpt=cfg.ckpt, tasks=self.recipe["tasks"], episodes=cfg.closed_loop_episodes,
-                        policy_path=policy.get("path"), dynawm=checkpoint, also_base=True,
-                        latency_steps=cfg.closed_loop_latency, workers=cfg.closed_loop_workers, split="val",
-                        out=self.run_dir / "closed_loop" / checkpoint.name, overwrite=True)
-        outcome = run_eval(ev)
-        rate = {arm: [r["success"] for r in outcome.records if r["arm"] == arm] for arm in ("base", "dynawm")}
-        per_task = {t: sum(r["success"] for r in outcome.records if r["arm"] == "dynawm" and r["task"] == t)
-                    for t in ev.tasks}
+        records, seconds = self.validator(checkpoint, vla=cfg.vla, ckpt=cfg.ckpt, tasks=self.recipe["tasks"],
+                                          episodes=cfg.closed_loop_episodes, policy_path=policy.get("path"),
+                                          latency_steps=cfg.closed_loop_latency, workers=cfg.closed_loop_workers,
+                                          out=self.run_dir / "closed_loop" / checkpoint.name)
+        rate = {arm: [r["success"] for r in records if r["arm"] == arm] for arm in ("base", "dynawm")}
+        per_task = {t: sum(r["success"] for r in records if r["arm"] == "dynawm" and r["task"] == t)
+                    for t in self.recipe["tasks"]}
         return {"event": "closed_loop", "step": self.step, "split": "val", "latency_steps": cfg.closed_loop_latency,
                 "episodes": len(rate["dynawm"]), "success_dynawm": float(np.mean(rate["dynawm"])),
                 "success_base": float(np.mean(rate["base"])), "dynawm_successes_per_task": per_task,
-                "seconds": outcome.seconds}
+                "seconds": seconds}
 
     def _best_so_far(self) -> float:
         metrics = self.run_dir / METRICS_FILE
@@ -787,7 +787,7 @@ class TrainJob:
         out["switch_steps"] = int(s["switch_steps"])
         out["motion_mm"] = s["motion"] / steps if self.vision else None
         if self.head is not None:  # R^2 of the head on the held-out rows, per field (1: exact, 0: the mean's)
-            from dynagrasp_data.cache.targets import FIELDS
+            from dynagrasp_data.stores.targets import FIELDS
 
             n = max(len(rows), 1)
             sst = (aux[2] - aux[1].pow(2) / n).tolist()  # per field; ~0 for a field that does not vary there
@@ -900,9 +900,9 @@ class TrainJob:
         return TrainResult(self.run_dir, last_ckpt, self.step, status, train_rec, val_rec, self.served)
 
 
-def run_train(cfg: TrainConfig, on_event: OnEvent | None = None) -> TrainResult:
+def run_train(cfg: TrainConfig, on_event: OnEvent | None = None, closed_loop: ClosedLoop | None = None) -> TrainResult:
     """Set up and run ``cfg`` (see :class:`TrainJob`)."""
-    return TrainJob(cfg).run(on_event)
+    return TrainJob(cfg, closed_loop).run(on_event)
 
 
 def _record(line: str) -> dict | None:

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dynagrasp_data.images import resize_uint8
 from dynagrasp_data.model.config import VideoEncoderConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -163,17 +164,6 @@ class TabledRope:
         x1, x2 = qk.unflatten(-1, (-1, 2)).unbind(-1)  # (B, heads, n, D/2) each
         swapped = torch.stack((-x2, x1), dim=-1).flatten(-2)  # (B, heads, n, D)
         return qk * cos + swapped * sin
-
-
-def resize_uint8(frames: torch.Tensor, size: int) -> torch.Tensor:
-    """(N, 3, H, W) uint8 -> (N, 3, size, size) uint8: bilinear with antialiasing on the uint8 values (torch's
-    vectorised uint8 kernel, channels-last). The one resize of the package: the video encoder and the frame cache
-    (``dynagrasp cache-frames``) both call it, so a cached frame is bit for bit what the encoder makes of the
-    rendered one."""
-    if frames.shape[-2:] == (size, size):
-        return frames
-    x = frames.contiguous(memory_format=torch.channels_last)
-    return F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False).contiguous()
 
 
 class VideoEncoder(nn.Module):

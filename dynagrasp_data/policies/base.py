@@ -96,9 +96,10 @@ class PolicySpec:
     #: lerobot type trained instead when ``--obs-steps`` / ``--obs-stride`` ask for an observation history (its
     #: ``n_obs_steps`` frames ``obs_stride`` control steps apart); None: the policy sees one frame
     history_type: str | None = None
-    #: trains the checkpoint instead of lerobot-train: trainer(cfg: FinetuneConfig, dest: Path, log) -> its
+    #: trains the checkpoint instead of lerobot-train, named ``"module:function"`` (imported by ``finetune-base``, so
+    #: a policy never imports the training jobs above it): function(cfg: FinetuneConfig, dest: Path, log) -> its
     #: pretrained_model directory (a module-level callable); None: ``lerobot-train`` with the fields above
-    trainer: Callable[..., Path] | None = None
+    trainer: str | None = None
     note: str = ""
 
     def setting(self, ckpt: str) -> Any:

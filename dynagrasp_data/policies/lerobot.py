@@ -76,7 +76,7 @@ def goal_basket_xy(env) -> np.ndarray:
 
 def with_target(obs: dict, env) -> dict:
     """``obs`` with ``"target"``: (6,) :data:`TASK_STATE_FIELDS` now (privileged, from the simulator)."""
-    from dynagrasp_data.cache.targets import target_fields
+    from dynagrasp_data.stores.targets import target_fields
 
     target = target_fields(env.object_states()[env.spec_task.targets[0]])
     return {**obs, "target": np.concatenate([target, goal_basket_xy(env)])}

@@ -1,13 +1,13 @@
-"""``perceived``: a learned, vision-only base in two parts, a perception net in front of a state policy (issue 18).
+"""``perceived``: a learned, vision-only base in two parts, a perception net in front of a state policy.
 
 End to end, a from-scratch Diffusion Policy on 64-96 px views trained on these cores rarely grasps the moving ball
-(docs/results.md, sessions 19-26). The same policy class handed the task state (the target's position and velocity
+(docs/results.md). The same policy class handed the task state (the target's position and velocity
 and its basket's position) succeeds on Speed: perception is the wall, and it can be learned on its own, with direct
 supervision, in a fraction of the time. This base is the two learned parts together; at inference it reads only what
 a deployed policy reads, the three views and the robot state:
 
-1. :class:`PerceptionNet` reads the three views (resized to ``size`` px; the robot state too in checkpoints made
-   before session 30) and regresses the target's x, y and its basket's x, y (:data:`PERCEIVED`, metres). It is
+1. :class:`PerceptionNet` reads the three views (resized to ``size`` px; the robot state too in checkpoints whose
+   ``perception.json`` says ``state_input``) and regresses the target's x, y and its basket's x, y (:data:`PERCEIVED`, metres). It is
    trained on the recordings with the labels ``cache-targets`` extracts and the episodes' basket slots (privileged
    in training only, as a simulator's labels are).
 2. The state policy, a lerobot ``dynagrasp_diffusion`` checkpoint trained on the robot state plus the task state
@@ -48,6 +48,7 @@ import torch
 from torch import nn
 
 from dynagrasp_data.features import ACTION_NAMES, CAMERAS, OBS_IMAGES, OBS_STATE, OBS_TARGET, STATE_DIM
+from dynagrasp_data.images import resize_uint8
 from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec
 from dynagrasp_data.policies.lerobot import TASK_STATE_FIELDS, LeRobotPolicy, history_frames, iter_shard_chunks
 
@@ -82,7 +83,7 @@ class PerceptionNet(nn.Module):
     One trunk shared by the views (4 convolutions, GroupNorm, ``keypoints`` spatial-softmax keypoints a view), an MLP
     over the V x K x 2 keypoint coordinates and, with ``state_input``, the robot state. Without it the state is not
     read: trained on demonstrations, where the ball is always near the closing gripper, a net that reads the state
-    learns to place the ball at the end effector and keeps it there when a grasp misses (docs/results.md, session 30)."""
+    learns to place the ball at the end effector and keeps it there when a grasp misses."""
 
     def __init__(self, keypoints: int = 32, width: int = 32, views: int = len(CAMERAS), state_input: bool = True):
         super().__init__()
@@ -137,7 +138,7 @@ class Perception:
         if config.get("format") != PERCEPTION_FORMAT:
             raise ValueError(f"{p / PERCEPTION_CONFIG}: format {config.get('format')!r}, expected {PERCEPTION_FORMAT!r}")
         net = PerceptionNet(keypoints=int(config["keypoints"]), width=int(config["width"]),
-                            state_input=bool(config.get("state_input", True)))  # absent: made before session 30
+                            state_input=bool(config.get("state_input", True)))  # absent: a net that reads the state
         net.load_state_dict(load_file(str(p / PERCEPTION_WEIGHTS)))
         return cls(net, config)
 
@@ -153,8 +154,6 @@ class Perception:
 
     def __call__(self, views: torch.Tensor, state: np.ndarray) -> np.ndarray:
         """(N, V, 3, H, W) uint8 views at any resolution + (N, 9) state -> (N, 4) :data:`PERCEIVED` in metres."""
-        from dynagrasp_data.model.video import resize_uint8
-
         n = views.shape[0]
         small = resize_uint8(views.flatten(0, 1), self.size).view(n, views.shape[1], 3, self.size, self.size)
         with torch.inference_mode():
@@ -187,7 +186,7 @@ class PerceivedStateBase:
         self.frame_offsets = (-2 * lag, -lag, 0)
         self.hash = self.policy.hash  # over the whole directory: both parts
         #: "binary": the gripper column of every chunk rounded to 0 or 1 at 0.5, as the demonstrations' commands are
-        #: (raw, a Diffusion policy's lie at 0.75-0.95 and leave the fingers half closed; session 29). Absent: raw.
+        #: (raw, a Diffusion policy's lie at 0.75-0.95 and leave the fingers half closed). Absent: raw.
         self.gripper = self.perception.config.get("gripper", "raw")
         if self.gripper not in ("raw", "binary"):
             raise ValueError(f"{path}/{PERCEPTION_CONFIG}: gripper {self.gripper!r}, expected 'raw' or 'binary'")
@@ -335,16 +334,10 @@ class PerceivedStateBase:
         return {k: np.stack(v) for k, v in out.items()}
 
 
-def train(cfg, dest: Path, log=print) -> Path:
-    """``finetune-base --vla perceived``: both parts (:func:`dynagrasp_data.cache.perceived.run_perceived_finetune`)."""
-    from dynagrasp_data.cache.perceived import run_perceived_finetune
-
-    return run_perceived_finetune(cfg, dest, log)
-
-
 POLICIES.add("perceived", PolicySpec(
     "perceived", "perception net (views -> target and basket positions) + Diffusion state policy, both from scratch",
-    PerceivedStateBase.from_ref, weights=True, fine_epochs=4.5, extra="diffusion", trainer=train,
+    PerceivedStateBase.from_ref, weights=True, fine_epochs=4.5, extra="diffusion",
+    trainer="dynagrasp_data.cache.perceived:run_perceived_finetune",
     cost_knobs={"resize": "the perception net's input in px (default 96)",
                 "perception_epochs": "the perception net's epochs (default 8 at the fine budget, 1 at coarse)",
                 "inference_steps": "the state policy's DDIM denoising steps per chunk (default 20)"},

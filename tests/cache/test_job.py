@@ -10,11 +10,11 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from dynagrasp_data.cache.job import CacheConfig, run_cache
-from dynagrasp_data.cache.store import ChunkStore, StoreMismatchError
 from dynagrasp_data.datasets import dataset_refs, episode_seeds
 from dynagrasp_data.policies.lerobot import FrameSource, LeRobotPolicy
 from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.sim.env import make_env
+from dynagrasp_data.stores.chunks import ChunkStore, StoreMismatchError
 from dynagrasp_data.testing.checkpoints import init_act_checkpoint, init_diffusion_checkpoint
 from tests.helpers import check_progress
 

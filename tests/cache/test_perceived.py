@@ -147,7 +147,7 @@ def test_a_run_directory_from_before_the_views_only_net_is_refused_as_another_se
 def test_the_sampler_is_written_as_the_checkpoint_is_assembled_and_a_run_from_before_it_resumes(trained, tiny_root,
                                                                                                    tmp_path):
     """The checkpoint samples with 20 DDIM steps unless ``--inference-steps`` says; sampling is not training, so a run
-    whose setting still holds the old 5 steps (before session 32) resumes: no stage retrains, the weights are the same
+    whose setting still holds the old 5 steps (an earlier sampling default) resumes: no stage retrains, the weights are the same
     and only the assembled config differs. More steps than the training timesteps are refused before any stage."""
     import shutil
 

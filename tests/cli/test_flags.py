@@ -16,7 +16,7 @@ COMMANDS = {
     "collect": ("dynagrasp_data.collect.runner:CollectConfig", {"task": "tasks", "commit_every": "commit_every_s"},
                 ("recovery",)),
     "cache-chunks": ("dynagrasp_data.cache.job:CacheConfig", {"task": "tasks", "checkpoints": "checkpoint_root"}, ()),
-    "cache-frames": ("dynagrasp_data.cache.frames:FramesConfig", {"task": "tasks"}, ()),
+    "cache-frames": ("dynagrasp_data.stores.frames:FramesConfig", {"task": "tasks"}, ()),
     "finetune-base": ("dynagrasp_data.cache.finetune:FinetuneConfig",
                       {"task": "tasks", "imagenet": "imagenet_backbone"}, ()),
     "eval": ("dynagrasp_data.eval.job:EvalConfig", {"task": "tasks", "checkpoints": "checkpoint_root"}, ()),

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dynagrasp_data.eval.job import RECORD_FIELDS, EvalConfig, ResultsMismatchError, comparable, prepare_eval, run_eval
-from dynagrasp_data.eval.loop import MissingDynaWMError, find_dynawm_dir
+from dynagrasp_data.model.dynawm import MissingDynaWMError, find_dynawm_dir
 from dynagrasp_data.seeds import DEV_SEEDS
 from tests.helpers import check_progress, save_tiny_dynawm
 

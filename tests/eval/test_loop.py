@@ -383,9 +383,9 @@ def test_a_base_on_the_target_state_reads_it_at_the_frames_of_its_history_and_re
     policy of the ``perceived`` base): every chunk is fed the target's x, y, vx, vy at the steps its history reads
     (3 back and now) and its basket's x, y, taken from the simulator, and no view is rendered. It cannot be cached
     from recordings."""
-    from dynagrasp_data.cache.targets import target_fields
     from dynagrasp_data.features import OBS_TARGET
     from dynagrasp_data.policies import resolve_policy
+    from dynagrasp_data.stores.targets import target_fields
 
     base = resolve_policy("diffusion", "coarse", policy_path=save_tiny_target_diffusion(tmp_path / "d", 3)).build()
     assert base.frame_offsets == (-3, 0) and not base.needs_images and base.reads_target

@@ -77,10 +77,10 @@ def test_after_the_takeover_the_expert_acts_and_t_is_a_function_of_the_seed(env_
 
 
 def test_recovery_collection_records_the_takeover_and_training_skips_the_arms_frames(tmp_path, tiny_residual):
-    from dynagrasp_data.cache.store import ChunkStore
     from dynagrasp_data.collect.runner import CollectConfig, collect
     from dynagrasp_data.datasets import dataset_refs
     from dynagrasp_data.model.data import expert_from, open_sources
+    from dynagrasp_data.stores.chunks import ChunkStore
 
     root = tmp_path / "ds"
     collect(CollectConfig(tasks=["base-2"], episodes=1, root=root))

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from dynagrasp_data.cache.store import ChunkStore, StoreMismatchError
 from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import ACTION, CAMERAS, OBS_IMAGES, OBS_STATE
 from dynagrasp_data.model.data import (
@@ -20,6 +19,7 @@ from dynagrasp_data.model.data import (
     open_sources,
     split_episodes,
 )
+from dynagrasp_data.stores.chunks import ChunkStore, StoreMismatchError
 
 TASK = "base-2"
 
@@ -95,7 +95,7 @@ def test_sample_shapes_and_padding_at_episode_start_and_end(tiny, sources):
 def test_frame_cache_windows_equal_the_video_windows_resized(tiny, sources, tmp_path_factory, stride):
     """Same samples, same tensors: the frame-cache path gives the video path's windows (decoded by lerobot with
     ``delta_timestamps``), resized as the encoder resizes them, for the paper's stride and a wider one."""
-    from dynagrasp_data.cache.frames import FramesConfig, resize_frames, run_cache_frames
+    from dynagrasp_data.stores.frames import FramesConfig, resize_frames, run_cache_frames
 
     root, _ = tiny
     frames = run_cache_frames(FramesConfig(size=32, root=root, tasks=[TASK],

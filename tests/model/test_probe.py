@@ -30,8 +30,8 @@ def test_probe_splits_by_episode_and_reports_every_feature_set():
 
 
 def test_collect_replays_the_target_and_reads_the_frame_cache(tmp_path_factory):
-    from dynagrasp_data.cache.frames import FramesConfig, run_cache_frames
     from dynagrasp_data.datasets import dataset_refs
+    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
 
     root, _ = build_tiny(tmp_path_factory.getbasetemp() / "dynawm-tiny")
     frames = run_cache_frames(FramesConfig(size=16, root=root, tasks=[TASK], out=tmp_path_factory.mktemp("f16"))).store

@@ -13,12 +13,12 @@ import torch
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.cache.store import ChunkStore
 from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import OBS_STATE
 from dynagrasp_data.model import DynaWM
 from dynagrasp_data.model.data import BASE_CHUNK, VIDEO, WindowDataset, open_sources
 from dynagrasp_data.model.train import STATE_FILE, TrainConfig, TrainJob, lr_factor, run_train
+from dynagrasp_data.stores.chunks import ChunkStore
 from tests.helpers import check_progress
 from tests.model.test_data import TASK, build_tiny
 
@@ -281,12 +281,16 @@ def test_validation_reports_each_channel_and_the_residual_starts_at_the_base(tin
 
 @pytest.mark.slow
 def test_closed_loop_validation_runs_on_validation_seeds_and_picks_the_best(tiny, tmp_path):
-    from dynagrasp_data.eval.loop import find_dynawm_dir
+    from dynagrasp_data.model.dynawm import find_dynawm_dir
     from dynagrasp_data.seeds import VALIDATION_SEEDS
 
+    from dynagrasp_data.eval.job import closed_loop_validation
+
     out = tmp_path / "run"
+    with pytest.raises(ValueError, match="closed_loop_every needs a closed-loop validator"):
+        run_train(config(tiny, out, variant="residual", steps=4, closed_loop_every=2))
     run_train(config(tiny, out, variant="residual", steps=4, save_every=2, closed_loop_every=2,
-                     closed_loop_episodes=1, closed_loop_workers=1))
+                     closed_loop_episodes=1, closed_loop_workers=1), closed_loop=closed_loop_validation)
     loops = records(out, "closed_loop")
     assert [r["step"] for r in loops] == [2, 4] and all(r["split"] == "val" and r["episodes"] == 1 for r in loops)
     for step in (2, 4):
@@ -375,7 +379,7 @@ def test_torch_threads_sets_the_pool_and_is_recorded_not_part_of_the_recipe(tiny
 
 
 def test_aux_target_fits_a_head_on_the_tokens_resumes_exactly_and_leaves_the_checkpoint_as_it_was(tiny, tmp_path):
-    from dynagrasp_data.cache.targets import TargetsConfig, TargetStore, run_cache_targets
+    from dynagrasp_data.stores.targets import TargetsConfig, TargetStore, run_cache_targets
 
     root, _ = tiny
     targets = tmp_path / "target-state.zarr"

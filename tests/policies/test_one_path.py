@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from dynagrasp_data.cache.job import CacheConfig, run_cache
-from dynagrasp_data.cache.store import ChunkStore
 from dynagrasp_data.datasets import episode_seeds, repo_id
 from dynagrasp_data.features import CAMERAS, OBS_IMAGES, OBS_STATE
 from dynagrasp_data.policies import resolve_policy
 from dynagrasp_data.policies.reactive import row_rng
 from dynagrasp_data.sim.env import make_env
+from dynagrasp_data.stores.chunks import ChunkStore
 
 
 def _replayed_env(tiny_root, task: str, episode: int, frame: int):

@@ -177,8 +177,8 @@ def test_cache_chunks_of_a_held_basket_checkpoint_hold_the_early_median_per_epis
     import json
 
     from dynagrasp_data.cache.job import CacheConfig, run_cache
-    from dynagrasp_data.cache.store import ChunkStore
     from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG
+    from dynagrasp_data.stores.chunks import ChunkStore
 
     per_frame = save_tiny_perceived(tmp_path / "per-frame", 4)
     held = save_tiny_perceived(tmp_path / "held", 4)

@@ -10,9 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.cache.store import ChunkStore
 from dynagrasp_data.features import HORIZON
 from dynagrasp_data.policies import POLICIES, PolicySpec
+from dynagrasp_data.stores.chunks import ChunkStore
 
 LIFT = 0.001  # m per step: the toy's chunks rise 1 mm a step, gripper open
 

@@ -4,7 +4,7 @@ lerobot 0.6.1's Diffusion reads ``n_obs_steps`` *consecutive* frames (``observat
 At 30 Hz a DynaGrasp ball moves 1.3-5.3 mm a step, a fifth of a pixel at the 64 px a CPU can train on, so two
 consecutive frames show no motion; the one-frame policy then reads the ball's velocity off where the gripper is
 (the experts intercept: near the grasp the gripper is always ahead of the ball) and moves away from a ball that is
-displaced (docs/results.md, session 16). This type is Diffusion with one more field, ``obs_stride``: its
+displaced (docs/results.md). This type is Diffusion with one more field, ``obs_stride``: its
 observation steps are the frames ``t - (n_obs_steps - 1) * obs_stride, ..., t - obs_stride, t``. Everything else
 (model, loss, the action window ``t - n_obs_steps + 1 .. t - n_obs_steps + horizon``, its processors) is
 Diffusion's; with ``obs_stride`` 1 it is lerobot's Diffusion exactly. Frames before an episode's first are its
@@ -13,8 +13,8 @@ first observation).
 
 ``instruction_vocab`` (empty: none) conditions the policy on the episode's instruction, as a VLA is: lerobot's
 Diffusion reads images and state only, so a multi-task checkpoint cannot tell "put the red ball in the green basket"
-from "... in the blue basket" and carries the ball to whichever basket its training favoured (docs/results.md,
-session 21). The instruction's words (lower case, letters only) that are in the vocabulary become a 0/1 vector,
+from "... in the blue basket" and carries the ball to whichever basket its training favoured (docs/results.md).
+The instruction's words (lower case, letters only) that are in the vocabulary become a 0/1 vector,
 and a linear map of it, initialised to zero, is added to the U-Net's global conditioning: a checkpoint without it
 (``--init-from``) starts out computing exactly what it did. Words outside the vocabulary are ignored.
 

@@ -4,12 +4,12 @@ import torch
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.cache.frames import FramesConfig, FrameStore, resize_frames, run_cache_frames
-from dynagrasp_data.cache.store import StoreMismatchError
 from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import CAMERAS, OBS_IMAGES
 from dynagrasp_data.model.config import VideoEncoderConfig
 from dynagrasp_data.model.video import VideoEncoder
+from dynagrasp_data.stores.chunks import StoreMismatchError
+from dynagrasp_data.stores.frames import FramesConfig, FrameStore, resize_frames, run_cache_frames
 from tests.helpers import check_progress
 
 TASKS = ["base-2", "speed-1"]
@@ -91,8 +91,8 @@ def test_cli(tiny_root, tmp_path):
 
 
 def test_raw_reader_equals_zarr_and_the_zstd_layout_and_names_damage(tiny_root, tmp_path):
-    from dynagrasp_data.cache.frames import _RawFrames
-    from dynagrasp_data.cache.store import StoreSchemaError
+    from dynagrasp_data.stores.chunks import StoreSchemaError
+    from dynagrasp_data.stores.frames import _RawFrames
 
     raw = run_cache_frames(_cfg(tiny_root, tmp_path / "raw", size=16))
     zst = run_cache_frames(_cfg(tiny_root, tmp_path / "zstd", size=16, compression="zstd"))

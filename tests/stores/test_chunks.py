@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import zarr
 
-from dynagrasp_data.cache.store import (
+from dynagrasp_data.stores.chunks import (
     HORIZON,
     ChunkStore,
     DatasetRef,

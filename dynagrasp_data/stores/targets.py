@@ -38,7 +38,8 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
-from dynagrasp_data.cache.store import (
+from dynagrasp_data.progress import OnEvent, Reporter
+from dynagrasp_data.stores.chunks import (
     DatasetRef,
     PerDatasetStore,
     StoreMismatchError,
@@ -48,7 +49,6 @@ from dynagrasp_data.cache.store import (
     provenance_diff,
     rebuild_command,
 )
-from dynagrasp_data.progress import OnEvent, Reporter
 
 FORMAT = "dynagrasp-target-state/1"
 FIELDS = ("x", "y", "vx", "vy")

@@ -3,7 +3,7 @@
 Training DynaWM from video decodes 15 frames (3 views x 5) per sample, again at every epoch; on a CPU that caps the
 loader far below what the ``cpu`` model trains at (docs/results.md, "The fast path"). ``dynagrasp cache-frames
 --size S`` decodes each dataset's videos once, sequentially (one decoder per video file, frames in order), resizes
-every frame to S x S with the video encoder's own resize (:func:`dynagrasp_data.model.video.resize_uint8`, so a
+every frame to S x S with the video encoder's own resize (:func:`dynagrasp_data.images.resize_uint8`, so a
 cached frame is bit for bit what the encoder makes of the decoded one), and stores it; ``train`` then reads 5-frame
 windows with no decoding.
 
@@ -56,7 +56,11 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
-from dynagrasp_data.cache.store import (
+from dynagrasp_data.datasets import repo_id
+from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
+from dynagrasp_data.images import RESIZE, RESIZE_ALIASES, resize_uint8
+from dynagrasp_data.progress import OnEvent, Reporter
+from dynagrasp_data.stores.chunks import (
     DatasetRef,
     PerDatasetStore,
     StoreMismatchError,
@@ -66,12 +70,8 @@ from dynagrasp_data.cache.store import (
     provenance_diff,
     rebuild_command,
 )
-from dynagrasp_data.datasets import repo_id
-from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
-from dynagrasp_data.progress import OnEvent, Reporter
 
 FORMAT = "dynagrasp-frames/1"
-RESIZE = "dynagrasp_data.model.video.resize_uint8: torch bilinear antialias on uint8, channels-last, to S x S"
 FRAMES_PER_CHUNK = 4  # zstd layout: frames per chunk ...
 FRAMES_PER_SHARD = 256  # ... and per shard file
 RAW_FRAMES_PER_CHUNK = 256  # raw layout: frames per chunk file
@@ -87,7 +87,6 @@ def resize_frames(frames: np.ndarray | Any, size: int) -> np.ndarray:
     """(N, 3, H, W) uint8 -> (N, 3, size, size) uint8, exactly as the video encoder resizes uint8 frames."""
     import torch
 
-    from dynagrasp_data.model.video import resize_uint8
 
     x = torch.as_tensor(frames)
     if x.dtype != torch.uint8 or x.ndim != 4 or x.shape[1] != 3:
@@ -190,7 +189,7 @@ class FrameStore(PerDatasetStore):
         problems = []
         if size is not None and size != self.size:
             problems.append(f"size: store has {self.size} px, expected {size} px")
-        if self.group.attrs["resize"] != RESIZE:
+        if self.group.attrs["resize"] not in (RESIZE, *RESIZE_ALIASES):
             problems.append(f"resize: store made with {self.group.attrs['resize']!r}, this version uses {RESIZE!r}")
         problems += dataset_problems(self.provenance, refs, "frames")
         if not self.complete:
@@ -451,7 +450,7 @@ def run_cache_frames(cfg: FramesConfig, on_event: OnEvent | None = None) -> Fram
         diff = provenance_diff(store.provenance, {"datasets": [r.to_json() for r in refs]})
         if store.size != cfg.size:
             diff.insert(0, f"size: store has {store.size} px, asked for {cfg.size} px")
-        if store.group.attrs["resize"] != RESIZE:
+        if store.group.attrs["resize"] not in (RESIZE, *RESIZE_ALIASES):
             diff.insert(0, f"resize: store made with {store.group.attrs['resize']!r}, this version uses {RESIZE!r}")
         if store.compression != cfg.compression:
             diff.insert(0, f"compression: store is {store.compression!r}, asked for {cfg.compression!r}")
