@@ -281,10 +281,9 @@ def test_validation_reports_each_channel_and_the_residual_starts_at_the_base(tin
 
 @pytest.mark.slow
 def test_closed_loop_validation_runs_on_validation_seeds_and_picks_the_best(tiny, tmp_path):
+    from dynagrasp_data.eval.job import closed_loop_validation
     from dynagrasp_data.model.dynawm import find_dynawm_dir
     from dynagrasp_data.seeds import VALIDATION_SEEDS
-
-    from dynagrasp_data.eval.job import closed_loop_validation
 
     out = tmp_path / "run"
     with pytest.raises(ValueError, match="closed_loop_every needs a closed-loop validator"):

@@ -3,8 +3,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
-from dynagrasp_data.stores import targets as targets_mod
 from dynagrasp_data.datasets import dataset_refs, episode_seeds
+from dynagrasp_data.stores import targets as targets_mod
 from dynagrasp_data.stores.chunks import StoreMismatchError
 from dynagrasp_data.stores.targets import ReplayMismatchError, TargetsConfig, TargetStore, run_cache_targets
 
