@@ -7,7 +7,8 @@ supervision, in a fraction of the time. This base is the two learned parts toget
 a deployed policy reads, the three views and the robot state:
 
 1. :class:`PerceptionNet` reads the three views (resized to ``size`` px; the robot state too in checkpoints whose
-   ``perception.json`` says ``state_input``) and regresses the target's x, y and its basket's x, y (:data:`PERCEIVED`, metres). It is
+   ``perception.json`` says ``state_input``) and regresses the target's x, y and its basket's x, y (:data:`PERCEIVED`,
+   metres). It is
    trained on the recordings with the labels ``cache-targets`` extracts and the episodes' basket slots (privileged
    in training only, as a simulator's labels are).
 2. The state policy, a lerobot ``dynagrasp_diffusion`` checkpoint trained on the robot state plus the task state
