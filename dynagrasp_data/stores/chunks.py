@@ -42,7 +42,17 @@ from dynagrasp_data.datasets import DatasetRef
 from dynagrasp_data.features import ACTION_DIM, ACTION_NAMES, HORIZON
 from dynagrasp_data.settings import setting_diff
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: versions still read: 1 is the same layout without the zstd checksums (its damaged bytes can decode to numbers)
+READ_SCHEMA_VERSIONS = (1, 2)
+
+
+def checked_zstd():
+    """Zstd with its frame checksum on: every chunk's decoded bytes are checked on read, so a flipped byte is an
+    error naming the chunk, never a number."""
+    from zarr.codecs import ZstdCodec
+
+    return ZstdCodec(level=0, checksum=True)
 ROWS_PER_CHUNK = 64
 ROWS_PER_SHARD = 2048
 
@@ -125,6 +135,14 @@ def rebuild_command(command: str, flags: str, refs: list[DatasetRef], out: str |
     return f"`dynagrasp {command}{flags}{where}{tasks} --out {out} --overwrite`"
 
 
+def _rows_text(rows) -> str:
+    if isinstance(rows, slice):
+        return f"{rows.start}..{rows.stop - 1}" if rows.stop is not None else f"{rows.start}.."
+    if isinstance(rows, np.ndarray) and rows.size:
+        return f"{int(rows.min())}..{int(rows.max())}"
+    return str(rows)
+
+
 class ChunkStore:
     def __init__(self, group: zarr.Group, path: Path):
         self.group, self.path = group, path
@@ -149,15 +167,17 @@ class ChunkStore:
         if n == 0:
             raise ValueError("no frames to cache: the selected datasets are empty")
         group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        z = checked_zstd()
         group.create_array("chunks", shape=(n, HORIZON, ACTION_DIM), dtype="float32", fill_value=np.nan,
                            chunks=(ROWS_PER_CHUNK, HORIZON, ACTION_DIM), shards=(rows_per_shard, HORIZON, ACTION_DIM),
-                           dimension_names=("row", "step", "action"))
+                           dimension_names=("row", "step", "action"), compressors=z)
         group.create_array("index", data=np.concatenate(index).astype(np.int32), chunks=(65536, 3),
-                           dimension_names=("row", "field"))
+                           dimension_names=("row", "field"), compressors=z)
         group.create_array("episodes", data=np.array(episodes, dtype=np.int64), chunks=(65536, 4),
-                           dimension_names=("episode", "field"))
+                           dimension_names=("episode", "field"), compressors=z)
         n_shards = -(-n // rows_per_shard)
-        group.create_array("shard_done", shape=(n_shards,), dtype="bool", fill_value=False, chunks=(n_shards,))
+        group.create_array("shard_done", shape=(n_shards,), dtype="bool", fill_value=False, chunks=(n_shards,),
+                           compressors=z)
         group.attrs.update({
             "schema_version": SCHEMA_VERSION, "horizon": HORIZON, "action_dim": ACTION_DIM,
             "action_names": list(ACTION_NAMES), "rows_per_shard": rows_per_shard, "complete": False,
@@ -177,7 +197,7 @@ class ChunkStore:
     def validate(self) -> None:
         g, a = self.group, self.group.attrs
         where = str(self.path)
-        if a.get("schema_version") != SCHEMA_VERSION:
+        if a.get("schema_version") not in READ_SCHEMA_VERSIONS:
             raise StoreSchemaError(f"{where}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
         for key in ("horizon", "action_dim", "action_names", "rows_per_shard", "provenance", "complete"):
             if key not in a:
@@ -268,11 +288,18 @@ class ChunkStore:
         self.group["shard_done"][s] = True
 
     def read(self, rows) -> np.ndarray:
-        """Chunks at ``rows`` (int, slice or sorted int array): (..., H, 7) float32."""
+        """Chunks at ``rows`` (int, slice or sorted int array): (..., H, 7) float32; :class:`StoreSchemaError` naming
+        the store and its repair where a chunk's bytes fail their checksum or do not decode."""
         arr = self.group["chunks"]
-        if isinstance(rows, np.ndarray):
-            return arr.get_orthogonal_selection((rows, slice(None), slice(None)))
-        return arr[rows]
+        try:
+            if isinstance(rows, np.ndarray):
+                return arr.get_orthogonal_selection((rows, slice(None), slice(None)))
+            return arr[rows]
+        except (RuntimeError, ValueError, OSError) as e:
+            raise StoreSchemaError(f"{self.path}: a chunk of rows {_rows_text(rows)} is damaged "
+                                   f"({type(e).__name__}: {str(e).splitlines()[0][:120]}); `dynagrasp verify "
+                                   f"{self.path}` names the shard and the cache-chunks command that rewrites it"
+                                   ) from None
 
     def finalize(self) -> None:
         """Mark complete (when every shard is done) and consolidate the metadata."""

@@ -44,6 +44,7 @@ from dynagrasp_data.stores.chunks import (
     PerDatasetStore,
     StoreMismatchError,
     StoreSchemaError,
+    checked_zstd,
     dataset_problems,
     open_group,
     provenance_diff,
@@ -81,9 +82,10 @@ class TargetStore(PerDatasetStore):
         for r in refs:
             sub = group.create_group(r.name)
             sub.create_array("target", shape=(r.frames, len(FIELDS)), dtype="float32", fill_value=np.nan,
-                             chunks=(max(1, r.frames), len(FIELDS)), dimension_names=("frame", "field"))
+                             chunks=(max(1, r.frames), len(FIELDS)), dimension_names=("frame", "field"),
+                             compressors=checked_zstd())
             sub.create_array("replay_err", shape=(len(r.episode_lengths),), dtype="float32", fill_value=np.nan,
-                             chunks=(max(1, len(r.episode_lengths)),))
+                             chunks=(max(1, len(r.episode_lengths)),), compressors=checked_zstd())
             sub.attrs["done"] = False
         group.attrs.update({
             "format": FORMAT, "fields": list(FIELDS), "complete": False,

@@ -82,3 +82,24 @@ def test_provenance_diff_names_what_changed():
     assert any("hash" in d for d in provenance_diff(have, other))
     refs2 = [REFS[0], DatasetRef("base-2", "/r/base-2", "f3", (200,))]
     assert any("fingerprint" in d for d in provenance_diff(have, {**have, "datasets": [r.to_json() for r in refs2]}))
+
+
+def test_same_length_corruption_is_an_error_naming_the_store_never_numbers(tmp_path):
+    """Every chunk carries its zstd checksum: 8 bytes flipped anywhere in a shard (the file keeps its length) make
+    reading it an error that names the store and the repair, and ``verify`` names the shard; nothing is read as
+    values. (Without the checksum nearly every such flip decodes to other numbers.)"""
+    from dynagrasp_data.verify import check_chunk_store
+
+    s, want = _filled(tmp_path)
+    shard = s.path / "chunks" / s.group["chunks"].metadata.encode_chunk_key((0, 0, 0))
+    orig = shard.read_bytes()
+    for off in range(0, len(orig) - 64, 211):  # payloads, chunk headers and the shard index alike
+        raw = bytearray(orig)
+        for k in range(off, off + 8):
+            raw[k] ^= 0xFF
+        shard.write_bytes(bytes(raw))
+        with pytest.raises(StoreSchemaError, match=r"rows 0\.\.127 is damaged.*dynagrasp verify"):
+            ChunkStore.open(s.path).read(slice(0, 128))
+    [problem] = check_chunk_store(s.path)
+    assert problem.shard == 0 and "unreadable" in problem.what and "cache-chunks" in problem.fix
+    np.testing.assert_array_equal(ChunkStore.open(s.path).read(slice(128, 256)), want[128:256])  # the other shard
