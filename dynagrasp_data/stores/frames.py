@@ -19,6 +19,8 @@ Schema (checked by :meth:`FrameStore.open`; a mismatch raises :class:`StoreSchem
         complete        bool          every dataset's every episode written and metadata consolidated
       <dataset name>/                 one group per dataset, in provenance order
         frames        (F, K, 3, S, S) uint8   frame f of the dataset (its global index), views in CAMERAS order
+        crc           (F,)            uint32  zlib CRC-32 of frame f's bytes, checked on every read of the raw layout
+                                              (format 2; the zstd layout's chunks carry zstd checksums too)
         episode_done  (E,)            bool    episode e's frames written and flushed
 
 Layout (``compression``, attribute of the store, chosen at creation with ``cache-frames --compression``):
@@ -47,6 +49,7 @@ import multiprocessing as mp
 import os
 import time
 import warnings
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,13 +68,16 @@ from dynagrasp_data.stores.chunks import (
     PerDatasetStore,
     StoreMismatchError,
     StoreSchemaError,
+    checked_zstd,
     dataset_problems,
     open_group,
     provenance_diff,
     rebuild_command,
 )
 
-FORMAT = "dynagrasp-frames/1"
+FORMAT = "dynagrasp-frames/2"
+#: formats still read: 1 is the same layout without the per-frame CRC-32 (its damaged bytes read as pixels)
+READ_FORMATS = ("dynagrasp-frames/1", FORMAT)
 FRAMES_PER_CHUNK = 4  # zstd layout: frames per chunk ...
 FRAMES_PER_SHARD = 256  # ... and per shard file
 RAW_FRAMES_PER_CHUNK = 256  # raw layout: frames per chunk file
@@ -123,11 +129,13 @@ class FrameStore(PerDatasetStore):
                                           "compressors": None, "filters": None,
                                           "config": {"write_empty_chunks": True}}
             else:
-                layout = {"chunks": (FRAMES_PER_CHUNK, K, 3, size, size),
+                layout = {"chunks": (FRAMES_PER_CHUNK, K, 3, size, size), "compressors": checked_zstd(),
                           "shards": (min(FRAMES_PER_SHARD, -(-n // FRAMES_PER_CHUNK) * FRAMES_PER_CHUNK), K, 3, size,
                                      size)}
             sub.create_array("frames", shape=(r.frames, K, 3, size, size), dtype="uint8", fill_value=0,
                              dimension_names=("frame", "view", "channel", "y", "x"), **layout)
+            sub.create_array("crc", shape=(r.frames,), dtype="uint32", fill_value=0, chunks=(max(1, r.frames),),
+                             compressors=checked_zstd())
             sub.create_array("episode_done", shape=(len(r.episode_lengths),), dtype="bool", fill_value=False,
                              chunks=(max(1, len(r.episode_lengths)),))
         group.attrs.update({
@@ -147,7 +155,7 @@ class FrameStore(PerDatasetStore):
 
     def validate(self) -> None:
         a, where = self.group.attrs, str(self.path)
-        if a.get("format") != FORMAT:
+        if a.get("format") not in READ_FORMATS:
             raise StoreSchemaError(f"{where}: format {a.get('format')!r}, expected {FORMAT!r}")
         for key in ("size", "cameras", "resize", "provenance", "complete"):
             if key not in a:
@@ -205,7 +213,8 @@ class FrameStore(PerDatasetStore):
         if name not in self._arrays:
             self._arrays[name] = self.group[name]["frames"]
             if self.complete and self.group.read_only and _RawFrames.applies(self._arrays[name]):
-                self._raw[name] = _RawFrames(self.path / name / "frames", self._arrays[name])
+                crc = self.group[name]["crc"][:] if "crc" in self.group[name] else None
+                self._raw[name] = _RawFrames(self.path / name / "frames", self._arrays[name], crc)
         arr = self._arrays[name]
         if name in self._raw:
             idx = np.arange(arr.shape[0])[frames] if isinstance(frames, slice) else np.asarray(frames, np.int64)
@@ -233,6 +242,8 @@ class FrameStore(PerDatasetStore):
         if frames.dtype != np.uint8 or frames.shape[1:] != (K, 3, S, S):
             raise ValueError(f"episode frames must be (n, {K}, 3, {S}, {S}) uint8, got {frames.shape} {frames.dtype}")
         sub["frames"][start:start + len(frames)] = frames
+        if "crc" in sub:
+            sub["crc"][start:start + len(frames)] = frame_crcs(frames)
         sub["episode_done"][episode] = True
 
     def finalize(self) -> None:
@@ -245,14 +256,20 @@ class FrameStore(PerDatasetStore):
             zarr.consolidate_metadata(str(self.path))
 
 
+def frame_crcs(frames: np.ndarray) -> np.ndarray:
+    """(n,) uint32: the zlib CRC-32 of each frame's bytes (C order), as the ``crc`` array stores them."""
+    return np.array([zlib.crc32(np.ascontiguousarray(f)) for f in frames], np.uint32)
+
+
 class _RawFrames:
     """Frames of one raw-layout array (codecs: ``bytes`` only, regular chunks along the frame axis), read with one
     ``os.preadv`` per frame straight into the output: a raw Zarr v3 chunk file is its C-order array, so frame ``f``
     lies at byte ``(f % chunk) * frame_bytes`` of chunk ``f // chunk``. Each chunk file's size is checked when first
-    opened, so a truncated or missing file is named instead of read as zeros."""
+    opened, so a truncated or missing file is named instead of read as zeros, and each frame read is checked against
+    its CRC-32 (``crc``, format 2), so a flipped byte is named instead of read as pixels."""
 
-    def __init__(self, path: Path, arr: Any):
-        self.path, self.shape = path, tuple(arr.shape)
+    def __init__(self, path: Path, arr: Any, crc: np.ndarray | None = None):
+        self.path, self.shape, self.crc = path, tuple(arr.shape), crc
         self.per_chunk = int(arr.chunks[0])
         self.frame_bytes = int(np.prod(self.shape[1:]))
         self._key = arr.metadata.encode_chunk_key
@@ -294,9 +311,18 @@ class _RawFrames:
         view, fb = memoryview(out).cast("B"), self.frame_bytes
         for k, f in enumerate(frames.tolist()):
             c, o = divmod(f, self.per_chunk)
-            if os.preadv(self._fd(c), [view[k * fb:(k + 1) * fb]], o * fb) != fb:
+            buf = view[k * fb:(k + 1) * fb]
+            if os.preadv(self._fd(c), [buf], o * fb) != fb:
                 raise StoreSchemaError(f"short read in {self.path} chunk {c}; the store is damaged")
+            self._check(f, zlib.crc32(buf))
         return out
+
+    def _check(self, f: int, crc: int) -> None:
+        if self.crc is not None and crc != int(self.crc[f]):
+            c = f // self.per_chunk
+            file = self.path / self._key((c,) + (0,) * (len(self.shape) - 1))
+            raise StoreSchemaError(f"frame cache chunk {file}: frame {f} fails its CRC-32 (damaged); rebuild the store "
+                                   "with `dynagrasp cache-frames --overwrite`")
 
     def read_windows(self, windows: np.ndarray, out: np.ndarray, rows: np.ndarray) -> None:
         """See :meth:`FrameStore.read_windows`: one ``preadv`` per (sample, frame) scatters the frame's K views straight
@@ -319,6 +345,11 @@ class _RawFrames:
                 bufs = [flat[at + v * step_v:at + v * step_v + vb] for v in range(K)]
                 if os.preadv(self._fd(c), bufs, o * fb) != fb:
                     raise StoreSchemaError(f"short read in {self.path} chunk {c}; the store is damaged")
+                if self.crc is not None:
+                    crc = 0
+                    for b in bufs:
+                        crc = zlib.crc32(b, crc)
+                    self._check(f, crc)
 
     def __del__(self, _close: Callable[[int], None] = os.close) -> None:  # os may be gone at interpreter exit
         for fd in self._fds.values():

@@ -119,3 +119,29 @@ def test_raw_reader_equals_zarr_and_the_zstd_layout_and_names_damage(tiny_root, 
     chunk.write_bytes(chunk.read_bytes()[:100])
     with pytest.raises(StoreSchemaError, match="damaged"):
         FrameStore.open(raw.store).read("speed-1", np.array([0, 1]))
+
+
+def test_a_flipped_byte_in_a_frame_is_named_in_both_layouts_never_read_as_pixels(tiny_root, tmp_path):
+    """Raw chunks keep their length when bytes are flipped: every frame read is checked against its CRC-32 (single
+    reads and the training loader's windows alike); the zstd layout's chunks fail their zstd checksum."""
+    from dynagrasp_data.stores.chunks import StoreSchemaError
+    from dynagrasp_data.stores.frames import frame_crcs
+
+    raw = run_cache_frames(_cfg(tiny_root, tmp_path / "raw", size=16))
+    zst = run_cache_frames(_cfg(tiny_root, tmp_path / "zstd", size=16, compression="zstd"))
+    a = FrameStore.open(raw.store)
+    good = a.read("speed-1", np.array([0, 1, 2]))
+    np.testing.assert_array_equal(a.group["speed-1"]["crc"][:3], frame_crcs(good))
+    for store, layout in ((raw.store, "raw"), (zst.store, "zstd")):
+        chunk = next(f for f in sorted((store / "speed-1" / "frames" / "c").rglob("*")) if f.is_file())
+        data = bytearray(chunk.read_bytes())
+        at = min(len(data) - 8, 1000) if layout == "raw" else len(data) // 2
+        for k in range(at, at + 8):
+            data[k] ^= 0x5A
+        chunk.write_bytes(bytes(data))
+        s = FrameStore.open(store)
+        with pytest.raises((StoreSchemaError, RuntimeError), match="CRC-32|damaged|corrupt|checksum"):
+            s.read("speed-1", np.arange(0, 4) if layout == "raw" else slice(0, s.group["speed-1"]["frames"].shape[0]))
+    out = np.zeros((1, 3, 2, 3, 16, 16), np.uint8)
+    with pytest.raises(StoreSchemaError, match="frame 0 fails its CRC-32"):
+        FrameStore.open(raw.store).read_windows("speed-1", np.array([[0, 1]]), out, np.array([0]))
