@@ -382,6 +382,13 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
     from dynagrasp_data.sim.tasks import select_tasks
 
     dest = checkpoint_dir(cfg.vla, cfg.ckpt, cfg.out)
+    spec = POLICIES.get(cfg.vla)
+    start = cfg.init_from or spec.base_checkpoint
+    if not cfg.policy_path and start and spec.trainer is None:  # before anything is written: a refusal leaves nothing
+        from dynagrasp_data.hub import require
+
+        require(start, f"{cfg.vla}'s starting weights", f"--init-from <local directory> (a {cfg.vla} checkpoint), "
+                "or --policy-path <local directory> to register a fine-tuned one")
     model_dir = dest / "pretrained_model"
     if model_dir.exists() and not (dest / "training_record.json").is_file() and (dest / "run").is_dir():
         shutil.rmtree(model_dir)  # a copy cut short before its record: made again from the run's checkpoint below
@@ -405,7 +412,6 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> Path:
         record.update({"vla": cfg.vla, "ckpt": cfg.ckpt, "hash": checkpoint_hash(model_dir)})
         write_json(dest / "training_record.json", record)
         return model_dir
-    spec = POLICIES.get(cfg.vla)
     if spec.trainer is not None:  # a policy dynagrasp trains itself (perceived)
         import importlib
 

@@ -23,14 +23,13 @@ learned view embedding, LayerNorm-ed and concatenated over views.
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dynagrasp_data.hub import MissingWeightsError, require
 from dynagrasp_data.images import resize_uint8
 from dynagrasp_data.model.config import VideoEncoderConfig
 
@@ -44,34 +43,15 @@ _ARCH_FIELDS = {"hidden_size": "hidden_size", "num_hidden_layers": "num_layers",
                 "in_chans": "in_channels"}
 
 
-class MissingPretrainedError(FileNotFoundError):
-    """A pretrained V-JEPA 2 checkpoint that is neither a local directory nor to be had from the Hub."""
-
-
-def _offline() -> bool:
-    return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+#: the video encoder's pretrained weights were not to be had (see :mod:`dynagrasp_data.hub`)
+MissingPretrainedError = MissingWeightsError
 
 
 def pretrained_source(name: str) -> str:
-    """A local directory for the V-JEPA 2 checkpoint ``name`` (a path, or a hub id in the Hugging Face cache), or the
-    hub id itself where the Hub may be reached; :class:`MissingPretrainedError` at once, naming the ways out, where it
-    is offline (``HF_HUB_OFFLINE=1``) and the checkpoint is not in the cache."""
-    if Path(name).exists():
-        return name
-    from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import LocalEntryNotFoundError
-
-    try:
-        return snapshot_download(name, local_files_only=True)
-    except (LocalEntryNotFoundError, ValueError, OSError):
-        pass
-    if _offline():
-        raise MissingPretrainedError(
-            f"the video encoder's pretrained weights {name!r} are not in the Hugging Face cache and the Hub is offline "
-            f"(HF_HUB_OFFLINE=1): download them where the Hub is reachable (`huggingface-cli download {name}`), or "
-            "pass --video-weights <local directory> (a V-JEPA 2 checkpoint of this architecture) or --video-weights "
-            "random (the architecture with random weights)")
-    return name
+    """A local directory for the V-JEPA 2 checkpoint ``name``, or the hub id where the Hub may be reached."""
+    return require(name, "the video encoder's pretrained weights",
+                   "--video-weights <local directory> (a V-JEPA 2 checkpoint of this architecture) or --video-weights "
+                   "random (the architecture with random weights)")
 
 
 def _build_backbone(cfg: VideoEncoderConfig, backbone_config: dict[str, Any] | None) -> tuple[nn.Module, Any]:

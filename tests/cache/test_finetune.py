@@ -567,3 +567,20 @@ def test_instruction_is_refused_where_it_cannot_condition(tmp_path):
     assert "--policy.type=dynagrasp_diffusion" in lerobot_train_command(cfg, "r", "/d", 5, "/run", ["red"])
     with pytest.raises(ValueError, match="no instruction words"):
         lerobot_train_command(cfg, "r", "/d", 5, "/run", [])
+
+
+def test_offline_a_published_start_that_is_not_cached_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+    """Offline (HF_HUB_OFFLINE=1) and not in the Hugging Face cache: one line naming the hub id, how to download it
+    and the flags that replace it, exit 2, and no checkpoint directory or log left behind."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "empty-hf-home"))
+    monkeypatch.chdir(tmp_path)
+    r = CliRunner().invoke(app, ["finetune-base", "--vla", "smolvla", "--ckpt", "coarse", "--out", "ck"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and "'lerobot/smolvla_base' are not in the Hugging Face cache" in text
+    assert "huggingface-cli download lerobot/smolvla_base" in text and "--init-from" in text and "Traceback" not in text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty-hf-home"] or not (tmp_path / "ck").exists()
