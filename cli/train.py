@@ -51,6 +51,8 @@ def train(
                                      "for the target's x, y, vx, vy (privileged labels of `dynagrasp cache-targets`, "
                                      "training only; beyond the paper; 0: none)"),
     targets: Path = typer.Option(None, "--targets", help="target-state store (default target-state.zarr beside --cache)"),
+    precision: str = typer.Option(None, "--precision", help="bf16 (autocast, as on CUDA) or no (fp32); default bf16 "
+                                  "where CUDA supports it, fp32 elsewhere"),
     torch_threads: int = typer.Option(None, "--torch-threads", help="torch threads (default: one per core; 1 when "
                                       "other jobs share the cores, where a full thread pool runs several times slower)"),
     ema: float = typer.Option(0.0, "--ema", help="decay of a moving average of the weights that checkpoints and "
@@ -96,7 +98,8 @@ def train(
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,
                           val_fraction=val_fraction, val_every=val_every, val_samples=val_samples, save_every=save_every,
                           keep_checkpoints=keep_checkpoints,
-                          log_every=log_every, num_workers=num_workers, torch_threads=torch_threads, norm_eps=norm_eps,
+                          log_every=log_every, num_workers=num_workers, torch_threads=torch_threads, precision=precision,
+                          norm_eps=norm_eps,
                           stop_after=stop_after,
                           closed_loop_every=closed_loop_every, closed_loop_episodes=closed_loop_episodes,
                           closed_loop_latency=closed_loop_latency, closed_loop_workers=closed_loop_workers)

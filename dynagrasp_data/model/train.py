@@ -9,8 +9,8 @@ Recipe, one for every base policy (separate weights per base policy: the run dir
   * flow matching as in ``dynawm.py`` (tau = 1 is data), loss on the unpadded action steps only;
   * AdamW (betas 0.9 / 0.95; weight decay on weight matrices only, not on biases, norms or 1-D tokens), linear
     warm-up over ``warmup_steps`` then cosine decay to ``min_lr_ratio * lr`` at ``steps`` (:func:`lr_factor`);
-  * gradient clipping at ``grad_clip`` (global L2 norm); bf16 autocast where CUDA supports bf16, fp32 elsewhere
-    (CPU autocast is left off);
+  * gradient clipping at ``grad_clip`` (global L2 norm); ``precision``: bf16 autocast where CUDA supports bf16, fp32
+    elsewhere, unless set (``bf16`` runs the same autocast on the CPU, the CUDA path's code on any machine);
   * ``batch_size`` is per process: the global batch is ``batch_size x processes``;
   * optional, beyond the paper: ``aux_target`` > 0 adds ``aux_target x`` an auxiliary MSE asking the video tokens for
     the task target's x, y, vx, vy (privileged labels of ``dynagrasp cache-targets``, standardised on the training
@@ -181,6 +181,8 @@ class TrainConfig:
     #: ``bench/bench_threads.py``). Float sums may run in another order on another count; not part of the recipe
     #: (``run.json`` records the count of the run's first invocation).
     torch_threads: int | None = None
+    #: "bf16" (autocast, as on CUDA) | "no" (fp32); None: bf16 where CUDA supports it, fp32 elsewhere
+    precision: str | None = None
     prefetch_factor: int = 2  # batches in flight per worker
     stats_rows: int = 20_000
     #: Floor of the normalisers' std (overrides the size's ``norm_eps``, saved in the model config). Some action
@@ -204,6 +206,8 @@ class TrainConfig:
     closed_loop_workers: int = 2  # episode processes (training waits meanwhile)
 
     def __post_init__(self) -> None:
+        if self.precision not in (None, "bf16", "no"):
+            raise ValueError(f"--precision must be bf16 or no, got {self.precision!r}")
         cacheable_spec(self.vla)
         check_ckpt_kind(self.ckpt)
         SIZES.get(self.size)
@@ -459,7 +463,7 @@ class TrainJob:
         if cfg.torch_threads is not None:
             torch.set_num_threads(cfg.torch_threads)
         cuda = torch.cuda.is_available()
-        self.precision = "bf16" if cuda and torch.cuda.is_bf16_supported() else "no"
+        self.precision = cfg.precision or ("bf16" if cuda and torch.cuda.is_bf16_supported() else "no")
         self.acc = Accelerator(cpu=not cuda, mixed_precision=self.precision)
         self.rank, self.world = self.acc.process_index, self.acc.num_processes
         self.run_dir = cfg.out

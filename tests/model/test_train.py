@@ -439,3 +439,15 @@ def test_aux_target_fits_a_head_on_the_tokens_resumes_exactly_and_leaves_the_che
         TrainJob(config(tiny, tmp_path / "split", resume=True, **{**kw, "aux_target": 0.5}))
     with pytest.raises(ValueError, match="has no vision"):
         config(tiny, tmp_path / "nv", variant="no-vision", aux_target=1.0)
+
+
+def test_the_cuda_precision_path_runs_on_the_cpu_with_bf16_autocast(tiny, tmp_path):
+    """``precision="bf16"``: the autocast the CUDA path takes, here on the CPU, for a few steps of a vision variant;
+    the losses are finite and the run records the precision; another value is refused."""
+    out = tmp_path / "bf16"
+    run_train(config(tiny, out, variant="direct-start", steps=3, warmup_steps=1, precision="bf16"))
+    losses = [r["loss"] for r in records(out)]
+    assert len(losses) == 3 and all(np.isfinite(losses))
+    assert json.loads((out / "run.json").read_text())["mixed_precision"] == "bf16"
+    with pytest.raises(ValueError, match="--precision must be bf16 or no"):
+        config(tiny, tmp_path / "x", precision="fp8")
