@@ -7,6 +7,9 @@
 
 Uses an ACT policy with lerobot's default architecture and random weights (ResNet-18 from scratch: nothing is
 downloaded) over a small dataset collected on the fly unless --root points at one.
+
+``--batching``: instead, frames/s of ``cache-chunks`` at batch 1 against ``--batch-size``, interleaved, for each
+network base of ``--vlas`` at its real size (ACT as above; the perceived base at its recipe's size, untrained).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ def main() -> None:
     p.add_argument("--task", default="base-2")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--batching", action="store_true", help="batch 1 against --batch-size, per base of --vlas")
+    p.add_argument("--vlas", default="act,perceived")
     a = p.parse_args()
 
     from dynagrasp_data.cache.job import CacheConfig, run_cache
@@ -47,6 +52,8 @@ def main() -> None:
         root = work / "ds"
         collect(CollectConfig(tasks=[a.task], episodes=2, root=root))
     ckpt = init_act_checkpoint(root / a.task, work / "act")
+    if a.batching:
+        return batching(a, root, work, {"act": ckpt})
     cache_rates = []
     for k in range(a.repeats):
         cfg = CacheConfig(vla="act", ckpt="coarse", root=root, tasks=[a.task], out=work / f"c{k}", policy_path=str(ckpt),
@@ -69,6 +76,23 @@ def main() -> None:
     print(f"forward {fwd:8.2f} frames/s   (runs: {', '.join(f'{x:.2f}' for x in fwd_rates)})")
     print(f"ratio cache / forward: {cache / fwd:.3f}  (target >= 0.9 -> {'MET' if cache / fwd >= 0.9 else 'NOT MET'})")
     np.testing.assert_allclose(store.read(slice(0, len(batches[0]["task"]))), policy.chunk_batch(batches[0]), atol=1e-5)
+
+
+def batching(a, root: Path, work: Path, ckpts: dict) -> None:
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
+    from dynagrasp_data.testing.checkpoints import init_perceived_checkpoint
+
+    for vla in a.vlas.split(","):
+        path = ckpts.get(vla) or init_perceived_checkpoint(work / vla)
+        rates: dict[int, list[float]] = {1: [], a.batch_size: []}
+        for k in range(a.repeats):
+            for b in rates:
+                cfg = CacheConfig(vla=vla, ckpt="coarse", root=root, tasks=[a.task], out=work / f"{vla}-b{b}-{k}",
+                                  policy_path=str(path), batch_size=b)
+                rates[b].append(run_cache(cfg).frames_per_s)
+        one, many = statistics.median(rates[1]), statistics.median(rates[a.batch_size])
+        print(f"{vla}: cache-chunks {one:.1f} frames/s at batch 1, {many:.1f} at batch {a.batch_size}: "
+              f"{many / one:.2f}x (medians of {a.repeats}, torch threads {torch.get_num_threads()})")
 
 
 if __name__ == "__main__":

@@ -36,32 +36,6 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def recipe_perceived(out: Path) -> Path:
-    """An untrained ``perceived`` checkpoint at the sizes ``finetune-base --vla perceived`` trains."""
-    import numpy as np
-    import torch
-
-    from dynagrasp_data.cache.perceived import INFERENCE_STEPS, PERCEPTION, STATE_POLICY
-    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception, PerceptionNet
-    from dynagrasp_data.testing.checkpoints import init_target_diffusion_checkpoint
-
-    def box(n, lo, hi):
-        return {"mean": np.full(n, (lo + hi) / 2, np.float32), "std": np.full(n, (hi - lo) / 4, np.float32),
-                "min": np.full(n, lo, np.float32), "max": np.full(n, hi, np.float32)}
-
-    stats = {"observation.state": box(9, -1.0, 1.0), "action": box(7, -0.02, 0.02)}
-    settings = {k: v for k, v in STATE_POLICY.items() if k not in ("n_obs_steps",)}
-    init_target_diffusion_checkpoint(stats, out, n_obs_steps=STATE_POLICY["n_obs_steps"],
-                                     num_inference_steps=INFERENCE_STEPS, **settings)
-    torch.manual_seed(0)
-    config = {"format": PERCEPTION_FORMAT, "size": 96, "keypoints": PERCEPTION["keypoints"],
-              "width": PERCEPTION["width"], "lag": STATE_POLICY["obs_stride"], "mean": [0.5, 0.0, 0.5, 0.2],
-              "std": [0.1] * 4, "state_mean": [0.0] * 9, "state_std": [1.0] * 9, "state_input": False,
-              "gripper": "binary", "basket": "held"}
-    Perception(PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"], state_input=False), config).save(out)
-    return out
-
-
 class Timers:
     """Seconds in ``env.step`` and in ``render_camera`` (rendering happens inside the step)."""
 
@@ -147,6 +121,7 @@ def main() -> None:
     from dynagrasp_data.policies import resolve_policy
     from dynagrasp_data.seeds import DEV_SEEDS
     from dynagrasp_data.sim.env import make_env
+    from dynagrasp_data.testing.checkpoints import init_perceived_checkpoint
 
     torch.set_num_threads(args.threads)
     timers = Timers()
@@ -165,7 +140,7 @@ def main() -> None:
     loop = LoopConfig()
     bases = {}
     for name in args.bases.split(","):
-        path = recipe_perceived(tmp / "perceived") if name == "perceived" else None
+        path = init_perceived_checkpoint(tmp / "perceived") if name == "perceived" else None
         bases[name] = resolve_policy(name, "coarse", policy_path=path).build()
     for base in bases.values():  # warm-up: renderer contexts, torch kernels
         run_loop(envs, base, regen, episodes[:2], 2, loop, timers)

@@ -75,3 +75,31 @@ def init_target_diffusion_checkpoint(stats: str | Path | dict, out: str | Path, 
     n_obs = config.pop("n_obs_steps", 1)
     settings = {"n_obs_steps": n_obs, "horizon": 16, "n_action_steps": 10, "drop_n_last_frames": 7 - n_obs}
     return _save_untrained("dynagrasp_diffusion", stats, out, seed, {**settings, **config}, target=True)
+
+
+def init_perceived_checkpoint(out: str | Path) -> Path:
+    """Save an *untrained* ``perceived`` checkpoint at the sizes ``finetune-base --vla perceived`` trains (perception
+    net 32 keypoints x 32 channels at 96 px, views only; Diffusion state policy (64, 128, 256), 20 DDIM steps; held
+    basket, binary gripper) with hand-made normalisation stats: the cost of the real base, not its skill."""
+    import numpy as np
+    import torch
+
+    from dynagrasp_data.cache.perceived import INFERENCE_STEPS, PERCEPTION, STATE_POLICY
+    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception, PerceptionNet
+
+    def box(n, lo, hi):
+        return {"mean": np.full(n, (lo + hi) / 2, np.float32), "std": np.full(n, (hi - lo) / 4, np.float32),
+                "min": np.full(n, lo, np.float32), "max": np.full(n, hi, np.float32)}
+
+    stats = {"observation.state": box(9, -1.0, 1.0), "action": box(7, -0.02, 0.02)}
+    settings = {k: v for k, v in STATE_POLICY.items() if k not in ("n_obs_steps",)}
+    out = Path(out)
+    init_target_diffusion_checkpoint(stats, out, n_obs_steps=STATE_POLICY["n_obs_steps"],
+                                     num_inference_steps=INFERENCE_STEPS, **settings)
+    torch.manual_seed(0)
+    config = {"format": PERCEPTION_FORMAT, "size": 96, "keypoints": PERCEPTION["keypoints"],
+              "width": PERCEPTION["width"], "lag": STATE_POLICY["obs_stride"], "mean": [0.5, 0.0, 0.5, 0.2],
+              "std": [0.1] * 4, "state_mean": [0.0] * 9, "state_std": [1.0] * 9, "state_input": False,
+              "gripper": "binary", "basket": "held"}
+    Perception(PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"], state_input=False), config).save(out)
+    return out
