@@ -111,6 +111,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1, help="interleaved rounds (medians over rounds)")
     ap.add_argument("--size", default="cpu", help="DynaWM size")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--device", default="cpu", help="torch device of the base policies and DynaWM (cpu, cuda)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args()
 
@@ -131,7 +132,7 @@ def main() -> None:
     g = torch.Generator().manual_seed(0)
     chunks = torch.randn(256, 10, 7, generator=g) * 0.01
     model.fit_normalizers(chunks, chunks, torch.randn(256, 9, generator=g) * 0.3)
-    regen = Regenerator(DynaWMRef.resolve(model.save_pretrained(tmp / "dynawm")))
+    regen = Regenerator(DynaWMRef.resolve(model.save_pretrained(tmp / "dynawm")), args.device)
     sizes = [int(e) for e in args.envs.split(",")]
     tasks = args.tasks.split(",")
     episodes = [(t, DEV_SEEDS.start + i) for t in tasks for i in range(args.episodes)]
@@ -141,7 +142,7 @@ def main() -> None:
     bases = {}
     for name in args.bases.split(","):
         path = init_perceived_checkpoint(tmp / "perceived") if name == "perceived" else None
-        bases[name] = resolve_policy(name, "coarse", policy_path=path).build()
+        bases[name] = resolve_policy(name, "coarse", policy_path=path).build(args.device)
     for base in bases.values():  # warm-up: renderer contexts, torch kernels
         run_loop(envs, base, regen, episodes[:2], 2, loop, timers)
 
@@ -157,7 +158,8 @@ def main() -> None:
             env.close()
 
     print(f"{len(episodes)} episodes per loop ({','.join(tasks)} x {args.episodes}, step limit "
-          f"{args.max_steps or 'own'}), {args.rounds} round(s), DynaWM {args.size}, torch threads {args.threads}; "
+          f"{args.max_steps or 'own'}), {args.rounds} round(s), DynaWM {args.size}, device {args.device}, torch threads "
+          f"{args.threads}; "
           f"{total:.0f} s in all")
     print(f"{'base + DynaWM':<14} {'E':>3} {'episodes/core-s':>16} {'x serial':>9} {'ms/step':>8} {'render':>7} "
           f"{'physics+IK':>11} {'base':>7} {'DynaWM':>7} {'same as serial':>15}")
