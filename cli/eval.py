@@ -139,6 +139,7 @@ def eval_cmd(
     """Closed-loop evaluation of a frozen base policy, with or without DynaWM regenerating its chunks (resumable)."""
     from dynagrasp_data.eval.job import EvalConfig, ResultsMismatchError, prepare_eval, run_eval
     from dynagrasp_data.eval.ledger import LedgerRefusal
+    from dynagrasp_data.files import BusyError
     from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
     from dynagrasp_data.sim.tasks import select_tasks
 
@@ -160,7 +161,7 @@ def eval_cmd(
         raise bad_input(str(e)) from None
     try:
         outcome = run_eval(cfg, plan, on_event=LiveTable(console))
-    except (ResultsMismatchError, LedgerRefusal) as e:
+    except (ResultsMismatchError, LedgerRefusal, BusyError) as e:
         raise bad_input(str(e)) from None
     except ChunkShapeError as e:
         console.print(f"[red]error:[/red] {e}", soft_wrap=True)

@@ -1,9 +1,12 @@
-"""Writing files so that a kill never leaves half of one: the one atomic JSON writer of the package."""
+"""Writing files so that a kill never leaves half of one (the one atomic JSON writer of the package), and one writer at
+a time (:func:`writer_lock`)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -32,3 +35,26 @@ def write_json(path: str | Path, obj: Any, indent: int = 2, default: Any = None,
     if durable:
         fsync_dir(path.parent)
     return path
+
+
+class BusyError(RuntimeError):
+    """Another process is writing what this one was to write; the message names it."""
+
+
+@contextlib.contextmanager
+def writer_lock(lock: str | Path, busy: str) -> Iterator[None]:
+    """Hold an advisory ``flock`` on the file ``lock`` while inside (freed when the holder dies), or raise
+    :class:`BusyError` with the message ``busy`` at once where another process holds it."""
+    import fcntl
+
+    lock = Path(lock)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BusyError(busy) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -100,6 +100,16 @@ def run_cache(cfg: CacheConfig, on_event: OnEvent | None = None) -> CacheResult:
 
     An existing store is checked first (:func:`dynagrasp_data.verify.check_chunk_store`): damaged shards (missing,
     unreadable, NaN) are marked unwritten and written again, so "up to date" means intact."""
+    from dynagrasp_data.files import writer_lock
+
+    rank = _dist()[0]
+    store = Path(cfg.store_path).resolve()
+    lock = store.parent / f".{store.name}.rank-{rank}.lock"  # ranks write disjoint shards; one process a rank
+    with writer_lock(lock, f"another dynagrasp cache-chunks is writing to {cfg.store_path}; wait for it or stop it"):
+        return _run_cache(cfg, on_event)
+
+
+def _run_cache(cfg: CacheConfig, on_event: OnEvent | None = None) -> CacheResult:
     from dynagrasp_data.sim.tasks import select_tasks
     from dynagrasp_data.verify import check_chunk_store, raise_if
 

@@ -45,6 +45,7 @@ from typing import Any, ClassVar
 from dynagrasp_data.collect.recorder import Episode, TaskStore, WriterConfig
 from dynagrasp_data.collect.rollout import run_episode
 from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool, spool_drop, spool_in
+from dynagrasp_data.files import BusyError, writer_lock
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import COLLECT_SEEDS, SEED_RANGES
 
@@ -213,28 +214,18 @@ def collect(cfg: CollectConfig, on_event: OnEvent | None = None, key_source=None
         return _collect(cfg, on_event, key_source)
 
 
-class RootBusyError(RuntimeError):
-    """Another collection holds the root."""
+RootBusyError = BusyError  # another collection holds the root
 
 
 @contextlib.contextmanager
 def _root_lock(root: Path):
     """One collection per root at a time (an advisory ``flock`` on ``<root>/.collect.lock``, freed on death)."""
-    import fcntl
-
     from dynagrasp_data.collect.recorder import check_root
 
     check_root(root)
     root.mkdir(parents=True, exist_ok=True)
-    with open(root / ".collect.lock", "w") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise RootBusyError(f"another dynagrasp collect is writing to {root}; wait for it or stop it") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    with writer_lock(root / ".collect.lock", f"another dynagrasp collect is writing to {root}; wait for it or stop it"):
+        yield
 
 
 def _collect(cfg: CollectConfig, on_event: OnEvent | None, key_source) -> CollectReport:

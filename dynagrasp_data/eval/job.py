@@ -52,7 +52,7 @@ import numpy as np
 from dynagrasp_data import __version__
 from dynagrasp_data.eval.loop import DynaWMRef, Episode, LoopConfig, Regenerator, run_lockstep
 from dynagrasp_data.features import DEFAULT_N_ACTION_STEPS
-from dynagrasp_data.files import write_json
+from dynagrasp_data.files import write_json, writer_lock
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import SEED_RANGES, SPLIT_NAMES, SPLITS, split_of
@@ -613,6 +613,16 @@ def run_eval(cfg: EvalConfig, plan: EvalPlan | None = None, on_event: OnEvent | 
 
     t0 = time.perf_counter()
     plan = plan or prepare_eval(cfg)
+    rank = ranks()[0]
+    out = Path(cfg.out).resolve()
+    lock = out.parent / (f".{out.name}.eval.lock" if rank == 0 else f".{out.name}.eval.rank-{rank}.lock")
+    with writer_lock(lock, f"another dynagrasp eval is writing to {cfg.out}; wait for it or stop it"):
+        return _run_eval(cfg, plan, on_event, t0)
+
+
+def _run_eval(cfg: EvalConfig, plan: EvalPlan, on_event: OnEvent | None, t0: float) -> EvalOutcome:
+    from dynagrasp_data.distributed import ranks
+
     all_jobs = jobs_for(cfg)
     units = list(dict.fromkeys(unit_of(j) for j in all_jobs))
     rank, world, barrier = ranks()

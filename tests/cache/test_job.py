@@ -216,3 +216,14 @@ def test_lerobot_caches_killed_at_two_points_equal_a_clean_run(tiny_root, tmp_pa
     a, b = ChunkStore.open(resumed.store).read(slice(None)), ChunkStore.open(clean.store).read(slice(None))
     assert np.isfinite(a).all()
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_second_cache_chunks_on_a_store_being_written_is_refused(tiny_root, tmp_path):
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
+    from dynagrasp_data.files import BusyError, writer_lock
+
+    cfg = CacheConfig(vla="reactive", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path / "c")
+    with writer_lock(tmp_path / "c" / ".reactive-coarse.zarr.rank-0.lock", "held"):
+        with pytest.raises(BusyError, match="another dynagrasp cache-chunks is writing to"):
+            run_cache(cfg)
+    assert not cfg.store_path.exists()

@@ -385,3 +385,14 @@ def test_more_ranks_than_units_is_refused_before_anything_is_written(tmp_path, m
     with pytest.raises(ValueError, match=r"3 ranks for 2 \(task, seed\) units"):
         run_eval(EvalConfig(vla="reactive", tasks=["base-1"], episodes=2, max_steps=5, out=tmp_path / "o"))
     assert not (tmp_path / "o").exists()
+
+
+def test_a_second_eval_into_a_results_directory_being_written_is_refused(tmp_path):
+    from dynagrasp_data.files import BusyError, writer_lock
+
+    out = tmp_path / "r"
+    with writer_lock(tmp_path / ".r.eval.lock", "held"):  # what a running eval holds
+        with pytest.raises(BusyError, match=f"another dynagrasp eval is writing to {out}"):
+            run_eval(EvalConfig(vla="reactive", tasks=["base-1"], episodes=1, max_steps=5, out=out))
+    assert not out.exists()
+    assert run_eval(EvalConfig(vla="reactive", tasks=["base-1"], episodes=1, max_steps=5, out=out)).records
