@@ -37,3 +37,4 @@ bench: setup
 	$(VENV)/python bench/bench_fastpath.py
 	$(VENV)/python bench/bench_base_cost.py
 	LP_NUM_THREADS=1 taskset -c 0 $(VENV)/python bench/bench_eval.py
+	OMP_NUM_THREADS=1 $(VENV)/python bench/bench_paper_size.py
