@@ -464,6 +464,10 @@ class TrainJob:
             torch.set_num_threads(cfg.torch_threads)
         cuda = torch.cuda.is_available()
         self.precision = cfg.precision or ("bf16" if cuda and torch.cuda.is_bf16_supported() else "no")
+        from accelerate.state import AcceleratorState
+
+        if AcceleratorState._shared_state and AcceleratorState().mixed_precision != self.precision:
+            AcceleratorState._reset_state()  # a job in this process ran at another precision (accelerate keeps one)
         self.acc = Accelerator(cpu=not cuda, mixed_precision=self.precision)
         self.rank, self.world = self.acc.process_index, self.acc.num_processes
         self.run_dir = cfg.out
