@@ -281,12 +281,15 @@ class EpisodeRunner:
 
         envs = self.free.get(task)
         if envs:
-            return envs.pop()
+            env = envs.pop()
+            if not envs:
+                del self.free[task]
+            return env
         return make_env(task, render_images=False, max_steps=self.plan.max_steps)
 
     def _release(self, env) -> None:
-        self.free.setdefault(env.spec_task.name, []).append(env)
-        self.free[env.spec_task.name] = self.free.pop(env.spec_task.name)  # the last used last
+        name = env.spec_task.name
+        self.free[name] = [*self.free.pop(name, []), env]  # the last used last
         while sum(map(len, self.free.values())) > self.slots + 1:
             oldest = next(iter(self.free))
             self.free[oldest].pop(0).close()

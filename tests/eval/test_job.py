@@ -396,3 +396,12 @@ def test_a_second_eval_into_a_results_directory_being_written_is_refused(tmp_pat
             run_eval(EvalConfig(vla="reactive", tasks=["base-1"], episodes=1, max_steps=5, out=out))
     assert not out.exists()
     assert run_eval(EvalConfig(vla="reactive", tasks=["base-1"], episodes=1, max_steps=5, out=out)).records
+
+
+def test_lockstep_over_many_tasks_reuses_and_closes_environments(tmp_path):
+    """More tasks than slots, episodes ending out of order: environments are taken and given back per task and the
+    free ones beyond the slots are closed; the records equal the serial run's."""
+    kw = dict(vla="reactive", tasks=["base-1", "base-2", "speed-1", "speed-2", "speed-3"], episodes=2, max_steps=25)
+    serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
+    vec = run_eval(EvalConfig(**kw, envs_per_worker=3, out=tmp_path / "vec"))
+    assert [comparable(r) for r in vec.records] == [comparable(r) for r in serial.records]
