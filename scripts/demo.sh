@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The whole pipeline at smoke scale on the embedded default (2 tasks, a few episodes, a few optimiser steps):
 # collect -> finetune-base (ACT, coarse) -> cache-chunks -> cache-frames -> train DynaWM (cpu) -> eval both arms -> report.
-# It shows every stage working end to end on a 2-core CPU machine with no network in ~10-15 minutes; its numbers
-# mean nothing. The full-scale recipe (GPU, 32 tasks x 50 episodes, the VLAs) is docs/reproduce.md.
+# It shows every stage working end to end on a 2-core CPU machine with no network; those numbers mean nothing. Then a
+# result that does: the DynaWM trained by the recipe on the privileged `reactive` coarse base (its checkpoint ships in
+# docs/records/), base vs base + DynaWM on the same tasks, a few development episodes each. The full-scale recipe (GPU,
+# 32 tasks x 50 episodes, the VLAs) is docs/reproduce.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
@@ -23,4 +25,9 @@ $dg train --vla act --ckpt coarse --root "$D/data" --task "$TASKS" --cache "$D/c
 $dg eval --vla act --ckpt coarse --checkpoints "$D/checkpoints" --dynawm "$D/runs/act-coarse-direct-start" --also-base \
   --task "$TASKS" --episodes 2 --max-steps 150 --workers 2 --out "$D/results"
 $dg report --results "$D/results" --out "$D/report"
-echo "== demo done: everything is under $D (SMOKE SCALE; the full recipe is docs/reproduce.md) =="
+echo "== a trained DynaWM: the reactive coarse row's (a privileged control base, not a VLA; docs/results.md) =="
+$dg eval --vla reactive --ckpt coarse --dynawm docs/records/dynawm-reactive-coarse/direct-start-K0 --also-base \
+  --task "$TASKS" --episodes "${EPISODES:-6}" --workers 2 --envs-per-worker 4 --out "$D/results-reactive"
+$dg report --results "$D/results-reactive" --out "$D/report-reactive" --no-plots
+echo "== demo done: everything is under $D (the smoke chain's numbers mean nothing; the reactive row's are 6 episodes a"
+echo "   task of the development split; the full recipe is docs/reproduce.md) =="
