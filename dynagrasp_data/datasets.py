@@ -84,6 +84,47 @@ def read_sidecar(root: Path) -> dict[str, Any] | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
+#: the files of a dataset its content manifest leaves out: the sidecar that holds it, and collect's journal
+_NOT_CONTENT = (SIDECAR, "meta/dynagrasp_journal")
+
+
+def content_manifest(root: Path) -> dict[str, dict[str, Any]]:
+    """{relative path: {"size", "sha256"}} of every file of the dataset at ``root`` but the sidecar and the journal:
+    what ``collect`` writes into the sidecar at each commit, and what :func:`check_dataset` checks against."""
+    root = Path(root)
+    out = {}
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        rel = f.relative_to(root).as_posix()
+        if rel == _NOT_CONTENT[0] or rel.startswith(_NOT_CONTENT[1]) or "/." in f"/{rel}" or ".tmp" in rel:
+            continue
+        h = hashlib.sha256()
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        out[rel] = {"size": f.stat().st_size, "sha256": h.hexdigest()}
+    return out
+
+
+def _check_content(ds: Path, side: dict, full: bool, fix: str) -> list[Problem]:
+    """The files the sidecar's content manifest lists: present at their size (cheap), and with ``full`` their
+    sha256. A dataset without a manifest is not checked here."""
+    problems = []
+    for rel, want in (side.get("content") or {}).items():
+        f = ds / rel
+        if not f.is_file():
+            problems.append(Problem(str(f), "missing (listed in the dataset's content manifest)", fix))
+        elif f.stat().st_size != want["size"]:
+            problems.append(Problem(str(f), f"{f.stat().st_size} bytes, its manifest says {want['size']}", fix))
+        elif full:
+            h = hashlib.sha256()
+            with f.open("rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            if h.hexdigest() != want["sha256"]:
+                problems.append(Problem(str(f), "content differs from its manifest's sha256 (damaged)", fix))
+    return problems
+
+
 def sidecar(root: Path) -> dict[str, Any]:
     """A dataset's sidecar record (``meta/dynagrasp.json``); FileNotFoundError where it has none."""
     side = read_sidecar(root)
@@ -107,7 +148,8 @@ def check_dataset(ds: str | Path, decode: bool = False, open_videos: bool = True
     """A LeRobot v3 task dataset as ``dynagrasp collect`` writes it: ``meta/info.json`` (fps, counts), the episodes
     table, every data file's parquet footer and row count, every video file present and non-empty (``open_videos``:
     its header read and its frame count checked; ``decode``: the last frame of each episode decoded
-    too), and our sidecar's episode count. An empty dataset (no episode yet) is intact."""
+    too), our sidecar's episode count, and every file the sidecar's content manifest lists at its size (``decode``:
+    its sha256 too, so a same-length change is found). An empty dataset (no episode yet) is intact."""
     import pyarrow.parquet as pq
 
     ds = Path(ds)
@@ -180,6 +222,8 @@ def check_dataset(ds: str | Path, decode: bool = False, open_videos: bool = True
     if side is not None and len(side.get("episodes", [])) != n_eps:
         problems.append(Problem(str(ds / "meta" / "dynagrasp.json"), f"lists {len(side.get('episodes', []))} "
                                 f"episodes, the dataset has {n_eps}", fix))
+    if side is not None:
+        problems += _check_content(ds, side, decode, fix)
     return problems
 
 

@@ -139,3 +139,21 @@ def test_verify_bad_paths_exit_2(tmp_path):
     assert r.exit_code == 2 and "does not exist" in " ".join(r.output.split())
     r = CliRunner().invoke(app, ["verify", str(tmp_path)])
     assert r.exit_code == 2 and "not a dataset" in " ".join(r.output.split())
+
+
+@pytest.mark.parametrize("target", ["parquet", "mp4"])
+def test_a_same_length_change_to_a_dataset_file_is_found_by_verify_full(copy, target):
+    """The sidecar's content manifest (size + sha256 per file, written at every commit): 8 bytes flipped in a
+    parquet or mp4 keep the file's length and pass the cheap checks; ``verify --full`` names the file."""
+    ds = copy / "base-2"
+    assert check_dataset(ds, decode=True) == []
+    f = _data_file(ds) if target == "parquet" else _video(ds)
+    raw = bytearray(f.read_bytes())
+    at = len(raw) // 2
+    for k in range(at, at + 8):
+        raw[k] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    problems = check_dataset(ds, decode=True)
+    assert any(p.path == str(f) and "sha256" in p.what for p in problems), problems
+    r = CliRunner().invoke(app, ["verify", str(ds), "--full"])
+    assert r.exit_code == 1 and f.name in r.output and "Traceback" not in r.output, r.output

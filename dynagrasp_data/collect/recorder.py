@@ -24,6 +24,8 @@ Sidecar ``meta/dynagrasp.json`` (lerobot has no place for per-episode fields of 
                 target_speeds (m/s, one per target, drawn), rebounds_before_contact (one per target: velocity
                 changes > 30 % before the robot first touched it), first_contact_step (or null)}]
     failed:   [{seed, steps, source}]   attempts that did not succeed, in seed order (they are not in the data)
+    content:  {path: {size, sha256}}    every other file of the dataset at the commit (datasets.content_manifest):
+                                        ``verify`` checks the sizes, ``verify --full`` the hashes
 
 ``episodes[i]`` describes lerobot episode ``i``; the sidecar and ``meta/info.json`` always agree on the count
 after a commit, and :meth:`TaskStore.open` checks it.
@@ -61,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from dynagrasp_data.datasets import SIDECAR, read_sidecar, repo_id
+from dynagrasp_data.datasets import SIDECAR, content_manifest, read_sidecar, repo_id
 from dynagrasp_data.features import ACTION, ACTION_NAMES, CAMERAS, FPS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_NAMES
 from dynagrasp_data.files import fsync_dir, write_json
 from dynagrasp_data.settings import setting_diff
@@ -467,6 +469,7 @@ class TaskStore:
         self.sidecar["episodes"] += self._pending
         self.sidecar["failed"] += self._pending_failed
         self.sidecar["session"] = self._session
+        self.sidecar["content"] = content_manifest(self.path)  # size + sha256 of every file lerobot wrote
         write_json(self.path / SIDECAR, self.sidecar, indent=1)  # <- the commit point
         # Retire the journal atomically (a kill inside rmtree would leave a journal without journal.json):
         # the renamed directory matches JOURNAL.tmp*, which the next open deletes.
