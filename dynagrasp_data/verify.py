@@ -139,6 +139,21 @@ def kind_of(path: str | Path) -> str:
     raise ValueError(f"{path} is not a dataset, a collection root, a chunk store or a frame cache")
 
 
+def _incomplete_chunk_store(path: Path) -> list[Problem]:
+    """A chunk store not yet complete, as ``train`` sees it (it refuses one): the command that finishes it."""
+    from dynagrasp_data.stores.chunks import ChunkStore
+
+    try:
+        store = ChunkStore.open(path)
+    except (FileNotFoundError, ValueError):
+        return []  # check_chunk_store names it
+    left = int((~store.group["shard_done"][:]).sum())
+    if not left:
+        return []
+    return [Problem(str(path), f"incomplete: {left} of {store.num_shards} shards not written yet (train refuses it)",
+                    _rebuild_chunks(path, store).replace("rewrites the damaged shards", "writes the rest"))]
+
+
 def check_path(path: str | Path, full: bool = False) -> tuple[str, list[Problem]]:
     """(kind, problems) for whatever ``path`` is (see :func:`kind_of`)."""
     kind = kind_of(path)
@@ -148,7 +163,7 @@ def check_path(path: str | Path, full: bool = False) -> tuple[str, list[Problem]
         return kind, [p for d in sorted(Path(path).iterdir()) if (d / "meta" / "info.json").is_file()
                       for p in check_dataset(d, decode=full)]
     if kind == "chunk-store":
-        return kind, check_chunk_store(path)
+        return kind, check_chunk_store(path) + _incomplete_chunk_store(Path(path))
     return kind, check_frame_store(path, full=full)
 
 

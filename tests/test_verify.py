@@ -157,3 +157,17 @@ def test_a_same_length_change_to_a_dataset_file_is_found_by_verify_full(copy, ta
     assert any(p.path == str(f) and "sha256" in p.what for p in problems), problems
     r = CliRunner().invoke(app, ["verify", str(ds), "--full"])
     assert r.exit_code == 1 and f.name in r.output and "Traceback" not in r.output, r.output
+
+
+def test_verify_and_train_agree_that_an_unfinished_chunk_store_is_not_intact(copy, tmp_path):
+    from dynagrasp_data.stores.chunks import ChunkStore
+    from dynagrasp_data.verify import check_path
+
+    path = _store(copy, tmp_path / "c").store
+    s = ChunkStore.open(path, mode="r+")
+    s.group["shard_done"][0] = False
+    s.group.attrs["complete"] = False
+    kind, problems = check_path(path)
+    assert kind == "chunk-store" and [p.what.split(":")[0] for p in problems] == ["incomplete"]
+    assert "dynagrasp cache-chunks --vla reactive --ckpt fine" in problems[0].fix and "writes the rest" in problems[0].fix
+    assert check_chunk_store(path) == []  # what cache-chunks reads before it resumes: no damage, just work left
