@@ -7,8 +7,25 @@ rank of one. The process group (gloo, so CPU machines join too) is made on first
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+
+
+@contextlib.contextmanager
+def single_rank() -> Iterator[None]:
+    """Inside, this process is a world of one (a job that one rank runs alone, such as ``train``'s closed-loop
+    validation, must not wait on ranks that never join it)."""
+    saved = {k: os.environ.get(k) for k in ("WORLD_SIZE", "RANK")}
+    os.environ["WORLD_SIZE"], os.environ["RANK"] = "1", "0"
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def world_size() -> int:

@@ -322,8 +322,10 @@ class EpisodeRunner:
     def record(self, ep: Episode, r) -> dict:
         """The job's result (``{"index", "record"}``) once its episode ended; its environment is free again."""
         plan, job = self.plan, ep.job
-        video_path = ep.video.finish(r.success) if ep.video is not None else None
-        self._release(ep.env)
+        try:
+            video_path = ep.video.finish(r.success) if ep.video is not None else None
+        finally:
+            self._release(ep.env)
         d = plan.dynawm if job.arm == "dynawm" else None
         record = {
             "arm": job.arm, "split": plan.split, "task": r.task, "family": r.family, "seed": r.seed,
@@ -643,8 +645,8 @@ def _run_eval(cfg: EvalConfig, plan: EvalPlan, on_event: OnEvent | None, t0: flo
     barrier()
     results_file = cfg.out / "episodes.jsonl"
     done = _read_records(results_file)
-    if world > 1:
-        done += _part_records(cfg, plan)
+    seen = {(r["arm"], r["task"], r["seed"]) for r in done}
+    done += [r for r in _part_records(cfg, plan) if (r["arm"], r["task"], r["seed"]) not in seen]  # a killed shard's
     have = {(r["arm"], r["task"], r["seed"]) for r in done}
     mine = {u for i, u in enumerate(units) if i % world == rank}
     jobs = [j for j in all_jobs if (j.arm, j.task, j.seed) not in have and unit_of(j) in mine]
@@ -687,7 +689,9 @@ def _run_eval(cfg: EvalConfig, plan: EvalPlan, on_event: OnEvent | None, t0: flo
         done_n = len(records)
         return EvalOutcome(cfg.out, records, json.loads((cfg.out / "summary.json").read_text()),
                            done_n - len(done), time.perf_counter() - t0, stopped)
-    return _finish(cfg, plan, records, len(done), t0, stopped)
+    outcome = _finish(cfg, plan, records, len(done), t0, stopped)
+    shutil.rmtree(cfg.out / PARTS, ignore_errors=True)  # a sharded run's parts, now in episodes.jsonl
+    return outcome
 
 
 def _finish(cfg: EvalConfig, plan: EvalPlan, records: list[dict], before: int, t0: float, stopped: bool) -> EvalOutcome:
@@ -772,10 +776,15 @@ def _run_parallel(plan: EvalPlan, jobs: list[Job], workers: int, slots: int, con
 def closed_loop_validation(checkpoint: Path, *, vla: str, ckpt: str, tasks: list[str], episodes: int,
                            policy_path: str | None, latency_steps: int, workers: int, out: Path) -> tuple[list[dict], float]:
     """``train``'s closed-loop validation (:data:`dynagrasp_data.model.train.ClosedLoop`): both arms of the DynaWM
-    ``checkpoint`` on ``episodes`` validation seeds per task, into the results directory ``out`` (replaced)."""
-    outcome = run_eval(EvalConfig(vla=vla, ckpt=ckpt, tasks=tasks, episodes=episodes, policy_path=policy_path,
-                                  dynawm=checkpoint, also_base=True, latency_steps=latency_steps, workers=workers,
-                                  split="val", out=out, overwrite=True))
+    ``checkpoint`` on ``episodes`` validation seeds per task, into the results directory ``out`` (replaced). It is one
+    process's run (with its own workers) under any launcher: ``train`` calls it on its main rank alone. The latency is
+    the one asked for (``--closed-loop-latency`` may differ from the one trained for)."""
+    from dynagrasp_data.distributed import single_rank
+
+    with single_rank():
+        outcome = run_eval(EvalConfig(vla=vla, ckpt=ckpt, tasks=tasks, episodes=episodes, policy_path=policy_path,
+                                      dynawm=checkpoint, also_base=True, latency_steps=latency_steps, workers=workers,
+                                      split="val", out=out, overwrite=True, allow_loop_mismatch=True))
     return outcome.records, outcome.seconds
 
 

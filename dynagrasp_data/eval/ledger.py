@@ -98,6 +98,8 @@ def check_test_run(setting: dict, out: Path, retest: str | None) -> LedgerEntry:
     earlier = [e for e in read_ledger(ledger_path(out)) if e.policy_hash == entry.policy_hash
                and e.condition == entry.condition]
     clash = next(((e, d) for e in earlier if (d := conflicts(e.choice, entry.choice))), None)
+    if any(e.same_run(entry) for e in earlier):
+        clash = None  # this very run, resumed (its reason is in the ledger already)
     if clash is not None and not retest:
         e, diff = clash
         raise LedgerRefusal(

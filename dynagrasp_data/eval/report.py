@@ -300,7 +300,8 @@ class Pair:
         ns = {(r["task"], r["seed"]): r["source"] for r in self.new.records if r["task"] in self.tasks}
         self.same_seeds = set(bs) == set(ns)
         #: both arms of every paired episode from one results directory (one ``eval --also-base`` run)
-        self.one_run = all(ns[k] == v for k, v in bs.items() if k in ns)
+        common = bs.keys() & ns.keys()
+        self.one_run = bool(common) and all(bs[k] == ns[k] for k in common)
         self.sources = sorted(set(bs.values()) | set(ns.values()))
 
 
@@ -308,7 +309,8 @@ def make_pairs(systems: list[System], allow_cross_run: bool = False) -> list[Pai
     """The Table 1 pairs: per setting, its base arm and its main DynaWM arms (and the gripper controls), each pair
     from one run unless ``allow_cross_run`` (:class:`ResultsError` naming the two runs otherwise)."""
     pairs = _pairs(systems)
-    crossed = [p for p in pairs if not p.one_run]
+    # a gripper control's base arm is a run of its own by nature (eval --base-gripper ...): marked, never refused
+    crossed = [p for p in pairs if not p.one_run and not p.control]
     if crossed and not allow_cross_run:
         p = crossed[0]
         raise ResultsError(f"the base arm and the DynaWM arm of {p.base.setting.vla} {p.base.setting.ckpt} "

@@ -212,9 +212,20 @@ class LeRobotPolicy:
         other._frames, other._env, other._rng = {}, None, None
         return other
 
+    def _rng_state(self):
+        torch = self._torch
+        cuda = torch.cuda.get_rng_state_all() if str(self.config.device).startswith("cuda") else None
+        return torch.get_rng_state(), cuda
+
+    def _set_rng_state(self, state) -> None:
+        cpu, cuda = state
+        self._torch.set_rng_state(cpu)
+        if cuda is not None:
+            self._torch.cuda.set_rng_state_all(cuda)
+
     def reset(self, env, seed: int) -> None:
-        self._torch.manual_seed(seed)
-        self._rng = self._torch.get_rng_state()  # the episode's generator state (restored around its draws)
+        self._torch.manual_seed(seed)  # every device's generator
+        self._rng = self._rng_state()  # the episode's generator states (restored around its draws)
         self._frames = {}
         self._env = env
 
@@ -224,13 +235,13 @@ class LeRobotPolicy:
         if self._rng is None:
             yield
             return
-        outer = self._torch.get_rng_state()
-        self._torch.set_rng_state(self._rng)
+        outer = self._rng_state()
+        self._set_rng_state(self._rng)
         try:
             yield
         finally:
-            self._rng = self._torch.get_rng_state()
-            self._torch.set_rng_state(outer)
+            self._rng = self._rng_state()
+            self._set_rng_state(outer)
 
     def noise_shape(self) -> tuple[int, int] | None:
         """(steps, dims) of the noise one chunk's sampling starts from where it can be handed in (:data:`BATCHED_NOISE`),

@@ -405,3 +405,14 @@ def test_lockstep_over_many_tasks_reuses_and_closes_environments(tmp_path):
     serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
     vec = run_eval(EvalConfig(**kw, envs_per_worker=3, out=tmp_path / "vec"))
     assert [comparable(r) for r in vec.records] == [comparable(r) for r in serial.records]
+
+
+def test_the_parts_of_a_killed_sharded_run_are_resumed_and_merged_by_one_process(tmp_path):
+    kw = dict(vla="reactive", tasks=["base-1", "speed-2"], episodes=2, max_steps=30)
+    ref = run_eval(EvalConfig(**kw, out=tmp_path / "ref"))
+    out = tmp_path / "killed"
+    (out / "parts").mkdir(parents=True)
+    (out / "parts" / "rank-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in ref.records[1::2]))
+    again = run_eval(EvalConfig(**kw, out=out))
+    assert again.ran == len(ref.records) // 2 and not (out / "parts").exists()  # the parts' half is kept
+    assert [comparable(r) for r in records(out)] == [comparable(r) for r in ref.records]

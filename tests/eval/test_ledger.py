@@ -71,3 +71,11 @@ def test_eval_on_the_test_split_writes_the_ledger_and_refuses_a_second_setting(t
     assert [json.loads(x)["reason"] for x in lines] == [None, "the control row"]
     with pytest.raises(ValueError, match="--retest REASON is for the test split"):
         EvalConfig(**{**kw, "split": "dev"}, retest="why")
+
+
+def test_a_retest_resumed_without_its_reason_is_the_same_run(tmp_path):
+    run(SETTING, tmp_path / "a")
+    other = {**SETTING, "dynawm": {**SETTING["dynawm"], "hash": "d2"}}
+    run(other, tmp_path / "b", retest="a second DynaWM training, reported beside the first")
+    run(other, tmp_path / "b")  # resumed: no reason needed, no second entry
+    assert len(read_ledger(tmp_path / LEDGER_FILE)) == 2

@@ -366,3 +366,15 @@ def test_the_report_counts_each_base_checkpoints_test_runs_from_the_ledger(tmp_p
     assert "| act coarse `act-coarse-hash` | 2 | the first DynaWM was mis-trained |" in rep.markdown
     assert rep.data["test_runs"] == [{"vla": "act", "ckpt": "coarse", "policy_hash": "act-coarse-hash", "runs": 2,
                                       "retests": ["the first DynaWM was mis-trained"]}]
+
+
+def test_arms_in_two_directories_on_disjoint_seeds_are_two_runs():
+    """No shared episode is no proof of one run: arms on disjoint seeds in two directories are refused too."""
+    import tempfile
+    from pathlib import Path
+
+    d = Path(tempfile.mkdtemp())
+    write(d / "b", episodes("base-1", "base", 1, 3))
+    write(d / "n", [rec("base-1", "base", 1_000_010 + i, True, arm="dynawm", variant="full") for i in range(3)])
+    with pytest.raises(ResultsError, match="come from two runs"):
+        build_one_run_report([d], plots=False)
