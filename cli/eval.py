@@ -102,7 +102,7 @@ def eval_cmd(
     task: str = typer.Option("all", "--task", "-t", help="all, a family, a task, or a comma-separated list"),
     episodes: int = typer.Option(50, "--episodes", "-n", help="episodes per task (seeds seed-start, seed-start+1, ...)"),
     workers: int = typer.Option(1, "--workers", "-w", help="episode processes (results do not depend on it)"),
-    envs_per_worker: int = typer.Option(1, "--envs-per-worker", "-E", help="episodes each process steps in lockstep, "
+    envs_per_worker: int = typer.Option(8, "--envs-per-worker", "-E", help="episodes each process steps in lockstep, "
                                         "the base and DynaWM batched over those that replan (results do not depend "
                                         "on it, up to a batched forward pass's floating point)"),
     latency_steps: int = typer.Option(0, "--latency-steps", help="K: hold steps before a chunk starts executing"),

@@ -94,8 +94,9 @@ class EvalConfig:
     n_action_steps: int = DEFAULT_N_ACTION_STEPS
     workers: int = 1
     #: episodes each worker steps in lockstep, the base policy and DynaWM called once for all that replan at a step
-    #: (records do not depend on it, up to the floating point of a batched forward pass: docs/results.md)
-    envs_per_worker: int = 1
+    #: (records do not depend on it, up to the floating point of a batched forward pass). 8: the fastest measured on
+    #: these cores for a network base (docs/results.md, "Evaluation speed"); 1 is the serial loop
+    envs_per_worker: int = 8
     videos: int = 0  # per task and arm, the first episodes
     out: Path | None = None  # default results/<vla>-<ckpt>-<base|dynawm-<run name>>[-k<K>][-m<M>]
     seed_start: int | None = None  # None: the first seed of ``split``

@@ -309,7 +309,7 @@ def test_episodes_in_lockstep_give_the_serial_records(tmp_path, vla):
     """E episodes stepped side by side in one process (and in two worker processes) give the records of the
     serial loop, field for field but the timings, for the bases that run no network."""
     kw = dict(vla=vla, tasks=["base-1", "speed-2"], episodes=3, max_steps=70)
-    serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
+    serial = run_eval(EvalConfig(**kw, envs_per_worker=1, out=tmp_path / "serial"))
     assert len({r["steps"] for r in serial.records}) > 1 or vla != "reactive"  # the episodes end at different steps
     for e, workers in ((4, 1), (3, 2)):
         vec = run_eval(EvalConfig(**kw, envs_per_worker=e, workers=workers, out=tmp_path / f"e{e}w{workers}"))
@@ -319,7 +319,7 @@ def test_episodes_in_lockstep_give_the_serial_records(tmp_path, vla):
 def test_lockstep_with_dynawm_and_latency_gives_the_serial_records_in_both_arms(tmp_path, tiny_dynawm):
     kw = dict(vla="reactive", tasks=["base-2", "speed-1"], episodes=3, max_steps=40, dynawm=tiny_dynawm,
               also_base=True, latency_steps=2)
-    serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
+    serial = run_eval(EvalConfig(**kw, envs_per_worker=1, out=tmp_path / "serial"))
     vec = run_eval(EvalConfig(**kw, envs_per_worker=5, out=tmp_path / "vec"))
     assert [comparable(r) for r in vec.records] == [comparable(r) for r in serial.records]
     assert {r["arm"] for r in vec.records} == {"base", "dynawm"}
@@ -402,14 +402,14 @@ def test_lockstep_over_many_tasks_reuses_and_closes_environments(tmp_path):
     """More tasks than slots, episodes ending out of order: environments are taken and given back per task and the
     free ones beyond the slots are closed; the records equal the serial run's."""
     kw = dict(vla="reactive", tasks=["base-1", "base-2", "speed-1", "speed-2", "speed-3"], episodes=2, max_steps=25)
-    serial = run_eval(EvalConfig(**kw, out=tmp_path / "serial"))
+    serial = run_eval(EvalConfig(**kw, envs_per_worker=1, out=tmp_path / "serial"))
     vec = run_eval(EvalConfig(**kw, envs_per_worker=3, out=tmp_path / "vec"))
     assert [comparable(r) for r in vec.records] == [comparable(r) for r in serial.records]
 
 
 def test_the_parts_of_a_killed_sharded_run_are_resumed_and_merged_by_one_process(tmp_path):
     kw = dict(vla="reactive", tasks=["base-1", "speed-2"], episodes=2, max_steps=30)
-    ref = run_eval(EvalConfig(**kw, out=tmp_path / "ref"))
+    ref = run_eval(EvalConfig(**kw, envs_per_worker=1, out=tmp_path / "ref"))
     out = tmp_path / "killed"
     (out / "parts").mkdir(parents=True)
     (out / "parts" / "rank-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in ref.records[1::2]))
