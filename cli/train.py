@@ -23,13 +23,14 @@ def train(
     root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="collection root (one dataset per task)"),
     task: str = typer.Option("all", "--task", help="all (every dataset under --root), a family, a task, or a list"),
     cache: Path = typer.Option(None, "--cache", help="chunk store (default caches/<vla>-<ckpt>.zarr)"),
-    size: str = typer.Option("small", "--size", help="DynaWM size: paper, small, cpu (fast CPU recipe), debug"),
+    size: str = typer.Option(None, "--size", help="DynaWM size: paper, small, cpu (the CPU recipe), debug (default: paper "
+                             "with CUDA, cpu without)"),
     variant: str = typer.Option(DEFAULT_VARIANT, "--variant",
                                 help="direct-start (default: flow from the base chunk, no action encoder; measured "
                                      "best here), residual (flow from the base chunk, Mamba-3 action encoder), full "
                                      "(the paper's noise start), no-vision, no-base-chunk"),
     frame_stride: int = typer.Option(None, "--frame-stride",
-                                     help="control steps between history frames (default: the size's, 1 = the paper)"),
+                                     help="control steps between history frames (default: the size's recipe, cpu 3; 1 = the paper)"),
     motion: str = typer.Option(None, "--motion", help="video input per frame: none (RGB, the paper) or diff (RGB and "
                                "the difference from the oldest history frame; from-scratch encoders; default: the size's)"),
     video_weights: str = typer.Option(None, "--video-weights", help="the video encoder's starting weights: the "
@@ -41,9 +42,13 @@ def train(
                                       "steps after the observation and catch up the held steps' motion"),
     frame_cache: bool = typer.Option(True, "--frame-cache/--no-frame-cache",
                                      help="--no-frame-cache: decode the videos even where a frame cache is there"),
-    steps: int = typer.Option(30_000, "--steps", help="optimizer steps (the LR schedule spans them)"),
+    steps: int = typer.Option(None, "--steps", help="optimizer steps (default: the size's recipe, cpu: 1,500 of a 4,500-step "
+                              "schedule; others 30,000)"),
+    schedule_steps: int = typer.Option(None, "--schedule-steps", help="length of the LR schedule the steps follow "
+                                       "(default: the size's recipe, else --steps)"),
     batch_size: int = typer.Option(32, "--batch-size", help="samples per step and process"),
-    lr: float = typer.Option(1e-4, "--lr", help="peak learning rate (AdamW)"),
+    lr: float = typer.Option(None, "--lr", help="peak learning rate (AdamW; default: the size's recipe, cpu 3e-4, "
+                             "others 1e-4)"),
     weight_decay: float = typer.Option(0.01, "--weight-decay"),
     takeover_skip: int = typer.Option(0, "--takeover-skip", help="recovery episodes: the first K expert frames after "
                                       "the takeover are history only, not targets"),
@@ -92,7 +97,8 @@ def train(
         cfg = TrainConfig(vla=vla, ckpt=ckpt, root=root, tasks=resolve_tasks(root, task), cache=cache, size=size,
                           variant=variant, frame_stride=frame_stride, motion=motion, video_weights=video_weights,
                           frames=frames,
-                          frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, batch_size=batch_size,
+                          frame_cache=frame_cache, latency_steps=latency_steps, steps=steps, schedule_steps=schedule_steps,
+                          batch_size=batch_size,
                           lr=lr, weight_decay=weight_decay, ema=ema, takeover_skip=takeover_skip,
                           aux_target=aux_target, targets=targets,
                           warmup_steps=warmup_steps, grad_clip=grad_clip, out=out, resume=resume, init_from=init_from, seed=seed,

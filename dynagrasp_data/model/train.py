@@ -110,11 +110,26 @@ NORMALIZATION = ("per-dimension (x - mean) / std (std floored at norm_eps); acti
                  "only, at most stats_rows rows evenly spaced")
 #: Recipe fields added after runs were made, with the value a run that does not record them had.
 RECIPE_ADDED = {"latency_steps": 0, "init_from": None, "ema": 0.0, "takeover_skip": 0, "motion": "none", "aux_target": 0.0,
-                "video_weights": None}
+                "video_weights": None, "schedule_steps": None}
 #: Recipe fields a resumed run must share with the run it continues.
 RECIPE = ("vla", "ckpt", "tasks", "size", "variant", "frame_stride", "motion", "latency_steps", "steps", "batch_size", "lr",
           "weight_decay", "warmup_steps", "min_lr_ratio", "grad_clip", "seed", "split_seed", "val_fraction", "stats_rows",
-          "norm_eps", "init_from", "ema", "takeover_skip", "aux_target", "video_weights")
+          "norm_eps", "init_from", "ema", "takeover_skip", "aux_target", "video_weights", "schedule_steps")
+#: What ``train`` runs for a size where a flag is not given: the measured recipe. ``cpu`` (the default without CUDA):
+#: 1,500 steps of a 4,500-step cosine at 3e-4, warm-up 200, history frames 3 steps apart, the recipe behind the
+#: results page's DynaWM rows (docs/reproduce.md, section 6). The others (``paper``, the default with CUDA): 30,000
+#: steps at 1e-4, warm-up min(1000, steps / 20), the size's own frame stride.
+SIZE_RECIPES = {
+    "cpu": {"steps": 1500, "schedule_steps": 4500, "lr": 3e-4, "warmup_steps": 200, "frame_stride": 3},
+    "paper": {"steps": 30_000, "lr": 1e-4},
+    "small": {"steps": 30_000, "lr": 1e-4},
+    "debug": {"steps": 30_000, "lr": 1e-4},
+}
+
+
+def default_size() -> str:
+    """The size ``train`` builds unless told: ``paper`` where CUDA is, ``cpu`` (the CPU recipe) elsewhere."""
+    return "paper" if torch.cuda.is_available() else "cpu"
 
 
 @dataclass
@@ -129,9 +144,9 @@ class TrainConfig:
     root: Path = Path("data/dynagrasp")
     tasks: list[str] = field(default_factory=list)  # task names; empty: every dataset under root
     cache: Path | None = None  # the chunk store; None: caches/<vla>-<ckpt>.zarr
-    size: str = "small"
+    size: str | None = None  # None: default_size() (paper with CUDA, cpu without)
     variant: str = DEFAULT_VARIANT
-    #: control steps between the video history's frames (None: the size's, 1 for every size = the paper's)
+    #: control steps between the video history's frames (None: the size's recipe, 3 for cpu, else the size's, 1 = the paper's)
     frame_stride: int | None = None
     #: the video encoder's per-frame input: ``none`` (RGB, the paper) or ``diff`` (RGB and the difference from the
     #: oldest history frame; from-scratch encoders); None: the size's
@@ -155,9 +170,12 @@ class TrainConfig:
     aux_target: float = 0.0
     #: the target-state store (``dynagrasp cache-targets``); None: ``target-state.zarr`` beside the chunk store
     targets: Path | None = None
-    steps: int = 30_000
+    steps: int | None = None  # optimizer steps of the run; None: the size's recipe (SIZE_RECIPES)
+    #: length of the warm-up + cosine schedule the steps follow (the run may stop before its end); None: the size's
+    #: recipe, else ``steps``
+    schedule_steps: int | None = None
     batch_size: int = 32  # per process
-    lr: float = 1e-4
+    lr: float | None = None  # peak learning rate; None: the size's recipe
     weight_decay: float = 0.01
     warmup_steps: int | None = None  # None: min(1000, steps // 20)
     min_lr_ratio: float = 0.1
@@ -206,6 +224,19 @@ class TrainConfig:
     closed_loop_workers: int = 2  # episode processes (training waits meanwhile)
 
     def __post_init__(self) -> None:
+        if self.size is None:
+            self.size = default_size()
+        SIZES.get(self.size)
+        recipe = SIZE_RECIPES.get(self.size, SIZE_RECIPES["paper"])
+        explicit_steps = self.steps is not None
+        for name, value in recipe.items():
+            # the schedule and its warm-up belong to the recipe's step count: another --steps sets its own
+            if getattr(self, name) is None and not (name in ("schedule_steps", "warmup_steps") and explicit_steps):
+                setattr(self, name, value)
+        if self.schedule_steps is not None and self.schedule_steps == self.steps:
+            self.schedule_steps = None  # the schedule is the run: recorded as before the field
+        if self.schedule_steps is not None and self.schedule_steps < self.steps:
+            raise ValueError(f"schedule_steps {self.schedule_steps} < steps {self.steps}: the schedule must span the run")
         if self.precision not in (None, "bf16", "no"):
             raise ValueError(f"--precision must be bf16 or no, got {self.precision!r}")
         cacheable_spec(self.vla)
@@ -235,7 +266,7 @@ class TrainConfig:
         if self.aux_target and not VARIANTS.get(self.variant).vision:
             raise ValueError(f"--aux-target asks the video tokens for the target; {self.variant!r} has no vision")
         if self.warmup_steps is None:
-            self.warmup_steps = min(1000, self.steps // 20)
+            self.warmup_steps = min(1000, (self.schedule_steps or self.steps) // 20)
         for name in ("steps", "batch_size", "val_every", "val_samples", "save_every", "keep_checkpoints", "log_every",
                      "prefetch_factor", "stats_rows"):
             if getattr(self, name) < 1:
@@ -347,7 +378,8 @@ def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
 
 def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
     return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, partial(lr_factor, warmup=cfg.warmup_steps, total=cfg.steps, min_ratio=cfg.min_lr_ratio))
+        optimizer, partial(lr_factor, warmup=cfg.warmup_steps, total=cfg.schedule_steps or cfg.steps,
+                           min_ratio=cfg.min_lr_ratio))
 
 
 class TargetHead(nn.Module):

@@ -451,3 +451,24 @@ def test_the_cuda_precision_path_runs_on_the_cpu_with_bf16_autocast(tiny, tmp_pa
     assert json.loads((out / "run.json").read_text())["mixed_precision"] == "bf16"
     with pytest.raises(ValueError, match="--precision must be bf16 or no"):
         config(tiny, tmp_path / "x", precision="fp8")
+
+
+def test_train_without_flags_runs_the_measured_recipe_that_the_docs_name(monkeypatch):
+    """No size/step/lr flags: on a machine without CUDA, the ``cpu`` recipe behind the results page's DynaWM rows
+    (1,500 steps of a 4,500-step cosine at 3e-4, warm-up 200, batch 32, frames 3 apart, ``direct-start``), which
+    docs/reproduce.md trains with no flags of its own; with CUDA, the paper size."""
+    from pathlib import Path
+
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cfg = TrainConfig(vla="reactive", ckpt="coarse")
+    assert (cfg.size, cfg.variant, cfg.steps, cfg.schedule_steps, cfg.lr, cfg.warmup_steps, cfg.batch_size,
+            cfg.frame_stride) == ("cpu", "direct-start", 1500, 4500, 3e-4, 200, 32, 3)
+    assert TrainConfig(vla="reactive", steps=30).schedule_steps is None  # another step count: its own schedule
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert TrainConfig(vla="reactive").size == "paper"
+    recipe = (Path(__file__).parents[2] / "docs" / "reproduce.md").read_text().split("## 6.")[1]
+    commands = recipe.replace("\\\n", " ").splitlines()  # continuation lines joined
+    k0 = next(c for c in commands if c.startswith("dynagrasp train") and "--out runs/direct " in c + " ")
+    assert not any(flag in k0 for flag in ("--size", "--steps", "--lr", "--frame-stride", "--variant"))
