@@ -30,7 +30,8 @@ def train(
                                      "best here), residual (flow from the base chunk, Mamba-3 action encoder), full "
                                      "(the paper's noise start), no-vision, no-base-chunk"),
     frame_stride: int = typer.Option(None, "--frame-stride",
-                                     help="control steps between history frames (default: the size's recipe, cpu 3; 1 = the paper)"),
+                                     help="control steps between history frames (default: the size's recipe, cpu 3; "
+                                     "1 = the paper)"),
     motion: str = typer.Option(None, "--motion", help="video input per frame: none (RGB, the paper) or diff (RGB and "
                                "the difference from the oldest history frame; from-scratch encoders; default: the size's)"),
     video_weights: str = typer.Option(None, "--video-weights", help="the video encoder's starting weights: the "
