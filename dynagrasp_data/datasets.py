@@ -88,6 +88,14 @@ def read_sidecar(root: Path) -> dict[str, Any] | None:
 _NOT_CONTENT = (SIDECAR, "meta/dynagrasp_journal")
 
 
+def _sha256(f: Path) -> str:
+    h = hashlib.sha256()
+    with f.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def content_manifest(root: Path) -> dict[str, dict[str, Any]]:
     """{relative path: {"size", "sha256"}} of every file of the dataset at ``root`` but the sidecar and the journal:
     what ``collect`` writes into the sidecar at each commit, and what :func:`check_dataset` checks against."""
@@ -97,11 +105,7 @@ def content_manifest(root: Path) -> dict[str, dict[str, Any]]:
         rel = f.relative_to(root).as_posix()
         if rel == _NOT_CONTENT[0] or rel.startswith(_NOT_CONTENT[1]) or "/." in f"/{rel}" or ".tmp" in rel:
             continue
-        h = hashlib.sha256()
-        with f.open("rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        out[rel] = {"size": f.stat().st_size, "sha256": h.hexdigest()}
+        out[rel] = {"size": f.stat().st_size, "sha256": _sha256(f)}
     return out
 
 
@@ -115,13 +119,8 @@ def _check_content(ds: Path, side: dict, full: bool, fix: str) -> list[Problem]:
             problems.append(Problem(str(f), "missing (listed in the dataset's content manifest)", fix))
         elif f.stat().st_size != want["size"]:
             problems.append(Problem(str(f), f"{f.stat().st_size} bytes, its manifest says {want['size']}", fix))
-        elif full:
-            h = hashlib.sha256()
-            with f.open("rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
-            if h.hexdigest() != want["sha256"]:
-                problems.append(Problem(str(f), "content differs from its manifest's sha256 (damaged)", fix))
+        elif full and _sha256(f) != want["sha256"]:
+            problems.append(Problem(str(f), "content differs from its manifest's sha256 (damaged)", fix))
     return problems
 
 
