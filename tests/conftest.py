@@ -38,6 +38,16 @@ def tiny_root(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="session")
+def amount_root(tmp_path_factory):
+    """One scripted amount-2 episode (two goals in order: the cube, then the ball), collected once."""
+    from dynagrasp_data.collect.runner import CollectConfig, collect
+
+    root = tmp_path_factory.mktemp("amount")
+    collect(CollectConfig(tasks=["amount-2"], episodes=1, root=root))
+    return root
+
+
 def pytest_configure(config):
     """`make test` runs one xdist worker per core: share the cores out among them. Set in the controller, before the
     workers start (they inherit it), because a plugin (zarr's) has loaded numpy, and with it OpenBLAS's pool, before

@@ -122,16 +122,23 @@ def save_tiny_target_diffusion(out, stride: int):
 
 def save_tiny_perceived(out, lag: int, size: int = 32):
     """An untrained ``perceived`` checkpoint: :func:`save_tiny_target_diffusion`'s state policy (observations ``lag``
-    steps apart) and a randomly initialised small perception net at ``size`` px."""
+    steps apart) and a randomly initialised small perception net at ``size`` px, whose flags say one goal, never
+    placed (its positions random, its goal choice fixed)."""
     import torch
 
-    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception, PerceptionNet
+    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception
 
     path = save_tiny_target_diffusion(out, lag)
     torch.manual_seed(0)
-    config = {"format": PERCEPTION_FORMAT, "size": size, "keypoints": 4, "width": 8, "lag": lag,
-              "mean": [0.5, 0.0, 0.5, 0.2], "std": [0.1] * 4, "state_mean": [0.0] * 9, "state_std": [1.0] * 9}
-    Perception(PerceptionNet(keypoints=4, width=8), config).save(path)
+    config = {"format": PERCEPTION_FORMAT, "size": size, "keypoints": 4, "width": 8, "lag": lag, "goals": 3,
+              "vocab": ["ball", "lift", "red"], "mean": [0.5, 0.0, 0.5, 0.2], "std": [0.1] * 4,
+              "state_mean": [0.0] * 9, "state_std": [1.0] * 9}
+    net = Perception.make_net(config)
+    with torch.no_grad():  # the last layer's flag rows: placed -10 for every slot, present +10 / -10 / -10
+        last, g = net.head[-1], net.goals
+        last.weight[4 * g:] = 0.0
+        last.bias[4 * g:] = torch.tensor([-10.0] * g + [10.0] + [-10.0] * (g - 1))
+    Perception(net, config).save(path)
     return path
 
 

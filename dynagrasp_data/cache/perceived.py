@@ -4,8 +4,8 @@
 from the recorded datasets, without ``lerobot-train``: neither reads a decoded video at training time, so a loop over
 arrays held in memory costs milliseconds a step where lerobot-train would decode every view it does not use.
 
-1. **targets**: ``cache-targets`` labels every frame with the target's x, y, vx, vy (a replay of the recording);
-   each episode's basket x, y comes from its reset (the slots are drawn from the episode's seed).
+1. **targets**: ``cache-targets`` labels every frame with each goal object's x, y, vx, vy and placed flag and each
+   episode with each goal's basket x, y (a replay of the recording).
 2. **state policy**: lerobot's ``dynagrasp_diffusion`` class in the CPU setting of the learned base
    (:data:`STATE_POLICY`: U-Net 64/128/256, horizon 16, 2 observation steps ``lag`` apart, the instruction as a bag of
    words, DDIM 5) on the robot state plus the true task state (``observation.environment_state``; trained on the
@@ -16,13 +16,16 @@ arrays held in memory costs milliseconds a step where lerobot-train would decode
    budget is the checkpoint kind's epochs (fine 4.5, coarse 0.5) of ``--batch-size``. The checkpoint keeps the
    moving average of its weights (:data:`EMA`, Diffusion Policy's). ``--init-from`` a ``perceived`` checkpoint
    starts both parts from its weights (:func:`take_init`).
-3. **frames**: ``cache-frames --size S`` (default 96 px) of the three views, decoded once.
-4. **perception**: :class:`~dynagrasp_data.policies.perceived.PerceptionNet` regresses the target's and the basket's
-   x, y from the cached views alone (``PERCEPTION["state_input"]``; MSE on standardised outputs, AdamW, one-cycle,
-   batch 64).
+3. **frames**: ``cache-frames --size S --compression zstd`` (default 96 px) of the three views, decoded once; the
+   zstd layout (~5x smaller on disk) because the net reads it once, at its start.
+4. **perception**: :class:`~dynagrasp_data.policies.perceived.PerceptionNet` learns each goal slot's object and
+   basket x, y, its placed flag and whether the instruction has it, from the cached views and the instruction
+   (``PERCEPTION["state_input"]`` False: not the robot state; :func:`perception_loss`, AdamW, one-cycle, batch 64),
+   on every ``PERCEPTION["frame_stride"]``-th frame of each episode (5: frames 167 ms apart, which divides the
+   policy's lag of 10; DynaGrasp-1600's 279k frames at 96 px would be 23 GB held in memory, a fifth of them 4.6).
    ``--perception-epochs`` (default: 8 at the fine budget, the same fraction of it at others: 1 at coarse). The last
-   :data:`HELD_OUT` episodes of each dataset are held out and its error on them reported (also the finite-difference
-   velocity the policy is fed).
+   :data:`HELD_OUT` episodes of each dataset are held out and its errors on them reported (of the goal its flags
+   choose, how often that is the true goal, and the finite-difference velocity the policy is fed).
 5. **assemble**: the state policy's lerobot files plus the perception net's into ``pretrained_model/`` (its
    ``perception.json`` with ``gripper`` :data:`GRIPPER_OUTPUT` and ``basket`` :data:`BASKET_INPUT`), then
    ``training_record.json`` (written last).
@@ -38,8 +41,8 @@ Run directory (``checkpoints/perceived/<ckpt>/run/``)::
     targets/target-state.zarr    cache-targets
     state/train_state.pt         the state policy's resume point (its weights and their average);
                                  state/pretrained_model/ its lerobot checkpoint (the average)
-    frames/frames-<S>px.zarr     cache-frames (deleted once the net is trained; 83 KB a frame at 96 px,
-                                 held in memory while it trains: 4.0 GB for Base + Speed)
+    frames/frames-<S>px.zarr     cache-frames, zstd (deleted once the net is trained; 83 KB a frame at 96 px
+                                 held in memory while it trains, a fifth of the frames)
     perception/train_state.pt    the perception net's resume point (per epoch)
 """
 
@@ -56,7 +59,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dynagrasp_data.datasets import DatasetRef, dataset_refs, episode_seeds, repo_id
+from dynagrasp_data.datasets import DatasetRef, dataset_refs, repo_id
 from dynagrasp_data.features import ACTION, ACTION_DIM, OBS_STATE, OBS_TARGET, STATE_DIM
 from dynagrasp_data.files import write_json
 from dynagrasp_data.policies.perceived import (
@@ -64,11 +67,14 @@ from dynagrasp_data.policies.perceived import (
     PERCEPTION_CONFIG,
     PERCEPTION_FORMAT,
     PERCEPTION_WEIGHTS,
+    Percept,
     Perception,
     PerceptionNet,
     check_perceived_dir,
+    chosen_goals,
     task_state,
 )
+from dynagrasp_data.stores.targets import MAX_GOALS
 
 #: the state policy's setting (the learned base's CPU setting, scripts/learned_base.sh)
 STATE_POLICY = {"horizon": 16, "n_action_steps": 10, "n_obs_steps": 2, "obs_stride": 10, "down_dims": (64, 128, 256),
@@ -86,7 +92,7 @@ EMA = {"power": 0.75, "max_decay": 0.9999}
 #: the perception net's setting; ``state_input`` False: views only (trained on demonstrations, where the ball is
 #: always at the closing gripper, a net that reads the robot state places a missed ball in the gripper)
 PERCEPTION = {"keypoints": 32, "width": 32, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4, "seed": 0,
-              "state_input": False}
+              "state_input": False, "goals": MAX_GOALS, "frame_stride": 5}
 #: the checkpoint's gripper output (``perception.json``'s ``gripper``): the demonstrations' commands are 0 or 1, so the
 #: chunks' are rounded at 0.5 (``"raw"``: as the state policy samples them)
 GRIPPER_OUTPUT = "binary"
@@ -109,16 +115,19 @@ def _threads(n: int):
 
 
 def load_table(refs: list[DatasetRef], targets: Path) -> dict:
-    """Every frame of the datasets, in order: state (N, 9), task state (N, 6) (the target store's x, y, vx, vy and
-    the episode's basket x, y), action (N, 7), instruction (N,), each frame's episode bounds start/end (N,)."""
+    """Every frame of the datasets, in order: state (N, 9), task state (N, 6) of the goal being worked on (the first
+    not placed, :func:`~dynagrasp_data.sim.success.current_goals`: the target store's x, y, vx, vy and the episode's
+    basket x, y of that goal), action (N, 7), instruction (N,), each frame's episode bounds start/end (N,); and each
+    goal slot's labels, the perception net's: ``slots`` (N, G, 4) object x, y and basket x, y, ``placed`` and
+    ``present`` (N, G) bool."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from dynagrasp_data.policies.lerobot import goal_basket_xy
-    from dynagrasp_data.sim.env import make_env
-    from dynagrasp_data.stores.targets import TargetStore
+    from dynagrasp_data.sim.success import current_goals
+    from dynagrasp_data.stores.targets import MAX_GOALS, TargetStore
 
     store = TargetStore.open(targets)
-    state, target, action, text, start, end = [], [], [], [], [], []
+    store.check(refs)
+    state, target, action, text, start, end, slots, placed, present = [], [], [], [], [], [], [], [], []
     n = 0
     for r in refs:
         ds = LeRobotDataset(repo_id(r.name), root=r.root)
@@ -127,21 +136,25 @@ def load_table(refs: list[DatasetRef], targets: Path) -> dict:
         words = {int(i): t for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"], strict=True)}
         state.append(s.astype(np.float32))
         action.append(a.astype(np.float32))
-        env = make_env(r.name, render_images=False)
-        baskets = []
-        for seed, length in zip(episode_seeds(Path(r.root)), r.episode_lengths, strict=True):
-            env.reset(seed=seed)
-            baskets.append(np.repeat(goal_basket_xy(env)[None], length, axis=0))
-        env.close()
-        target.append(np.concatenate([store.read(r.name), np.concatenate(baskets)], axis=1))
+        episode = np.repeat(np.arange(len(r.episode_lengths)), r.episode_lengths)  # (F,)
+        obj, done, goals = store.read(r.name), store.placed(r.name), store.goals(r.name)  # (F, G, 4), (F, G)
+        basket = store.baskets(r.name)[episode]  # (F, G, 2)
+        k = current_goals(done, goals)  # (F,)
+        f = np.arange(len(k))
+        target.append(np.concatenate([obj[f, k], basket[f, k]], axis=1))
+        slots.append(np.concatenate([obj[..., :2], basket], axis=2))
+        placed.append(done)
+        present.append(np.broadcast_to(np.arange(MAX_GOALS) < goals, done.shape))
         text += [words[int(i)] for i in table["task_index"]]
         for length in r.episode_lengths:
             start += [n] * length
             end += [n + length] * length
             n += length
     out = {"state": np.concatenate(state), "target": np.concatenate(target).astype(np.float32),
-           "action": np.concatenate(action), "text": np.array(text), "start": np.array(start), "end": np.array(end)}
-    if not np.isfinite(out["target"]).all():
+           "action": np.concatenate(action), "text": np.array(text), "start": np.array(start), "end": np.array(end),
+           "slots": np.concatenate(slots).astype(np.float32), "placed": np.concatenate(placed),
+           "present": np.concatenate(present)}
+    if not np.isfinite(out["target"]).all() or not np.isfinite(out["slots"][out["present"]]).all():
         raise ValueError(f"the target store {targets} has unlabelled frames: rerun with --overwrite")
     return out
 
@@ -298,30 +311,74 @@ def held_out_frames(refs: list[DatasetRef]) -> np.ndarray:
     return np.concatenate(held)
 
 
-def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out: Path, epochs: int,
+def perception_frames(refs: list[DatasetRef], stride: int) -> np.ndarray:
+    """(M,) the global frame indices (over ``refs`` in order) the perception net trains and is checked on: every
+    ``stride``-th frame of each episode, its first included."""
+    picked, n = [], 0
+    for r in refs:
+        for length in r.episode_lengths:
+            picked.append(n + np.arange(0, length, stride))
+            n += length
+    return np.concatenate(picked) if picked else np.zeros(0, np.int64)
+
+
+def read_views(refs: list[DatasetRef], store, idx: np.ndarray, block: int = 4096) -> np.ndarray:
+    """(M, V, 3, S, S) uint8: the cached views of the global frames ``idx`` (sorted), read a block at a time so
+    that only the picked frames are held."""
+    out, first = [], 0
+    for r in refs:
+        mine = idx[(idx >= first) & (idx < first + r.frames)] - first
+        for lo in range(0, len(mine), block):
+            out.append(store.read(r.name, mine[lo: lo + block]))
+        first += r.frames
+    return np.concatenate(out)
+
+
+def perception_loss(net: PerceptionNet, out: torch.Tensor, y: torch.Tensor, placed: torch.Tensor,
+                    present: torch.Tensor) -> torch.Tensor:
+    """MSE of the standardised positions of the goals the instruction has, plus the binary cross-entropies of the
+    placed flags (of those goals) and of the present flags (of every slot)."""
+    pos, placed_logit, present_logit = net.split(out)
+    mask = present.float()  # (B, G)
+    err = torch.where(present[..., None], pos - y, 0.0)  # the absent slots' labels are NaN
+    mse = (err ** 2).mean(-1).sum() / mask.sum().clamp(min=1)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    placed_loss = (bce(placed_logit, placed.float(), reduction="none") * mask).sum() / mask.sum().clamp(min=1)
+    return mse + placed_loss + bce(present_logit, present.float())
+
+
+def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out: Path, epochs: int, vocab: list[str],
                      log=print, init: Path | None = None) -> tuple[Perception, dict]:
-    """Train the perception net ``epochs`` epochs on the cached views (resuming ``out/train_state.pt`` at its last
-    epoch), its weights started from the ``init`` checkpoint's (standardised by this data, as the state policy is
-    normalised); returns it and what the training record keeps of it (the held-out errors after every epoch)."""
+    """Train the perception net ``epochs`` epochs on the cached views of every :data:`PERCEPTION` ``frame_stride``-th
+    frame (resuming ``out/train_state.pt`` at its last epoch), its weights started from the ``init`` checkpoint's
+    (standardised by this data, as the state policy is normalised); returns it and what the training record keeps of
+    it (the held-out errors after every epoch)."""
+    from lerobot_env_dynagrasp.modeling_dynagrasp_diffusion import bag_of_words
+
     from dynagrasp_data.stores.frames import FrameStore
 
     store = FrameStore.open(frames_store)
     size = store.size
-    frames = np.concatenate([store.read(r.name, slice(None)) for r in refs])  # (N, V, 3, S, S) uint8
-    y = data["target"][:, PERCEIVED_INDEX]  # (N, 4)
-    held = held_out_frames(refs)
+    idx = perception_frames(refs, PERCEPTION["frame_stride"])  # (M,) global frames
+    frames = read_views(refs, store, idx)  # (M, V, 3, S, S) uint8
+    y, placed, present = data["slots"][idx], data["placed"][idx], data["present"][idx]  # (M, G, 4), (M, G), (M, G)
+    state = data["state"][idx]
+    texts = sorted(set(data["text"][idx]))
+    words = bag_of_words(texts, vocab).numpy()[np.searchsorted(texts, data["text"][idx])]  # (M, W)
+    held = held_out_frames(refs)[idx]
     train_idx, val_idx = np.flatnonzero(~held), np.flatnonzero(held)
-    mean, std = y[train_idx].mean(0), y[train_idx].std(0) + 1e-6
+    valid = y[train_idx][present[train_idx]]  # (n, 4) every present slot's labels
+    mean, std = valid.mean(0), valid.std(0) + 1e-6
     s_mean, s_std = data["state"].mean(0), data["state"].std(0) + 1e-6
     config = {"format": PERCEPTION_FORMAT, "size": int(size), "keypoints": PERCEPTION["keypoints"],
-              "width": PERCEPTION["width"], "lag": STATE_POLICY["obs_stride"], "mean": mean.tolist(),
-              "std": std.tolist(), "state_mean": s_mean.tolist(), "state_std": s_std.tolist(),
-              "state_input": PERCEPTION["state_input"]}
-    log(f"perception: {len(y)} frames, {len(train_idx)} train / {len(val_idx)} held out; views {frames.shape[1:]} "
-        f"uint8 ({frames.nbytes / 2**30:.1f} GiB)")
+              "width": PERCEPTION["width"], "goals": PERCEPTION["goals"], "vocab": list(vocab),
+              "lag": STATE_POLICY["obs_stride"], "mean": mean.tolist(), "std": std.tolist(),
+              "state_mean": s_mean.tolist(), "state_std": s_std.tolist(), "state_input": PERCEPTION["state_input"]}
+    log(f"perception: {len(idx)} frames (every {PERCEPTION['frame_stride']}), {len(train_idx)} train / {len(val_idx)} "
+        f"held out; views {frames.shape[1:]} uint8 ({frames.nbytes / 2**30:.1f} GiB)")
     bs = PERCEPTION["batch_size"]
     torch.manual_seed(PERCEPTION["seed"])
-    net = PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"], state_input=PERCEPTION["state_input"])
+    net = Perception.make_net(config)
     if init is not None:
         from safetensors.torch import load_file
 
@@ -340,32 +397,39 @@ def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out
         epoch, history = saved["epoch"], saved["history"]
         log(f"perception: resuming after epoch {epoch} of {epochs}")
 
-    def batch(idx):
-        return (torch.from_numpy(frames[idx]), torch.from_numpy((data["state"][idx] - s_mean) / s_std),
-                torch.from_numpy((y[idx] - mean) / std))
+    def inputs(i):
+        return (torch.from_numpy(frames[i]), torch.from_numpy((state[i] - s_mean) / s_std), torch.from_numpy(words[i]))
 
-    def predict(idx: np.ndarray) -> np.ndarray:  # (M, 4) metres
+    def predict(i: np.ndarray) -> Percept:  # of the held-out frames i, in metres
         net.eval()
         with torch.no_grad():
-            pred = np.concatenate([net(*batch(idx[a:a + 256])[:2]).numpy() for a in range(0, len(idx), 256)])
+            parts = [net.split(net(*inputs(i[a:a + 256]))) for a in range(0, len(i), 256)]
         net.train()
-        return pred * std + mean
+        pos = torch.cat([p[0] for p in parts]).numpy() * std + mean
+        return Percept(pos, torch.cat([p[1] for p in parts]).numpy() > 0, torch.cat([p[2] for p in parts]).numpy() > 0)
 
-    def held_out_mm() -> dict | None:
-        if not len(val_idx):
-            return None
-        err = np.abs(predict(val_idx) - y[val_idx])
-        target, basket = np.hypot(err[:, 0], err[:, 1]) * 1e3, np.hypot(err[:, 2], err[:, 3]) * 1e3
+    def held_out(seen: Percept) -> dict:
+        """The errors that reach the state policy: of the goal the perceived flags choose, against the true goal's
+        labels (a wrong choice counts as its distance), and how often the choice is the true goal."""
+        truth = data["target"][idx[val_idx]]  # (n, 6) the goal being worked on
+        k = chosen_goals(seen.placed, seen.present)
+        picked = seen.pos[np.arange(len(k)), k]  # (n, 4)
+        target = np.hypot(*(picked[:, :2] - truth[:, :2]).T) * 1e3
+        basket = np.hypot(*(picked[:, 2:] - truth[:, 4:]).T) * 1e3
+        true_k = chosen_goals(placed[val_idx], present[val_idx])
+        multi = present[val_idx].sum(1) > 1
         return {"target_median": float(np.median(target)), "target_p90": float(np.percentile(target, 90)),
-                "basket_median": float(np.median(basket))}
+                "basket_median": float(np.median(basket)), "goal_accuracy": float(np.mean(k == true_k)),
+                "goal_accuracy_multi": float(np.mean(k[multi] == true_k[multi])) if multi.any() else None}
 
     while epoch < epochs:
         t0 = time.perf_counter()
         order = np.random.default_rng([PERCEPTION["seed"], epoch]).permutation(train_idx)
         losses = []
         for k in range(steps_per_epoch):
-            v, s, target = batch(np.sort(order[k * bs:(k + 1) * bs]))
-            loss = torch.nn.functional.mse_loss(net(v, s), target)
+            i = np.sort(order[k * bs:(k + 1) * bs])
+            loss = perception_loss(net, net(*inputs(i)), torch.from_numpy((y[i] - mean) / std),
+                                   torch.from_numpy(placed[i]), torch.from_numpy(present[i]))
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -375,27 +439,32 @@ def train_perception(data: dict, refs: list[DatasetRef], frames_store: Path, out
                 log(f"perception: epoch {epoch + 1} step {k + 1}/{steps_per_epoch} loss {np.mean(losses[-100:]):.4f} "
                     f"({(time.perf_counter() - t0) / (k + 1):.2f} s/step)")
         epoch += 1
-        e = held_out_mm()
+        e = held_out(predict(val_idx)) if len(val_idx) else None
         history.append({"epoch": epoch, "loss": float(np.mean(losses)), "held_out_mm": e,
                         "seconds": round(time.perf_counter() - t0, 1)})
         log(f"perception: epoch {epoch}/{epochs} loss {np.mean(losses):.4f}"
             + (f"; held out: target {e['target_median']:.1f} mm median, {e['target_p90']:.1f} mm 90th percentile, "
-               f"basket {e['basket_median']:.1f} mm median" if e else "") + f" ({time.perf_counter() - t0:.0f} s)")
+               f"basket {e['basket_median']:.1f} mm median, goal chosen right {e['goal_accuracy']:.3f}" if e else "")
+            + f" ({time.perf_counter() - t0:.0f} s)")
         tmp = ckpt.with_suffix(".tmp")
         torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                     "rng": torch.get_rng_state(), "epoch": epoch, "history": history}, tmp)
         tmp.replace(ckpt)
-    record = {"epochs": epochs, "size": int(size), "batch_size": bs, "history": history, "velocity_mm_s": None}
-    if len(val_idx):  # the velocity the policy is fed: the finite difference of the perceived position over lag
-        lag = config["lag"]
-        pred = predict(val_idx)
-        at = {int(f): k for k, f in enumerate(val_idx)}
-        pairs = [(at[f], at[f - lag]) for f in val_idx if f - lag in at and data["start"][f] <= f - lag]
+    record = {"epochs": epochs, "size": int(size), "batch_size": bs, "frame_stride": PERCEPTION["frame_stride"],
+              "history": history, "velocity_mm_s": None}
+    lag = config["lag"]
+    if len(val_idx) and lag % PERCEPTION["frame_stride"] == 0:
+        # the velocity the policy is fed: the finite difference over lag of the perceived position of the true goal
+        seen = predict(val_idx)
+        frame = idx[val_idx]
+        at = {int(f): j for j, f in enumerate(frame)}
+        pairs = [(j, at[f - lag]) for j, f in enumerate(frame) if f - lag in at and data["start"][f] <= f - lag]
         if pairs:
             now, before = np.array(pairs).T
-            fed = task_state(pred[now], pred[before], lag)[:, 2:4]  # (M, 2)
-            labelled = finite_velocity(data["target"], data["start"], lag)[val_idx[now], 2:4]  # of the true positions
-            true_err = np.hypot(*(fed - data["target"][val_idx[now], 2:4]).T) * 1e3
+            k = chosen_goals(placed[val_idx][now], present[val_idx][now])
+            fed = task_state(seen.pos[now, k], seen.pos[before, k], lag)[:, 2:4]  # (n, 2)
+            labelled = finite_velocity(data["target"], data["start"], lag)[frame[now], 2:4]  # of the true positions
+            true_err = np.hypot(*(fed - data["target"][frame[now], 2:4]).T) * 1e3
             fd_err = np.hypot(*(fed - labelled).T) * 1e3
             record["velocity_mm_s"] = {"error_median": float(np.median(true_err)),  # vs the true velocity
                                        "error_p90": float(np.percentile(true_err, 90)),
@@ -417,7 +486,7 @@ def take_init(cfg) -> Path:
     differ = [f"{k}={saved.get(k)}" for k, v in want.items() if saved.get(k) != v]
     perception = json.loads((src / PERCEPTION_CONFIG).read_text())
     want_p = {"format": PERCEPTION_FORMAT, "keypoints": PERCEPTION["keypoints"], "width": PERCEPTION["width"],
-              "lag": STATE_POLICY["obs_stride"], "state_input": PERCEPTION["state_input"]}
+              "goals": PERCEPTION["goals"], "lag": STATE_POLICY["obs_stride"], "state_input": PERCEPTION["state_input"]}
     perception.setdefault("state_input", True)
     differ += [f"perception {k}={perception.get(k)}" for k, v in want_p.items() if perception.get(k) != v]
     if differ:
@@ -428,6 +497,9 @@ def take_init(cfg) -> Path:
                          "(its perception net's input): drop the flag")
     cfg.resize = int(perception["size"])
     cfg.init_vocab = list(saved.get("instruction_vocab") or [])
+    if list(perception.get("vocab") or []) != cfg.init_vocab:
+        raise ValueError(f"--init-from {cfg.init_from}: its perception net and state policy read different instruction "
+                         "words; start from one `finetune-base --vla perceived` made")
     return src
 
 
@@ -487,12 +559,13 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
     data = load_table(refs, targets)
     wall["targets_s"] = round(time.time() - t, 1)
 
+    vocab = cfg.init_vocab if init else instruction_vocab(refs)  # both parts read the instruction's words
     log(f"perceived: the state policy, {steps} steps x batch {cfg.batch_size} = {steps * cfg.batch_size / frames:.2f} "
         f"epochs of {frames} frames ({len(tasks)} tasks)")
     t = time.time()
     with _threads(1):  # milliseconds a step: more threads only add their overhead
-        state = train_state_policy(data, cfg.init_vocab if init else instruction_vocab(refs), run / "state",
-                                   steps, cfg.batch_size, cfg.save_every or 1000, log, init=start)
+        state = train_state_policy(data, vocab, run / "state", steps, cfg.batch_size, cfg.save_every or 1000, log,
+                                   init=start)
     wall["state_policy_s"] = round(time.time() - t, 1)
 
     perc_dir = run / "perception"
@@ -500,12 +573,14 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
     if not (perc_dir / "done.json").is_file():
         log(f"perceived: the views at {size} px (cache-frames)")
         t = time.time()
-        run_cache_frames(FramesConfig(size=size, root=cfg.root, tasks=tasks, out=frames_path, workers=workers))
+        run_cache_frames(FramesConfig(size=size, root=cfg.root, tasks=tasks, out=frames_path, workers=workers,
+                                      compression="zstd"))  # read once, whole: the smaller layout
         wall["frames_s"] = round(time.time() - t, 1)
         log(f"perceived: the perception net, {epochs} epochs")
         t = time.time()
         with _threads(threads):
-            perception, perc_record = train_perception(data, refs, frames_path, perc_dir, epochs, log, init=start)
+            perception, perc_record = train_perception(data, refs, frames_path, perc_dir, epochs, vocab, log,
+                                                       init=start)
         wall["perception_s"] = round(time.time() - t, 1)
         write_json(perc_dir / "done.json", {"record": perc_record, "wall": wall, "config": perception.config})
     if frames_path.exists():
@@ -519,8 +594,7 @@ def run_perceived_finetune(cfg, dest: Path, log=print) -> Path:
         config = json.loads((tmp / "config.json").read_text())
         config["num_inference_steps"] = sample_steps  # how caching and evaluation sample it
         write_json(tmp / "config.json", config, indent=4)  # as lerobot writes it
-        net = PerceptionNet(done["config"]["keypoints"], done["config"]["width"],
-                            state_input=done["config"].get("state_input", True))
+        net = Perception.make_net(done["config"])
         net.load_state_dict(torch.load(perc_dir / "train_state.pt", weights_only=False)["model"])
         Perception(net, {**done["config"], "gripper": GRIPPER_OUTPUT, "basket": BASKET_INPUT}).save(tmp)
         tmp.replace(model_dir)

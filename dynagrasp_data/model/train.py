@@ -570,7 +570,8 @@ class TrainJob:
         self.acc.wait_for_everyone()
 
     def _target_labels(self) -> dict[int, np.ndarray]:
-        """The target-state store's labels of the training datasets (refused unless it matches them)."""
+        """The target-state store's labels of the training datasets' first goal, (F, 4) each (refused unless the
+        store matches them)."""
         from dynagrasp_data.stores.targets import TargetStore
 
         path = self.cfg.targets_path()
@@ -581,7 +582,7 @@ class TrainJob:
                 f"--aux-target needs the target-state store {path}; make it with `dynagrasp cache-targets --root "
                 f"{self.cfg.root} --task {','.join(r.name for r in self.sources.refs)} --out {path}`") from None
         store.check(self.sources.refs)
-        return {d: store.read(ref.name) for d, ref in zip(self.sources.store_ids, self.sources.refs, strict=True)}
+        return {d: store.read(ref.name)[:, 0] for d, ref in zip(self.sources.store_ids, self.sources.refs, strict=True)}
 
     def _target_head(self) -> TargetHead:
         """A fresh target head (seeded after the model), its label statistics over the training rows."""

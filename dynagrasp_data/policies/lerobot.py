@@ -34,6 +34,8 @@ import numpy as np
 from dynagrasp_data.datasets import DatasetRef, repo_id
 from dynagrasp_data.features import CAMERAS, HORIZON, OBS_IMAGES, OBS_STATE, OBS_TARGET
 from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, check_chunk, checkpoint_hash
+from dynagrasp_data.sim.success import current_goals, in_basket
+from dynagrasp_data.stores.targets import target_fields
 
 
 def lerobot_batch(obs: dict | list[dict], instruction: str, images: bool = True) -> dict:
@@ -65,21 +67,19 @@ def lerobot_batch(obs: dict | list[dict], instruction: str, images: bool = True)
 TASK_STATE_FIELDS = ("x", "y", "vx", "vy", "basket_x", "basket_y")
 
 
-def goal_basket_xy(env) -> np.ndarray:
-    """(2,) float32 the world x, y of the basket the task's first goal puts its target in; (0, 0) in a lift task (the
-    baskets are fixed for an episode: their slots are drawn at reset)."""
-    rule = env.spec_task.success
-    if rule.kind != "place":
-        return np.zeros(2, np.float32)
-    return env.data.xpos[env.ids.basket_bodies[rule.goals[0].basket]][:2].astype(np.float32)
-
-
 def with_target(obs: dict, env) -> dict:
-    """``obs`` with ``"target"``: (6,) :data:`TASK_STATE_FIELDS` now (privileged, from the simulator)."""
-    from dynagrasp_data.stores.targets import target_fields
-
-    target = target_fields(env.object_states()[env.spec_task.targets[0]])
-    return {**obs, "target": np.concatenate([target, goal_basket_xy(env)])}
+    """``obs`` with ``"target"``: (6,) :data:`TASK_STATE_FIELDS` now (privileged, from the simulator) of the goal
+    being worked on: the first whose object is not placed (:func:`~dynagrasp_data.sim.success.current_goals`, as the
+    target store labels the training frames); a lift task's target with basket (0, 0)."""
+    task = env.spec_task
+    rule = task.success
+    if rule.kind != "place":
+        obj, basket = task.targets[0], np.zeros(2, np.float32)
+    else:
+        placed = [in_basket(env.model, env.data, env.ids, task, g.obj, g.basket) for g in rule.goals]
+        goal = rule.goals[int(current_goals(np.array([placed]), len(rule.goals))[0])]
+        obj, basket = goal.obj, env.data.xpos[env.ids.basket_bodies[goal.basket]][:2].astype(np.float32)
+    return {**obs, "target": np.concatenate([target_fields(env.object_states()[obj]), basket])}
 
 
 def history_frames(frame: int, offsets: tuple[int, ...]) -> list[int]:

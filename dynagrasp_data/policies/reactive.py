@@ -20,6 +20,7 @@ import numpy as np
 from dynagrasp_data.datasets import DatasetRef, episode_seeds, repo_id
 from dynagrasp_data.features import HORIZON
 from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec
+from dynagrasp_data.sim.success import current_goals
 
 NOISE = {"fine": 0.0, "coarse": 0.01}  # m of observation noise per checkpoint kind
 HASH_FORMAT = "reactive-noise{setting:g}"  # the policy's identity in stores, runs and results
@@ -55,10 +56,7 @@ class ReactivePolicy:
         if rule.kind == "lift":
             return env.spec_task.targets[0], None
         placed = info.get("placed") or [False] * len(rule.goals)
-        for k, g in enumerate(rule.goals):
-            if not placed[k]:
-                return g.obj, g.basket
-        g = rule.goals[-1]
+        g = rule.goals[int(current_goals(np.array([placed]), len(rule.goals))[0])]
         return g.obj, g.basket
 
     def chunk_from_env(self, env, info: dict) -> np.ndarray:

@@ -68,3 +68,13 @@ class SuccessTracker:
                     self.order_broken = True
         success = all(placed) and not (rule.ordered and self.order_broken)
         return {"success": success, "placed": placed, "first_placed": list(self.first_placed), "order_broken": self.order_broken}
+
+
+def current_goals(placed: np.ndarray, goals: np.ndarray | int) -> np.ndarray:
+    """(N,) the goal a policy works on at each of N moments: the first of its ``goals`` (N,) (or one count for all)
+    whose object is not placed (``placed`` (N, G) bool, goal order), the last when all are. The same rule for the
+    privileged policy (the simulator's placed flags) and the learned one (the flags it perceives)."""
+    placed = np.asarray(placed, bool)
+    goals = np.broadcast_to(np.asarray(goals, np.int64), placed.shape[:1])
+    open_ = ~placed & (np.arange(placed.shape[1])[None] < goals[:, None])  # (N, G)
+    return np.where(open_.any(1), open_.argmax(1), goals - 1).astype(np.int64)

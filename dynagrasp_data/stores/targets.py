@@ -1,10 +1,13 @@
 """The target-state store: the task target's position and velocity at every frame of a set of datasets (privileged).
 
 ``dynagrasp cache-targets`` replays every episode's recorded actions from its seed (physics only, no rendering) and
-records, at each frame's observation, the first target object's world ``x, y`` (m) and ``vx, vy`` (m/s) (tasks with
-several targets, the Amount family, are labelled by their first one only). The policies
-never see these numbers; ``train --aux-target W`` uses them as labels of an auxiliary loss that asks the video
-encoder's tokens for the target's state (a lever beyond the paper, reported apart from it). A replay is exact here
+records, at each frame's observation and for each of the task's goals in instructed order (up to :data:`MAX_GOALS`:
+the Amount family has two or three), the goal object's world ``x, y`` (m) and ``vx, vy`` (m/s), whether it is placed
+(the success rule's flag: in its basket and released), and per episode each goal's basket ``x, y`` (drawn at reset).
+A lift task has one goal, its target, with basket (0, 0). The policies never see these numbers: the ``perceived``
+base learns to perceive them (its training labels), and ``train --aux-target W`` uses the first goal's as labels of
+an auxiliary loss that asks the video encoder's tokens for the target's state (a lever beyond the paper, reported
+apart from it). A replay is exact here
 (MuJoCo is deterministic for one build): each episode's replayed robot state is compared with the recorded
 ``observation.state`` at every frame, and a replay that drifts more than ``REPLAY_TOLERANCE`` is refused, naming
 the episode (a dataset recorded with another MuJoCo build or another version of the scene).
@@ -17,7 +20,11 @@ Schema (checked by :meth:`TargetStore.open`; a mismatch raises :class:`StoreSche
         provenance       dict          datasets [{name, root, fingerprint, episodes, frames}], code_version, created
         complete         bool          every dataset written
       <dataset name>/
-        target      (F, 4) float32     the target's x, y, vx, vy at frame f (the dataset's global frame index)
+        goals       attr int           G, the task's goal count
+        target      (F, MAX_GOALS, 4) float32   goal g's object x, y, vx, vy at frame f (global frame index); NaN for
+                                                g >= G
+        placed      (F, MAX_GOALS) uint8        1 where goal g's object is placed at frame f
+        basket      (E, MAX_GOALS, 2) float32   goal g's basket x, y in episode e ((0, 0) in a lift task; NaN g >= G)
         replay_err  (E,)   float32     max |replayed - recorded| robot state over episode e (rad or m)
 
 The write unit is a dataset (a few seconds of physics each; a killed run redoes the datasets it had not finished,
@@ -51,7 +58,9 @@ from dynagrasp_data.stores.chunks import (
     rebuild_command,
 )
 
-FORMAT = "dynagrasp-target-state/1"
+FORMAT = "dynagrasp-target-state/2"
+#: the most goals a task has (Amount: three), the slots every dataset's labels have
+MAX_GOALS = 3
 FIELDS = ("x", "y", "vx", "vy")
 STORE_NAME = "target-state.zarr"
 #: largest replayed-vs-recorded robot state difference accepted (joint rad / finger m); replays here are bit-exact
@@ -78,15 +87,18 @@ class TargetStore(PerDatasetStore):
         path = Path(path)
         if not refs or not any(r.frames for r in refs):
             raise ValueError("no frames to label: the selected datasets are empty")
+        from dynagrasp_data.sim.tasks import get_task
+
         group = zarr.open_group(str(path), mode="w", zarr_format=3)
         for r in refs:
             sub = group.create_group(r.name)
-            sub.create_array("target", shape=(r.frames, len(FIELDS)), dtype="float32", fill_value=np.nan,
-                             chunks=(max(1, r.frames), len(FIELDS)), dimension_names=("frame", "field"),
-                             compressors=checked_zstd())
-            sub.create_array("replay_err", shape=(len(r.episode_lengths),), dtype="float32", fill_value=np.nan,
-                             chunks=(max(1, len(r.episode_lengths)),), compressors=checked_zstd())
-            sub.attrs["done"] = False
+            f, e, g = r.frames, len(r.episode_lengths), MAX_GOALS
+            for name, shape, dtype, fill in (("target", (f, g, len(FIELDS)), "float32", np.nan),
+                                             ("placed", (f, g), "uint8", 0), ("basket", (e, g, 2), "float32", np.nan),
+                                             ("replay_err", (e,), "float32", np.nan)):
+                sub.create_array(name, shape=shape, dtype=dtype, fill_value=fill, chunks=(max(1, shape[0]), *shape[1:]),
+                                 compressors=checked_zstd())  # one chunk an array
+            sub.attrs.update({"done": False, "goals": goal_count(get_task(r.name))})
         group.attrs.update({
             "format": FORMAT, "fields": list(FIELDS), "complete": False,
             "provenance": {"datasets": [r.to_json() for r in refs], "code_version": __version__,
@@ -115,15 +127,16 @@ class TargetStore(PerDatasetStore):
             if d["name"] not in self.group:
                 raise StoreSchemaError(f"{where}: group {d['name']!r} missing")
             sub = self.group[d["name"]]
-            for name in ("target", "replay_err"):
+            want = {"target": (d["frames"], MAX_GOALS, len(FIELDS)), "placed": (d["frames"], MAX_GOALS),
+                    "basket": (d["episodes"], MAX_GOALS, 2), "replay_err": (d["episodes"],)}
+            for name, shape in want.items():
                 if name not in sub:
                     raise StoreSchemaError(f"{where}/{d['name']}: array {name!r} missing")
-            if sub["target"].shape != (d["frames"], len(FIELDS)) or str(sub["target"].dtype) != "float32":
-                raise StoreSchemaError(f"{where}/{d['name']}: target is {sub['target'].dtype}{sub['target'].shape}, "
-                                       f"expected float32{(d['frames'], len(FIELDS))}")
-            if sub["replay_err"].shape != (d["episodes"],):
-                raise StoreSchemaError(f"{where}/{d['name']}: replay_err has {sub['replay_err'].shape[0]} entries "
-                                       f"for {d['episodes']} episodes")
+                if sub[name].shape != shape:
+                    raise StoreSchemaError(f"{where}/{d['name']}: {name} has shape {sub[name].shape}, expected {shape}")
+            if not 1 <= int(sub.attrs.get("goals", 0)) <= MAX_GOALS:
+                raise StoreSchemaError(f"{where}/{d['name']}: attribute 'goals' is {sub.attrs.get('goals')!r}, "
+                                       f"expected 1..{MAX_GOALS}")
 
     def done(self, name: str) -> bool:
         return bool(self.group[name].attrs.get("done", False))
@@ -139,19 +152,31 @@ class TargetStore(PerDatasetStore):
                                      + rebuild_command("cache-targets", "", refs, self.path))
 
     def read(self, name: str) -> np.ndarray:
-        """Dataset ``name``'s labels, (F, 4) float32 (x, y, vx, vy by global frame index)."""
+        """Dataset ``name``'s goal objects' labels, (F, MAX_GOALS, 4) float32 (x, y, vx, vy by global frame index;
+        NaN in the slots past its goal count)."""
         return np.asarray(self.group[name]["target"][:], np.float32)
+
+    def placed(self, name: str) -> np.ndarray:
+        """(F, MAX_GOALS) bool: goal g's object placed at frame f."""
+        return np.asarray(self.group[name]["placed"][:]).astype(bool)
+
+    def baskets(self, name: str) -> np.ndarray:
+        """(E, MAX_GOALS, 2) float32: goal g's basket x, y in episode e."""
+        return np.asarray(self.group[name]["basket"][:], np.float32)
+
+    def goals(self, name: str) -> int:
+        return int(self.group[name].attrs["goals"])
 
     def replay_errors(self, name: str) -> np.ndarray:
         return np.asarray(self.group[name]["replay_err"][:], np.float32)
 
-    def write_dataset(self, name: str, target: np.ndarray, replay_err: np.ndarray) -> None:
+    def write_dataset(self, name: str, labels: Labels) -> None:
         sub = self.group[name]
-        if target.shape != sub["target"].shape or replay_err.shape != sub["replay_err"].shape:
-            raise ValueError(f"{name}: labels {target.shape} / errors {replay_err.shape}, expected "
-                             f"{sub['target'].shape} / {sub['replay_err'].shape}")
-        sub["target"][:] = target.astype(np.float32)
-        sub["replay_err"][:] = replay_err.astype(np.float32)
+        for key in ("target", "placed", "basket", "replay_err"):
+            value = getattr(labels, key)
+            if value.shape != sub[key].shape:
+                raise ValueError(f"{name}: {key} {value.shape}, expected {sub[key].shape}")
+            sub[key][:] = value.astype(sub[key].dtype)
         sub.attrs["done"] = True
 
     def finalize(self) -> None:
@@ -164,9 +189,24 @@ class TargetStore(PerDatasetStore):
             zarr.consolidate_metadata(str(self.path))
 
 
-def replay_dataset(ref: DatasetRef, tolerance: float = REPLAY_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
-    """(labels (F, 4), replay error per episode (E,)) of one dataset, by replaying each episode's recorded actions
-    from its seed; :class:`ReplayMismatchError` when an episode's replayed robot state leaves the recorded one."""
+def goal_count(task) -> int:
+    """How many goals a task's labels have: its place goals, or one (its target) in a lift task."""
+    return len(task.success.goals) if task.success.kind == "place" else 1
+
+
+@dataclass
+class Labels:
+    """One dataset's labels, as the store holds them (see the module docstring)."""
+
+    target: np.ndarray  # (F, MAX_GOALS, 4)
+    placed: np.ndarray  # (F, MAX_GOALS) bool
+    basket: np.ndarray  # (E, MAX_GOALS, 2)
+    replay_err: np.ndarray  # (E,)
+
+
+def replay_dataset(ref: DatasetRef, tolerance: float = REPLAY_TOLERANCE) -> Labels:
+    """The labels of one dataset, by replaying each episode's recorded actions from its seed;
+    :class:`ReplayMismatchError` when an episode's replayed robot state leaves the recorded one."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from dynagrasp_data.datasets import episode_seeds, repo_id
@@ -181,36 +221,42 @@ def replay_dataset(ref: DatasetRef, tolerance: float = REPLAY_TOLERANCE) -> tupl
         raise StoreMismatchError(f"{ref.root}: {len(seeds)} seeds recorded for {len(ref.episode_lengths)} episodes")
     env = make_env(ref.name, render_images=False)
     try:
-        k = env.spec_task.targets[0]  # index into info["objects"]
-        labels = np.empty((ref.frames, len(FIELDS)), np.float64)
-        errors = np.empty(len(ref.episode_lengths), np.float64)
+        rule = env.spec_task.success
+        place = rule.kind == "place"
+        objs = [g.obj for g in rule.goals] if place else [env.spec_task.targets[0]]  # goal order
+        g = len(objs)
+        n_ep = len(ref.episode_lengths)
+        out = Labels(np.full((ref.frames, MAX_GOALS, len(FIELDS)), np.nan), np.zeros((ref.frames, MAX_GOALS), bool),
+                     np.full((n_ep, MAX_GOALS, 2), np.nan), np.empty(n_ep))
         start = 0
         for e, n in enumerate(ref.episode_lengths):
             obs, info = env.reset(seed=seeds[e])
+            out.basket[e, :g] = [info["baskets"][goal.basket]["pos"][:2] for goal in rule.goals] if place else 0.0
             worst = 0.0
             for t in range(n):
                 i = start + t
                 worst = max(worst, float(np.abs(obs["agent_pos"] - states[i]).max()))
-                labels[i] = target_fields(info["objects"][k])
+                out.target[i, :g] = [target_fields(info["objects"][k]) for k in objs]
+                if place:
+                    out.placed[i, :g] = info["placed"]
                 if t + 1 < n:
                     obs, _, _, _, info = env.step(actions[i])
             if worst > tolerance:
                 raise ReplayMismatchError(
                     f"{ref.name} episode {e} (seed {seeds[e]}) does not replay to its recorded states (off by "
                     f"{worst:.3g} > {tolerance:g}): recorded with another MuJoCo build or scene; re-collect it")
-            errors[e] = worst
+            out.replay_err[e] = worst
             start += n
     finally:
         env.close()
-    return labels.astype(np.float32), errors.astype(np.float32)
+    return out
 
 
 def _fill(path: Path, ref: DatasetRef) -> int:
     store = TargetStore.open(path, mode="r+")
     if store.done(ref.name):
         return 0
-    labels, errors = replay_dataset(ref)
-    store.write_dataset(ref.name, labels, errors)
+    store.write_dataset(ref.name, replay_dataset(ref))
     return ref.frames
 
 

@@ -85,7 +85,7 @@ def init_perceived_checkpoint(out: str | Path) -> Path:
     import torch
 
     from dynagrasp_data.cache.perceived import INFERENCE_STEPS, PERCEPTION, STATE_POLICY
-    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception, PerceptionNet
+    from dynagrasp_data.policies.perceived import PERCEPTION_FORMAT, Perception
 
     def box(n, lo, hi):
         return {"mean": np.full(n, (lo + hi) / 2, np.float32), "std": np.full(n, (hi - lo) / 4, np.float32),
@@ -98,8 +98,9 @@ def init_perceived_checkpoint(out: str | Path) -> Path:
                                      num_inference_steps=INFERENCE_STEPS, **settings)
     torch.manual_seed(0)
     config = {"format": PERCEPTION_FORMAT, "size": 96, "keypoints": PERCEPTION["keypoints"],
-              "width": PERCEPTION["width"], "lag": STATE_POLICY["obs_stride"], "mean": [0.5, 0.0, 0.5, 0.2],
-              "std": [0.1] * 4, "state_mean": [0.0] * 9, "state_std": [1.0] * 9, "state_input": False,
-              "gripper": "binary", "basket": "held"}
-    Perception(PerceptionNet(PERCEPTION["keypoints"], PERCEPTION["width"], state_input=False), config).save(out)
+              "width": PERCEPTION["width"], "goals": PERCEPTION["goals"], "vocab": [],
+              "lag": STATE_POLICY["obs_stride"], "mean": [0.5, 0.0, 0.5, 0.2], "std": [0.1] * 4,
+              "state_mean": [0.0] * 9, "state_std": [1.0] * 9, "state_input": False, "gripper": "binary",
+              "basket": "held"}
+    Perception(Perception.make_net(config), config).save(out)
     return out

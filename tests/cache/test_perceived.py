@@ -31,7 +31,7 @@ def trained(tiny_root, tmp_path_factory):
 
 def test_finite_velocity_is_what_the_base_computes_from_the_positions_it_is_shown():
     """The table of :func:`finite_velocity` (the reference of the velocity error training reports, and what the
-    session-28 experiment trained on) sampled as training samples is what evaluation feeds the policy from the
+    experiment that trained on it fed) sampled as training samples is what evaluation feeds the policy from the
     frames it renders (t - 2 lag, t - lag, t, clamped to the episode's first), not the simulator's true velocity."""
     from dynagrasp_data.cache.perceived import finite_velocity, state_batch
     from dynagrasp_data.policies.lerobot import history_frames
@@ -192,7 +192,8 @@ def test_init_from_starts_both_parts_from_a_checkpoint_and_keeps_its_words(train
                            log=lambda m: None)
     init, mine, theirs = _weights(start), _weights(started), _weights(scratch)
     for part in ("unet.", "perception."):
-        keys = [k for k in init if part in k and init[k].is_floating_point() and init[k].numel() > 64]
+        keys = [k for k in init if part in k and init[k].is_floating_point() and init[k].numel() > 64
+                and theirs[k].shape == init[k].shape]  # (a net from scratch on fewer tasks reads fewer words)
         moved = max(float((mine[k] - init[k]).abs().max()) for k in keys)
         apart = max(float((theirs[k] - init[k]).abs().max()) for k in keys)
         assert moved < 0.1 * apart, (part, moved, apart)
@@ -248,3 +249,31 @@ def test_cli_trains_it_and_names_a_bad_option(tiny_root, tmp_path):
     r = CliRunner().invoke(app, ["finetune-base", "--vla", "perceived", "--ckpt", "fine", "--lr", "0.001",
                                  "--root", str(tiny_root), "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--lr is not an option of 'perceived'" in r.output
+
+
+def test_a_multi_goal_task_trains_on_the_goal_being_worked_on_and_every_goal_slot(amount_root, tmp_path):
+    """amount-2 (the cube, then the ball): the state policy's task state is the cube's until it is placed, then the
+    ball's, each with its own basket; the perception net learns both slots (the third, absent, only as absent) and
+    ends with finite weights (absent slots carry no position labels)."""
+    from dynagrasp_data.cache.perceived import load_table
+    from dynagrasp_data.datasets import dataset_refs
+    from dynagrasp_data.stores.targets import TargetsConfig, TargetStore, run_cache_targets
+
+    refs = dataset_refs(amount_root, ["amount-2"])
+    store = TargetStore.open(run_cache_targets(TargetsConfig(root=amount_root, tasks=["amount-2"], out=tmp_path)).store)
+    data = load_table(refs, store.path)
+    lab, placed, basket = store.read("amount-2"), store.placed("amount-2")[:, 0], store.baskets("amount-2")[0]
+    assert 0 < placed.sum() < len(placed)
+    np.testing.assert_array_equal(data["target"][~placed, :4], lab[~placed, 0])
+    np.testing.assert_array_equal(data["target"][placed, :4], lab[placed, 1])
+    np.testing.assert_array_equal(data["target"][~placed, 4:], np.broadcast_to(basket[0], ((~placed).sum(), 2)))
+    np.testing.assert_array_equal(data["target"][placed, 4:], np.broadcast_to(basket[1], (placed.sum(), 2)))
+    assert (data["present"] == [True, True, False]).all()
+
+    model = run_finetune(FinetuneConfig(root=amount_root, out=tmp_path / "ck", **{**TINY, "tasks": ["amount-2"]}),
+                         log=lambda m: None)
+    perception = json.loads((model / "perception.json").read_text())
+    assert perception["goals"] == 3 and {"cube", "ball", "then"} <= set(perception["vocab"])
+    assert all(torch.isfinite(v).all() for v in _weights(model).values())
+    record = json.loads((model.parent / "training_record.json").read_text())["perception"]
+    assert record["frame_stride"] == PERCEPTION["frame_stride"] and record["history"][-1]["loss"] > 0

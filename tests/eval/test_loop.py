@@ -424,7 +424,7 @@ def test_a_perceived_base_sees_only_the_views_of_its_history_and_perceives_each_
     env = env_cache("speed-2", max_steps=23)
     perceived = []
     call = Perception.__call__
-    monkeypatch.setattr(Perception, "__call__", lambda self, v, s: perceived.append(int(env.steps)) or call(self, v, s))
+    monkeypatch.setattr(Perception, "__call__", lambda self, v, s, t: perceived.append(int(env.steps)) or call(self, v, s, t))
     monkeypatch.setattr("dynagrasp_data.policies.lerobot.with_target", lambda *a: pytest.fail("read the task state"))
     out = run_episode(env, base, SEED, LoopConfig(n_action_steps=4))
     assert out.chunks == 6 and out.steps == 23

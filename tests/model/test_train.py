@@ -393,7 +393,7 @@ def test_aux_target_fits_a_head_on_the_tokens_resumes_exactly_and_leaves_the_che
     assert [r["step"] for r in val] == [4, 8] and set(val[-1]["aux_r2"]) == {"x", "y", "vx", "vy"}
     # the labels it fits are the store's, and its gradient reaches the head and the video encoder, scaled by the weight
     job = TrainJob(config(tiny, tmp_path / "probe", **kw))
-    lab = TargetStore.open(targets).read("base-2")
+    lab = TargetStore.open(targets).read("base-2")[:, 0]  # the first goal's, the aux labels
     batch = job.loader(0, 1).dataset.batch([0, 1])
     grads = {}
     for w in (0.0, 1.0):

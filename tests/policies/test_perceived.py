@@ -76,22 +76,69 @@ def test_a_views_only_net_ignores_the_state_and_a_checkpoint_from_before_the_fie
     without the field (checkpoints made before it) loads the state-reading net it was saved as, and both round-trip."""
     import json
 
-    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG, Perception, PerceptionNet
+    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG, Perception
 
     views = torch.randint(0, 256, (2, 3, 3, 32, 32), dtype=torch.uint8)
     s0, s1 = np.zeros((2, 9), np.float32), np.full((2, 9), 3.0, np.float32)
+    text = ["pick up the moving red ball and lift it"] * 2
     old = save_tiny_perceived(tmp_path / "old", 4)
     assert "state_input" not in json.loads((old / PERCEPTION_CONFIG).read_text())
     reads = Perception.load(old)
-    assert reads.net.state_input and not np.allclose(reads(views, s0), reads(views, s1), atol=1e-4)
+    assert reads.net.state_input and not np.allclose(reads(views, s0, text).pos, reads(views, s1, text).pos, atol=1e-4)
 
     cfg = {**reads.config, "state_input": False}
     torch.manual_seed(0)
-    Perception(PerceptionNet(keypoints=4, width=8, state_input=False), cfg).save(tmp_path / "old")
+    Perception(Perception.make_net(cfg), cfg).save(tmp_path / "old")
     blind = Perception.load(old)
-    assert not blind.net.state_input and blind.net.head[0].in_features == 3 * 4 * 2
-    np.testing.assert_array_equal(blind(views, s0), blind(views, s1))
-    assert not np.allclose(blind(views, s0), blind(views.flip(-1), s0), atol=1e-4)  # it reads the views
+    assert not blind.net.state_input and blind.net.head[0].in_features == 3 * 4 * 2 + len(cfg["vocab"])
+    np.testing.assert_array_equal(blind(views, s0, text).pos, blind(views, s1, text).pos)
+    assert not np.allclose(blind(views, s0, text).pos, blind(views.flip(-1), s0, text).pos, atol=1e-4)  # the views
+    other = ["put the red ball in the blue basket"] * 2  # and the instruction's words
+    assert not np.allclose(blind(views, s0, text).pos, blind(views, s0, other).pos, atol=1e-4)
+
+
+def test_a_checkpoint_of_the_first_format_is_read_as_one_goal_never_placed(tmp_path):
+    """``dynagrasp-perception/1``: a net of 4 outputs that reads no instruction: one goal slot, always present, never
+    placed, so the state policy is fed that goal, as such checkpoints were evaluated."""
+    import json
+
+    from safetensors.torch import save_file
+
+    from dynagrasp_data.policies.perceived import PERCEPTION_CONFIG, PERCEPTION_WEIGHTS, Perception, PerceptionNet
+
+    path = save_tiny_perceived(tmp_path / "p", 4)
+    cfg = json.loads((path / PERCEPTION_CONFIG).read_text())
+    first = {k: v for k, v in cfg.items() if k not in ("goals", "vocab")} | {"format": "dynagrasp-perception/1"}
+    (path / PERCEPTION_CONFIG).write_text(json.dumps(first))
+    torch.manual_seed(0)
+    net = PerceptionNet(keypoints=4, width=8, goals=1, flags=False)
+    save_file(net.state_dict(), str(path / PERCEPTION_WEIGHTS))
+    seen = Perception.load(path)(torch.randint(0, 256, (2, 3, 3, 32, 32), dtype=torch.uint8),
+                                 np.zeros((2, 9), np.float32), ["a", "b"])
+    assert seen.pos.shape == (2, 1, 4) and seen.present.all() and not seen.placed.any()
+    (path / PERCEPTION_CONFIG).write_text(json.dumps({**cfg, "format": "dynagrasp-perception/9"}))
+    with pytest.raises(ValueError, match="format 'dynagrasp-perception/9'"):
+        Perception.load(path)
+
+
+def test_the_state_policy_is_fed_the_goal_the_perceived_flags_choose_and_its_own_velocity():
+    """At t - lag and at t, the first present goal not perceived placed; its velocity is the difference of *that*
+    goal's positions, also at the moment the choice moves on to the next goal (never a jump between two objects)."""
+    from dynagrasp_data.policies.perceived import Percept, chosen_goals, perceived_task_state
+
+    assert chosen_goals(np.array([[False, False, False], [True, False, False], [True, True, False],
+                                  [True, True, True]]), np.array([[1, 1, 0]] * 4, bool)).tolist() == [0, 1, 1, 1]
+    assert chosen_goals(np.array([[True, False, False]]), np.array([[False, False, False]])).tolist() == [0]
+    pos = np.zeros((1, 3, 3, 4), np.float32)  # frames t - 2 lag, t - lag, t; goal slots; x, y, basket x, y
+    pos[0, :, 0, :2] = [[0.40, 0.0], [0.40, 0.0], [0.40, 0.0]]  # goal 0 lies still (in its basket)
+    pos[0, :, 1, :2] = [[0.60, 0.10], [0.60, 0.13], [0.60, 0.16]]  # goal 1 moves +y at 0.09 m/s (lag 10)
+    pos[0, :, :, 2:] = [[0.5, -0.3], [0.5, 0.3], [0.0, 0.0]]
+    placed = np.array([[[False, False, False], [False, False, False], [True, False, False]]])  # placed at t
+    present = np.ones((1, 3, 3), bool) & (np.arange(3) < 2)
+    held = np.array([[[0.51, -0.31], [0.49, 0.31], [0.0, 0.0]]], np.float32)
+    fed = perceived_task_state(Percept(pos, placed, present), 10, held)[0]  # (2, 6)
+    np.testing.assert_allclose(fed[0], [0.40, 0.0, 0.0, 0.0, 0.51, -0.31], atol=1e-6)  # goal 0 at t - lag
+    np.testing.assert_allclose(fed[1], [0.60, 0.16, 0.0, 0.09, 0.49, 0.31], atol=1e-6)  # goal 1 at t, its own motion
 
 
 def test_a_binary_gripper_checkpoint_rounds_its_chunks_gripper_commands_and_nothing_else(tmp_path):
@@ -103,7 +150,7 @@ def test_a_binary_gripper_checkpoint_rounds_its_chunks_gripper_commands_and_noth
 
     path = save_tiny_perceived(tmp_path / "p", 4)
     rng = np.random.default_rng(0)
-    pos, states = rng.normal(0.3, 0.1, (3, 3, 4)).astype(np.float32), rng.normal(0, 0.3, (3, 3, 9)).astype(np.float32)
+    pos, states = rng.normal(0.3, 0.1, (3, 2, 6)).astype(np.float32), rng.normal(0, 0.3, (3, 2, 9)).astype(np.float32)
     raw = PerceivedStateBase(path).chunks(pos, states, ["pick up the red ball"] * 3, seed=0)
     assert not np.isin(raw[..., 6], [0.0, 1.0]).all()
     cfg = json.loads((path / PERCEPTION_CONFIG).read_text())
@@ -143,8 +190,8 @@ def test_a_held_basket_checkpoint_feeds_the_early_median_in_caching_and_evaluati
     policy.reset(env, 0)
     for t in sorted(frames):
         policy.observe(t, _seen(frames[t]))
-    early = np.stack([policy.perception(_views(frames[t]), frames[t][OBS_STATE].numpy()[None])[0][2:]
-                      for t in BASKET_HOLD_FRAMES])
+    early = np.stack([policy.perception(_views(frames[t]), frames[t][OBS_STATE].numpy()[None], [item["task"]]).pos[0, 0, 2:]
+                      for t in BASKET_HOLD_FRAMES])  # goal 0's, the one the checkpoint's flags choose
     torch.manual_seed(0)
     live = policy.chunk(env, _seen(item), info)
     np.testing.assert_allclose(cached, live, atol=1e-5)
@@ -187,7 +234,7 @@ def test_cache_chunks_of_a_held_basket_checkpoint_hold_the_early_median_per_epis
     fed: list[np.ndarray] = []
     chunks = PerceivedStateBase.chunks
     monkeypatch.setattr(PerceivedStateBase, "chunks",
-                        lambda self, pos, *a, **k: fed.append(pos.copy()) or chunks(self, pos, *a, **k))
+                        lambda self, target, *a, **k: fed.append(target.copy()) or chunks(self, target, *a, **k))
     out, baskets = {}, {}
     for name, path in (("per-frame", per_frame), ("held", held)):
         fed.clear()
@@ -195,7 +242,7 @@ def test_cache_chunks_of_a_held_basket_checkpoint_hold_the_early_median_per_epis
                                     out=tmp_path / f"cache-{name}", batch_size=8))
         store = ChunkStore.open(res.store)
         out[name], index = store.group["chunks"][:], store.index()
-        baskets[name] = np.concatenate(fed)[:, -1, 2:]  # (rows, 2): the basket the state policy read at t
+        baskets[name] = np.concatenate(fed)[:, -1, 4:]  # (rows, 2): the basket the state policy read at t
     first, late = index[:, 2] == 0, index[:, 2] >= 20
     assert first.any() and late.any()
     np.testing.assert_allclose(out["per-frame"][first], out["held"][first], atol=1e-5)

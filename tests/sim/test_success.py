@@ -113,3 +113,13 @@ def test_partial_amount_is_not_success(env_cache):
     _, _, terminated, _, info = env.step(HOLD)
     assert info["placed"][0] and not info["success"] and not terminated
     assert np.sum(info["placed"]) == 1
+
+
+def test_the_goal_worked_on_is_the_first_not_placed_and_the_last_once_all_are():
+    import numpy as np
+
+    from dynagrasp_data.sim.success import current_goals
+
+    placed = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [1, 1, 1], [1, 1, 0]], bool)
+    assert current_goals(placed, 3).tolist() == [0, 1, 0, 2, 2, 2]  # a knocked-out first goal is worked on again
+    assert current_goals(placed, np.array([2, 2, 2, 2, 2, 1])).tolist() == [0, 1, 0, 1, 1, 0]  # slots past a count

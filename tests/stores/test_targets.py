@@ -6,7 +6,7 @@ from cli.main import app
 from dynagrasp_data.datasets import dataset_refs, episode_seeds
 from dynagrasp_data.stores import targets as targets_mod
 from dynagrasp_data.stores.chunks import StoreMismatchError
-from dynagrasp_data.stores.targets import ReplayMismatchError, TargetsConfig, TargetStore, run_cache_targets
+from dynagrasp_data.stores.targets import MAX_GOALS, ReplayMismatchError, TargetsConfig, TargetStore, run_cache_targets
 
 TASKS = ["base-2", "speed-1"]
 
@@ -17,13 +17,21 @@ def test_labels_are_the_simulated_target_at_each_observation(tiny_root, tmp_path
     store = TargetStore.open(r.store)
     store.check(dataset_refs(tiny_root, TASKS))
     for name in TASKS:
-        lab = store.read(name)
+        lab, placed, baskets = store.read(name), store.placed(name), store.baskets(name)
         ref = dataset_refs(tiny_root, [name])[0]
-        assert lab.shape == (ref.frames, 4) and np.isfinite(lab).all()
+        assert store.goals(name) == 1 and lab.shape == (ref.frames, MAX_GOALS, 4)
+        assert np.isfinite(lab[:, 0]).all() and np.isnan(lab[:, 1:]).all()  # one goal: the other slots are empty
         env = env_cache(name, render_images=False)
         _, info = env.reset(seed=episode_seeds(tiny_root / name)[0])
         o = info["objects"][env.spec_task.targets[0]]
-        np.testing.assert_allclose(lab[0], [o["pos"][0], o["pos"][1], o["linvel"][0], o["linvel"][1]], atol=1e-6)
+        np.testing.assert_allclose(lab[0, 0], [o["pos"][0], o["pos"][1], o["linvel"][0], o["linvel"][1]], atol=1e-6)
+        if env.spec_task.success.kind == "lift":  # no basket, never placed
+            assert not placed.any() and (baskets[:, 0] == 0).all()
+        else:  # the goal's basket where the reset put it
+            goal = env.spec_task.success.goals[0]
+            np.testing.assert_allclose(baskets[0, 0], info["baskets"][goal.basket]["pos"][:2], atol=1e-6)
+            assert not placed[0, 0]
+        lab = lab[:, 0]
         # the first frames (the ball rolls free): the velocity labels are the positions' rate of change at 30 Hz
         speed = float(np.linalg.norm(lab[:10, 2:], axis=1).mean())
         rate = np.diff(lab[:11, :2], axis=0) * 30  # (10, 2) m/s
@@ -69,7 +77,10 @@ def test_killed_run_resumes_to_the_same_labels(tiny_root, tmp_path, monkeypatch)
     assert r.status == "resumed" and r.frames_written == dataset_refs(tiny_root, ["speed-1"])[0].frames
     clean = run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "c", workers=2))
     for name in TASKS:
-        np.testing.assert_array_equal(TargetStore.open(r.store).read(name), TargetStore.open(clean.store).read(name))
+        a, b = TargetStore.open(r.store), TargetStore.open(clean.store)
+        np.testing.assert_array_equal(a.read(name), b.read(name))
+        np.testing.assert_array_equal(a.placed(name), b.placed(name))
+        np.testing.assert_array_equal(a.baskets(name), b.baskets(name))
 
 
 def test_cli(tiny_root, tmp_path):
@@ -83,3 +94,21 @@ def test_cli(tiny_root, tmp_path):
     assert r.exit_code == 2 and "dynagrasp collect --task base-1" in r.output
     r = runner.invoke(app, ["cache-targets", "--root", str(tiny_root), "--task", "base-2", "--workers", "0"])
     assert r.exit_code == 2 and "--workers" in r.output
+
+
+def test_a_multi_goal_task_is_labelled_goal_by_goal_in_instructed_order(amount_root, tmp_path, env_cache):
+    r = run_cache_targets(TargetsConfig(root=amount_root, tasks=["amount-2"], out=tmp_path))
+    store = TargetStore.open(r.store)
+    lab, placed, baskets = store.read("amount-2"), store.placed("amount-2"), store.baskets("amount-2")
+    env = env_cache("amount-2", render_images=False)
+    goals = env.spec_task.success.goals
+    assert store.goals("amount-2") == len(goals) == 2 and np.isnan(lab[:, 2]).all() and not placed[:, 2].any()
+    _, info = env.reset(seed=episode_seeds(amount_root / "amount-2")[0])
+    for k, goal in enumerate(goals):  # slot k: goal k's object and basket (the cube, then the ball)
+        o = info["objects"][goal.obj]
+        np.testing.assert_allclose(lab[0, k, :2], o["pos"][:2], atol=1e-6)
+        np.testing.assert_allclose(baskets[0, k], info["baskets"][goal.basket]["pos"][:2], atol=1e-6)
+    # recorded by the expert in order: the cube is placed part-way and stays placed; the ball's placement is the
+    # success that ends the recording, after its last observation
+    first = int(np.argmax(placed[:, 0]))
+    assert 0 < first < len(placed) - 30 and placed[first:, 0].all() and not placed[:, 1].any()
