@@ -103,8 +103,11 @@ def cache_chunks(
     overwrite: bool = typer.Option(False, "--overwrite", help="rebuild a store made from something else"),
     rows_per_shard: int = typer.Option(None, "--rows-per-shard", help="rows per shard, default 2048 (the unit of "
                                        "resume and of the split between torchrun ranks)"),
+    frame_step: int = typer.Option(1, "--frame-step", help="cache every N-th frame of each episode (N times fewer "
+                                   "base passes; DynaWM trains on the cached rows)"),
 ) -> None:
-    """Run a frozen base policy once over every frame; cache its H=10 chunks in a Zarr store."""
+    """Run a frozen base policy once over every frame (or every --frame-step-th); cache its H=10 chunks in a Zarr
+    store."""
     from dynagrasp_data.cache.job import CacheConfig, run_cache
     from dynagrasp_data.files import BusyError
     from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
@@ -114,7 +117,7 @@ def cache_chunks(
     try:
         cfg = CacheConfig(vla=vla, ckpt=ckpt, root=root, tasks=_tasks(task), out=out, policy_path=policy_path,
                           checkpoint_root=checkpoints, batch_size=batch_size, num_workers=num_workers,
-                          overwrite=overwrite,
+                          overwrite=overwrite, frame_step=frame_step,
                           **({"rows_per_shard": rows_per_shard} if rows_per_shard is not None else {}))
     except (UnknownNameError, ValueError) as e:
         raise bad_input(str(e)) from None

@@ -71,7 +71,8 @@ def check_chunk_store(path: str | Path) -> list[Problem]:
                                     f"{lo + int(np.flatnonzero(bad)[0])})", fix, shard=s))
     try:
         index, eps = store.group["index"][:], store.episodes()
-        want = np.concatenate([np.stack([np.full(b - a, d), np.full(b - a, e), np.arange(b - a)], axis=1)
+        step = store.frame_step
+        want = np.concatenate([np.stack([np.full(b - a, d), np.full(b - a, e), np.arange(b - a) * step], axis=1)
                                for d, e, a, b in eps]) if len(eps) else np.zeros((0, 3))
         if not np.array_equal(index, want):
             raise ValueError("differs from the episodes table")

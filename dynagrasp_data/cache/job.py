@@ -52,6 +52,8 @@ class CacheConfig:
     num_workers: int = 0
     overwrite: bool = False
     rows_per_shard: int = ROWS_PER_SHARD
+    #: a row every frame_step-th frame of each episode (1: every frame)
+    frame_step: int = 1
 
     def __post_init__(self) -> None:
         cacheable_spec(self.vla)
@@ -61,6 +63,8 @@ class CacheConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.frame_step < 1:
+            raise ValueError(f"--frame-step must be >= 1, got {self.frame_step}")
         if self.rows_per_shard < 1 or self.rows_per_shard % ROWS_PER_CHUNK:
             raise ValueError(f"--rows-per-shard must be a positive multiple of {ROWS_PER_CHUNK}, got {self.rows_per_shard}")
 
@@ -121,7 +125,7 @@ def _run_cache(cfg: CacheConfig, on_event: OnEvent | None = None) -> CacheResult
     policy = ref.build()
     provenance = {"policy": {"name": cfg.vla, "ckpt": cfg.ckpt, "type": policy.type, "hash": policy.hash,
                              "path": ref.path}}
-    want = {**provenance, "datasets": [r.to_json() for r in refs], "horizon": HORIZON}
+    want = {**provenance, "datasets": [r.to_json() for r in refs], "horizon": HORIZON, "frame_step": cfg.frame_step}
     path = cfg.store_path
     status = "written"
     if rank == 0:
@@ -142,7 +146,8 @@ def _run_cache(cfg: CacheConfig, on_event: OnEvent | None = None) -> CacheResult
             status = "up-to-date" if store.complete else ("repaired" if damaged else "resumed")
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
-            store = ChunkStore.create(path, refs, provenance, rows_per_shard=cfg.rows_per_shard, overwrite=cfg.overwrite)
+            store = ChunkStore.create(path, refs, provenance, rows_per_shard=cfg.rows_per_shard, overwrite=cfg.overwrite,
+                                      frame_step=cfg.frame_step)
     barrier()
     if rank != 0:
         store = ChunkStore.open(path, mode="r+")

@@ -8,6 +8,8 @@ Schema (checked by :meth:`ChunkStore.open`; a mismatch raises :class:`StoreSchem
         action_dim       int           7
         action_names     list[str]     features.ACTION_NAMES
         rows_per_shard   int           the write unit (see below)
+        frame_step       int           a row every frame_step-th frame of each episode, its first included (absent:
+                                       1, every frame)
         provenance       dict          policy {name, ckpt, type, path, hash}, datasets [{name, root, fingerprint,
                                        episodes, frames}], code_version, created (ISO time)
         complete         bool          every shard written and metadata consolidated
@@ -17,7 +19,8 @@ Schema (checked by :meth:`ChunkStore.open`; a mismatch raises :class:`StoreSchem
       shard_done (S,)      bool       shard s (rows [s*R, (s+1)*R)) written and flushed
 
 Rows follow the datasets in order, and their episodes and frames in order, so an episode's rows are contiguous
-and a training sample at (dataset, episode, frame) is one row.
+and a training sample at (dataset, episode, frame) is one row. ``cache-chunks --frame-step N`` caches every N-th
+frame (N times fewer base passes; DynaWM trains on those rows, its frame history still read at any frame).
 
 Chunking: ``chunks`` is stored in Zarr chunks of ``ROWS_PER_CHUNK`` rows (64 rows x 10 x 7 x 4 B = 18 KB:
 a random training read decompresses little) grouped into shards of ``rows_per_shard`` rows (default 2048, one
@@ -78,6 +81,8 @@ def provenance_diff(have: dict[str, Any], want: dict[str, Any]) -> list[str]:
                             want_name="expected", prefix=f"dataset {name} ")
     if have.get("horizon", HORIZON) != want.get("horizon", HORIZON):
         out.append(f"horizon: store has {have.get('horizon')}, expected {want.get('horizon')}")
+    if "frame_step" in want and have.get("frame_step", 1) != want["frame_step"]:  # training takes any step
+        out.append(f"frame step: store has {have.get('frame_step', 1)}, expected {want['frame_step']}")
     return out
 
 
@@ -150,19 +155,22 @@ class ChunkStore:
     # ------------------------------------------------------------------ create / open
     @classmethod
     def create(cls, path: str | Path, datasets: list[DatasetRef], provenance: dict[str, Any],
-               rows_per_shard: int = ROWS_PER_SHARD, overwrite: bool = False) -> ChunkStore:
+               rows_per_shard: int = ROWS_PER_SHARD, overwrite: bool = False, frame_step: int = 1) -> ChunkStore:
         path = Path(path)
         if rows_per_shard <= 0 or rows_per_shard % ROWS_PER_CHUNK:
             raise ValueError(f"rows_per_shard must be a positive multiple of {ROWS_PER_CHUNK}, got {rows_per_shard}")
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        if frame_step < 1:
+            raise ValueError(f"frame_step must be >= 1, got {frame_step}")
         index, episodes = [], []
         row = 0
         for d_id, ref in enumerate(datasets):
             for ep, length in enumerate(ref.episode_lengths):
-                index.append(np.stack([np.full(length, d_id), np.full(length, ep), np.arange(length)], axis=1))
-                episodes.append((d_id, ep, row, row + length))
-                row += length
+                frames = np.arange(0, length, frame_step)
+                index.append(np.stack([np.full(len(frames), d_id), np.full(len(frames), ep), frames], axis=1))
+                episodes.append((d_id, ep, row, row + len(frames)))
+                row += len(frames)
         n = row
         if n == 0:
             raise ValueError("no frames to cache: the selected datasets are empty")
@@ -181,7 +189,9 @@ class ChunkStore:
         group.attrs.update({
             "schema_version": SCHEMA_VERSION, "horizon": HORIZON, "action_dim": ACTION_DIM,
             "action_names": list(ACTION_NAMES), "rows_per_shard": rows_per_shard, "complete": False,
+            "frame_step": frame_step,
             "provenance": {**provenance, "datasets": [d.to_json() for d in datasets], "horizon": HORIZON,
+                           "frame_step": frame_step,
                            "code_version": __version__,
                            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")},
         })
@@ -263,15 +273,21 @@ class ChunkStore:
     def episodes(self) -> np.ndarray:
         return self.group["episodes"][:]
 
+    @property
+    def frame_step(self) -> int:
+        return int(self.group.attrs.get("frame_step", 1))
+
     def row_of(self, dataset_id: int, episode: int, frame: int) -> int:
         ep = self.episodes()
         hit = np.flatnonzero((ep[:, 0] == dataset_id) & (ep[:, 1] == episode))
         if not len(hit):
             raise KeyError(f"dataset {dataset_id} episode {episode} is not in {self.path}")
-        start, end = ep[hit[0], 2], ep[hit[0], 3]
-        if not 0 <= frame < end - start:
-            raise KeyError(f"frame {frame} outside episode {episode} ({end - start} frames)")
-        return int(start + frame)
+        start, end, step = ep[hit[0], 2], ep[hit[0], 3], self.frame_step
+        if frame % step:
+            raise KeyError(f"frame {frame} has no row: the store has a row every {step} frames")
+        if not 0 <= frame // step < end - start:
+            raise KeyError(f"frame {frame} outside episode {episode} ({end - start} rows, one every {step} frames)")
+        return int(start + frame // step)
 
     # ------------------------------------------------------------------ data
     def write_shard(self, s: int, chunks: np.ndarray) -> None:

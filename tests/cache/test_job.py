@@ -227,3 +227,30 @@ def test_a_second_cache_chunks_on_a_store_being_written_is_refused(tiny_root, tm
         with pytest.raises(BusyError, match="another dynagrasp cache-chunks is writing to"):
             run_cache(cfg)
     assert not cfg.store_path.exists()
+
+
+def test_a_frame_step_caches_every_nth_frame_with_the_chunks_of_the_dense_store(tiny_root, tmp_path):
+    """``--frame-step 3``: rows at frames 0, 3, 6, ... of each episode (its first included), each the chunk the
+    every-frame store holds there; it verifies, trains' sources read its rows, and a rerun with another step is
+    refused."""
+    from dynagrasp_data.model.data import open_sources
+    from dynagrasp_data.verify import check_chunk_store
+
+    dense = ChunkStore.open(run_cache(_cfg(tiny_root, tmp_path / "dense")).store)
+    sparse = ChunkStore.open(run_cache(_cfg(tiny_root, tmp_path / "sparse", frame_step=3)).store)
+    assert sparse.frame_step == 3 and dense.frame_step == 1
+    index = sparse.index()
+    assert (index[:, 2] % 3 == 0).all() and sparse.num_rows == sum(
+        len(range(0, n, 3)) for r in dataset_refs(tiny_root, TASKS) for n in r.episode_lengths)
+    rows = [dense.row_of(int(d), int(e), int(f)) for d, e, f in index]
+    np.testing.assert_array_equal(sparse.read(slice(None)), dense.read(np.array(rows)))
+    assert sparse.row_of(0, 1, 21) == int(np.flatnonzero((index[:, 1] == 1) & (index[:, 2] == 21))[0])
+    with pytest.raises(KeyError, match="a row every 3 frames"):
+        sparse.row_of(0, 1, 20)
+    assert check_chunk_store(sparse.path) == []
+    sources = open_sources(dataset_refs(tiny_root, TASKS), sparse.path, "reactive", "fine", 0.0)
+    assert (sources.train[:, 3] % 3 == 0).all() and len(sources.train) == sparse.num_rows
+    with pytest.raises(StoreMismatchError, match="frame step: store has 3, expected 1"):
+        run_cache(_cfg(tiny_root, tmp_path / "sparse"))
+    with pytest.raises(ValueError, match="--frame-step must be >= 1"):
+        _cfg(tiny_root, tmp_path, frame_step=0)
