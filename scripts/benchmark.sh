@@ -1,0 +1,116 @@
+#!/usr/bin/env bash
+# The paper's protocol on DynaGrasp-32, from a bare machine to the report, stage by stage:
+#   collect DynaGrasp-1600 -> the vision-only `perceived` base, one model for all tasks, coarse and fine
+#   (finetune-base) -> the 128 px frame cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th
+#   frame) -> its DynaWM (train, the cpu recipe) -> validation seeds (both arms, K = 0: the numbers choices are made
+#   on) -> the test split once: both arms at K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task)
+#   -> the privileged `reactive` control rows, coarse and fine, at K = 0 -> one report over every row.
+# Every stage resumes (collect, finetune-base, cache-*, train --resume, eval from its episodes.jsonl); a finished
+# stage costs seconds, so the same command continues an interrupted run. The fine base trains beside the coarse
+# chain (its state policy takes one core). Costs on the 2-core CPU machine: docs/results.md.
+# Settings (environment variables; the defaults are the protocol):
+#   W=outputs/benchmark TASKS=all DEMOS=50 EPISODES=50 K3_EPISODES=20 VAL_EPISODES=10 CKPTS="coarse fine"
+#   REACTIVE="coarse fine" FRAME_STEP=3 WORKERS=(cores) NICE=10
+#   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS, MAX_STEPS (eval's episode cap): override the budgets (the suite's
+#   tiny run; empty: the recipe's)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}  # idle OpenMP threads sleep: a stage beside another loses less
+W=${W:-outputs/benchmark}
+TASKS=${TASKS:-all}
+DEMOS=${DEMOS:-50}
+EPISODES=${EPISODES:-50}
+K3_EPISODES=${K3_EPISODES:-20}
+VAL_EPISODES=${VAL_EPISODES:-10}
+CKPTS=${CKPTS:-"coarse fine"}
+REACTIVE=${REACTIVE:-"coarse fine"}
+FRAME_STEP=${FRAME_STEP:-3}
+WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
+NICE=${NICE:-10}
+[ -x .venv/bin/dynagrasp ] || scripts/setup.sh
+dg() { nice -n "$NICE" ${LAUNCH:-} .venv/bin/dynagrasp "$@"; }
+stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
+data="$W/data"; ckpts="$W/checkpoints"; res="$W/results"
+base_budget=(); [ -n "${BASE_STEPS:-}" ] && base_budget+=(--steps "$BASE_STEPS")
+[ -n "${PERCEPTION_EPOCHS:-}" ] && base_budget+=(--perception-epochs "$PERCEPTION_EPOCHS")
+dynawm_budget=(); [ -n "${DYNAWM_STEPS:-}" ] && dynawm_budget+=(--steps "$DYNAWM_STEPS" --save-every "$DYNAWM_STEPS" \
+  --val-every "$DYNAWM_STEPS")
+
+stage "collect $DEMOS demonstrations per task of $TASKS"
+dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$WORKERS" --root "$data"
+
+base() {  # the perceived base of checkpoint kind $1
+  [ -f "$ckpts/perceived/$1/training_record.json" ] && return 0
+  dg finetune-base --vla perceived --ckpt "$1" --task "$TASKS" --root "$data" --batch-size 16 --out "$ckpts" \
+    "${base_budget[@]}"
+}
+first=${CKPTS%% *}
+rest=${CKPTS#"$first"}
+stage "the perceived base, $first (then$rest beside the $first chain)"
+base "$first"
+pids=()
+for CK in $rest; do
+  base "$CK" > "$W/base-$CK.log" 2>&1 &
+  pids+=("$!")
+done
+
+stage "cache-frames 128 px, zstd (DynaWM's training reads them instead of decoding video)"
+dg cache-frames --size 128 --compression zstd --root "$data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS"
+
+dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; prints the checkpoint's path
+  local run="$W/runs/d$1-$2" resume=()
+  dg cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" --root "$data" --task "$TASKS" --frame-step "$FRAME_STEP" \
+    --out "$W/caches/$1-$2.zarr" >&2
+  if [ -f "$run/checkpoints/last/training_state.pt" ]; then
+    resume=(--resume)
+  elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
+    rm -rf "$run"  # killed before its first checkpoint: nothing in it to keep
+  fi
+  if [ ! -f "$run/done" ]; then
+    dg train --vla "$1" --ckpt "$2" --root "$data" --task "$TASKS" --cache "$W/caches/$1-$2.zarr" \
+      --frames "$W/caches/frames-128px.zarr" --num-workers 0 --torch-threads 1 --out "$run" "${dynawm_budget[@]}" \
+      "${resume[@]}" >&2
+    touch "$run/done"
+  fi
+  ls -d "$run"/checkpoints/step-* | tail -1
+}
+
+evals() {  # $1 vla, $2 ckpt, $3 DynaWM checkpoint, then the arms' gripper flags
+  local vla=$1 ck=$2 d=$3; shift 3
+  local ev=(eval --vla "$vla" --ckpt "$ck" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" --also-base \
+            --dynawm "$d" "$@")
+  [ -n "${MAX_STEPS:-}" ] && ev+=(--max-steps "$MAX_STEPS")
+  stage "$vla $ck: validation, both arms, K = 0"
+  dg "${ev[@]}" --split val --episodes "$VAL_EPISODES" --latency-steps 0 --out "$res/val-$vla-$ck-K0"
+  stage "$vla $ck: test, both arms, K = 0"
+  dg "${ev[@]}" --split test --episodes "$EPISODES" --latency-steps 0 --out "$res/test-$vla-$ck-K0"
+  if [ "$vla" = perceived ]; then
+    stage "$vla $ck: test, both arms, K = 3 (the DynaWM trained for K = 0)"
+    dg "${ev[@]}" --split test --episodes "$K3_EPISODES" --latency-steps 3 --allow-loop-mismatch \
+      --out "$res/test-$vla-$ck-K3"
+  fi
+}
+
+# the arms' gripper (chosen on validation seeds, docs/results.md): the decision with its planned release at once;
+# coarse DynaWM regenerates once its frame history is real
+grip=(--base-gripper release --gripper release)
+for CK in $CKPTS; do
+  if [ "$CK" != "$first" ]; then
+    stage "waiting for the $CK base"
+    for p in "${pids[@]}"; do wait "$p" || { echo "the $CK base failed: $W/base-$CK.log" >&2; exit 1; }; done
+    pids=()
+  fi
+  stage "perceived $CK: chunks and DynaWM"
+  d=$(dynawm perceived "$CK")
+  gate=(); [ "$CK" = coarse ] && gate=(--wait-history)
+  evals perceived "$CK" "$d" "${grip[@]}" "${gate[@]}"
+done
+for CK in $REACTIVE; do
+  stage "reactive $CK (privileged control): chunks and DynaWM"
+  d=$(dynawm reactive "$CK")
+  evals reactive "$CK" "$d"
+done
+stage "report"
+dg report --results "$res" --out "$W/report"
+stage "done: $W/report/report.md"

@@ -1,0 +1,54 @@
+"""``scripts/benchmark.sh``, the protocol's recipe, end to end at a tiny scale: every stage runs, the report holds
+every row, and a second run of the same command finds every stage done and writes the same report."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = {"TASKS": "base-2,speed-1", "DEMOS": "2", "EPISODES": "1", "K3_EPISODES": "1", "VAL_EPISODES": "1",
+        "BASE_STEPS": "4", "DYNAWM_STEPS": "4", "MAX_STEPS": "40", "REACTIVE": "coarse", "WORKERS": "1", "NICE": "0"}
+
+
+def _run(work: Path) -> str:
+    env = {**os.environ, **TINY, "W": str(work)}
+    r = subprocess.run(["bash", str(REPO / "scripts" / "benchmark.sh")], env=env, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r.stdout + r.stderr
+
+
+@pytest.mark.slow
+def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_path):
+    work = tmp_path / "bm"
+    _run(work)
+    res = work / "results"
+    rows = {p.name for p in res.iterdir() if p.is_dir()}
+    assert rows == {f"{s}-perceived-{ck}-K{k}" for ck in ("coarse", "fine") for s, k in (("val", 0), ("test", 0),
+                                                                                             ("test", 3))
+                    if not (s == "val" and k == 3)} | {"val-reactive-coarse-K0", "test-reactive-coarse-K0"}
+    for row in rows:  # both arms on the row's split, one episode per task
+        setting = json.loads((res / row / "config.json").read_text())["setting"]
+        summary = json.loads((res / row / "summary.json").read_text())
+        assert setting["split"] == row.split("-")[0] and set(summary["arms"]) == {"base", "dynawm"}, row
+    ledger = [json.loads(line) for line in (res / "test-ledger.jsonl").read_text().splitlines()]
+    assert len(ledger) == 5 and not any(e.get("retest") for e in ledger)  # the test split once per final setting
+    coarse, fine = (json.loads((res / f"test-perceived-{ck}-K0" / "config.json").read_text())["setting"]
+                    for ck in ("coarse", "fine"))
+    assert coarse["policy_hash"] != fine["policy_hash"]  # two checkpoints, each with its own DynaWM
+    assert coarse["dynawm"]["trained_on"]["hash"] == coarse["policy_hash"] != fine["dynawm"]["trained_on"]["hash"]
+    report = (work / "report" / "report.md").read_text()
+    assert "Table 1, test split" in report and "Table 1, val split" in report
+    before = (work / "report" / "report.json").read_bytes()
+    weights = sorted(work.glob("runs/*/checkpoints/step-*/model.safetensors"))
+    stamps = [p.stat().st_mtime_ns for p in weights]
+
+    again = _run(work)
+    assert (work / "report" / "report.json").read_bytes() == before
+    assert [p.stat().st_mtime_ns for p in weights] == stamps and len(weights) == 3  # nothing retrained
+    assert "up to date" in again and (res / "test-ledger.jsonl").read_text().count("\n") == 5  # no test run again
