@@ -110,7 +110,7 @@ def cache_chunks(
     store."""
     from dynagrasp_data.cache.job import CacheConfig, run_cache
     from dynagrasp_data.files import BusyError
-    from dynagrasp_data.policies import ChunkShapeError, MissingCheckpointError
+    from dynagrasp_data.policies import ChunkShapeError, DamagedCheckpointError, MissingCheckpointError
     from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
 
     check_out(out)
@@ -124,8 +124,8 @@ def cache_chunks(
     with RichBar(console, f"cache {vla}-{ckpt}", "frames") as bar:
         try:
             result = run_cache(cfg, on_event=bar)
-        except (MissingCheckpointError, StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError,
-                BusyError) as e:
+        except (MissingCheckpointError, DamagedCheckpointError, StoreMismatchError, StoreSchemaError, FileNotFoundError,
+                FileExistsError, BusyError) as e:
             raise bad_input(str(e)) from None
         except ChunkShapeError as e:
             console.print(f"[red]error:[/red] {e}", soft_wrap=True)

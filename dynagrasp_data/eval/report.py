@@ -22,7 +22,8 @@ are never pooled: every table is of one split and names it. Tables, per split:
   ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean over
   the base policies of each checkpoint kind and loop condition (K, M, step limit: a K = 0 and a K = 3 row are never
   averaged; a base arm paired with two DynaWM checkpoints counts once, their rates averaged);
-* Table 2 (families): per family, averaged within the family and then over the base policies of Table 1, fine vs
+* Table 2 (families): per family, averaged within the family and then over the learned base policies of Table 1
+  (a privileged base, ``reactive``, is a labelled control row, averaged only where it is alone), fine vs
   coarse side by side where both exist, one column group per condition where a kind was run under several;
 * ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
 * per task, and success against the first target's drawn speed (binned).
@@ -38,7 +39,7 @@ from fractions import Fraction
 from pathlib import Path
 
 from dynagrasp_data.files import write_json
-from dynagrasp_data.policies import short_hash
+from dynagrasp_data.policies import POLICIES, short_hash
 from dynagrasp_data.seeds import SPLIT_NAMES, split_of
 from dynagrasp_data.sim.tasks.spec import FAMILIES
 
@@ -458,7 +459,8 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
             u, t, d = p.utd
             per_task = sorted({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
             episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
-            base_label = labels.setting(p.base.setting) + base_gripper_label(p.base.gripper)
+            base_label = labels.setting(p.base.setting) + base_gripper_label(p.base.gripper) \
+                + (" (privileged control)" if privileged(p.base.setting) else "")
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
                          *([_variant_label(p, pairs)] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
@@ -474,7 +476,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
         conditions = list(dict.fromkeys(condition(p.base.setting) for p in group))
         for c in conditions:  # the paper's mean is over base policies under one condition (K, M, step limit)
             mine = [p for p in group if condition(p.base.setting) == c]
-            arms = by_base_arm([p for p in mine if not p.control] or mine)
+            arms = by_base_arm(averaged(mine))
             if len(arms) > 1:  # a base arm with twin DynaWMs counts once
                 b = _mean([_mean([p.b_rate for p in arm]) for arm in arms])
                 n = _mean([_mean([p.n_rate for p in arm]) for arm in arms])
@@ -485,8 +487,22 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
     return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrr"), data
 
 
+def privileged(setting: SettingKey) -> bool:
+    """Whether the base reads the simulator's state (a registered policy's ``privileged``): a control row."""
+    return setting.vla in POLICIES and POLICIES.get(setting.vla).privileged
+
+
+def averaged(pairs: list[Pair]) -> list[Pair]:
+    """The pairs the means and Table 2 average: the learned bases' (the privileged ones' where there are no others),
+    each base setting's pair of the paper's arms, or its gripper control where it has none (a base chosen on
+    validation to run with the gripper decision)."""
+    pairs = [p for p in pairs if not privileged(p.base.setting)] or pairs
+    mains = {p.base.setting for p in pairs if not p.control}
+    return [p for p in pairs if not p.control or p.base.setting not in mains]
+
+
 def table_families(pairs: list[Pair]) -> tuple[str, dict]:
-    pairs = [p for p in pairs if not p.control] or pairs
+    pairs = averaged(pairs)
     cols = columns(pairs)
     several = {k for k, _ in cols if sum(k2 == k for k2, _ in cols) > 1}  # kinds run under several conditions
 

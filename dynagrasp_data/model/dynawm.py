@@ -20,6 +20,7 @@ Pipeline of one chunk:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -32,8 +33,11 @@ from dynagrasp_data.model.config import SIZES, VARIANTS, DynaWMConfig, StateEnco
 from dynagrasp_data.model.dit import Context, FlowDiT
 from dynagrasp_data.model.mamba3 import ActionEncoder
 from dynagrasp_data.model.normalizer import Normalizer
+from dynagrasp_data.policies.base import DamagedCheckpointError
 
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
+#: beside them: each file's size and sha256, checked whenever the checkpoint is loaded
+MANIFEST_FILE, MANIFEST_FORMAT = "manifest.json", "dynawm-manifest/1"
 CHECKPOINT_FORMAT = "dynawm/1"
 
 
@@ -230,6 +234,9 @@ class DynaWM(nn.Module):
         }
         (directory / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True))
         save_file({k: v.detach().contiguous() for k, v in self.state_dict().items()}, str(directory / WEIGHTS_FILE))
+        files = {f: {"size": (directory / f).stat().st_size, "sha256": file_sha256(directory / f)}
+                 for f in (CONFIG_FILE, WEIGHTS_FILE)}
+        (directory / MANIFEST_FILE).write_text(json.dumps({"format": MANIFEST_FORMAT, "files": files}, indent=2))
         return directory
 
     @classmethod
@@ -237,12 +244,17 @@ class DynaWM(nn.Module):
         directory = Path(directory)
         if not (directory / CONFIG_FILE).is_file() or not (directory / WEIGHTS_FILE).is_file():
             raise FileNotFoundError(f"{directory} is not a DynaWM checkpoint (needs {CONFIG_FILE} and {WEIGHTS_FILE})")
-        meta = json.loads((directory / CONFIG_FILE).read_text())
+        check_manifest(directory)
+        meta = read_config(directory)
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{directory}: checkpoint format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
         # the V-JEPA architecture comes from the saved config, its weights from this checkpoint (nothing is downloaded)
         model = cls(DynaWMConfig.from_dict(meta["config"]), video_backbone_config=meta["video_backbone_config"])
-        state = load_file(str(directory / WEIGHTS_FILE), device=str(device))
+        try:
+            state = load_file(str(directory / WEIGHTS_FILE), device=str(device))
+        except Exception as e:  # safetensors raises its own error type for a truncated or garbled file
+            raise DamagedCheckpointError(f"{directory / WEIGHTS_FILE} is unreadable ({type(e).__name__}): restore the "
+                                         "checkpoint, or train it again") from None
         model.load_state_dict(state, strict=True)
         return model.to(device)
 
@@ -300,12 +312,45 @@ RUN_SUBDIRS = ("model", "checkpoint", "final", "best", "last", "checkpoints/best
 
 
 def _is_dynawm_dir(d: Path) -> bool:
+    """Whether ``d`` is a DynaWM checkpoint directory; one with both files whose config cannot be read is an error
+    (never passed over for another checkpoint)."""
     if not ((d / CONFIG_FILE).is_file() and (d / WEIGHTS_FILE).is_file()):
         return False
+    meta = read_config(d)
+    return isinstance(meta, dict) and meta.get("format") == CHECKPOINT_FORMAT
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_config(d: Path) -> dict:
     try:
-        return json.loads((d / CONFIG_FILE).read_text()).get("format") == CHECKPOINT_FORMAT
-    except (json.JSONDecodeError, OSError):
-        return False
+        return json.loads((d / CONFIG_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DamagedCheckpointError(f"{d / CONFIG_FILE} is unreadable ({type(e).__name__}): restore the checkpoint, or "
+                                     "train it again") from None
+
+
+def check_manifest(d: Path) -> None:
+    """The checkpoint's files against its ``manifest.json`` (size, sha256; written by :meth:`DynaWM.save_pretrained`):
+    :class:`DamagedCheckpointError` naming the first that differs. A checkpoint saved without one is not checked."""
+    m = d / MANIFEST_FILE
+    if not m.is_file():
+        return
+    try:
+        files = json.loads(m.read_text())["files"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+        raise DamagedCheckpointError(f"{m} is unreadable: restore the checkpoint, or train it again") from None
+    for name, want in files.items():
+        f = d / name
+        if not f.is_file() or f.stat().st_size != want["size"] or file_sha256(f) != want["sha256"]:
+            raise DamagedCheckpointError(f"{f} is not the file {MANIFEST_FILE} lists (missing, another size or another "
+                                         "sha256): the checkpoint is damaged; restore it, or train it again")
 
 
 def find_dynawm_dir(path: str | Path) -> Path:

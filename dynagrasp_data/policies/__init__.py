@@ -29,6 +29,7 @@ from dynagrasp_data.policies.base import (
     POLICIES,
     BasePolicy,
     ChunkShapeError,
+    DamagedCheckpointError,
     MissingCheckpointError,
     PolicyRef,
     PolicySpec,
@@ -46,6 +47,7 @@ from dynagrasp_data.policies.base import (
     resolve_policy,
     resolve_policy_path,
     short_hash,
+    verified_hash,
 )
 
 __all__ = [
@@ -54,6 +56,7 @@ __all__ = [
     "POLICIES",
     "BasePolicy",
     "ChunkShapeError",
+    "DamagedCheckpointError",
     "MissingCheckpointError",
     "PolicyRef",
     "PolicySpec",
@@ -71,4 +74,5 @@ __all__ = [
     "resolve_policy",
     "resolve_policy_path",
     "short_hash",
+    "verified_hash",
 ]

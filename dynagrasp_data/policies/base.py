@@ -43,6 +43,10 @@ class MissingCheckpointError(FileNotFoundError):
     """No checkpoint where one was expected; the message says how to make one."""
 
 
+class DamagedCheckpointError(ValueError):
+    """A checkpoint whose files are not those its record describes (changed, truncated or damaged)."""
+
+
 class ChunkShapeError(ValueError):
     """A policy returned a chunk of the wrong horizon or action dimension, or non-finite values."""
 
@@ -100,6 +104,9 @@ class PolicySpec:
     #: a policy never imports the training jobs above it): function(cfg: FinetuneConfig, dest: Path, log) -> its
     #: pretrained_model directory (a module-level callable); None: ``lerobot-train`` with the fields above
     trainer: str | None = None
+    #: reads the simulator's state (not a deployable policy): its rows are controls, labelled so, never averaged with
+    #: the learned bases'
+    privileged: bool = False
     note: str = ""
 
     def setting(self, ckpt: str) -> Any:
@@ -171,7 +178,7 @@ def resolve_policy(vla: str, ckpt: str, policy_path: str | Path | None = None,
     check_ckpt_kind(ckpt)
     if spec.weights:
         path = resolve_policy_path(vla, ckpt, policy_path, checkpoint_root)
-        return PolicyRef(spec, ckpt, str(path), checkpoint_hash(path))
+        return PolicyRef(spec, ckpt, str(path), verified_hash(path))  # refused here when it changed since it was trained
     if policy_path is not None:
         raise ValueError(f"--policy-path is for lerobot checkpoints; {vla!r} has no weights")
     return PolicyRef(spec, ckpt, None, spec.weightless_hash(ckpt))
@@ -275,6 +282,28 @@ def checkpoint_hash(path: str | Path) -> str:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
+
+
+def verified_hash(path: str | Path) -> str:
+    """:func:`checkpoint_hash` of a local checkpoint directory, checked against the hash ``finetune-base`` recorded
+    beside it (``<dir>/../training_record.json``, where there is one): a checkpoint that changed since it was trained
+    is :class:`DamagedCheckpointError`, before any of its weights are read."""
+    h = checkpoint_hash(path)
+    record = Path(path).parent / "training_record.json"
+    if Path(path).is_dir() and record.is_file():
+        import json
+
+        try:
+            want = json.loads(record.read_text()).get("hash")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            raise DamagedCheckpointError(f"{record} is unreadable: restore it, or retrain the checkpoint with "
+                                         "`dynagrasp finetune-base ... --overwrite`") from None
+        if want and want != h:
+            raise DamagedCheckpointError(
+                f"{path} is not the checkpoint {record.name} describes (its files hash to {short_hash(h)}, the record "
+                f"says {short_hash(want)}): a file changed or is damaged; restore it, or retrain it with "
+                "`dynagrasp finetune-base ... --overwrite`")
+    return h
 
 
 def check_chunk(chunk, horizon: int, who: str) -> np.ndarray:

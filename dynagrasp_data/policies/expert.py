@@ -115,4 +115,4 @@ class ExpertPolicy:
 
 
 POLICIES.add("expert", PolicySpec("expert", "the scripted expert's next H actions (sanity check, evaluation only)",
-                                  ExpertPolicy.from_ref, cacheable=False))
+                                  ExpertPolicy.from_ref, cacheable=False, privileged=True))

@@ -33,7 +33,7 @@ import numpy as np
 
 from dynagrasp_data.datasets import DatasetRef, repo_id
 from dynagrasp_data.features import CAMERAS, HORIZON, OBS_IMAGES, OBS_STATE, OBS_TARGET
-from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, check_chunk, checkpoint_hash
+from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, check_chunk, verified_hash
 from dynagrasp_data.sim.success import current_goals, in_basket
 from dynagrasp_data.stores.targets import target_fields
 
@@ -159,6 +159,7 @@ class LeRobotPolicy:
 
         register_third_party_plugins()  # as lerobot's own scripts do: the plugin's types (dynagrasp_diffusion)
         self.path = str(path)
+        self.hash = verified_hash(self.path)  # first: a damaged checkpoint is refused before its weights are read
         cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = device
         self.config = cfg
@@ -178,7 +179,6 @@ class LeRobotPolicy:
         self.policy.eval()
         self.policy.requires_grad_(False)
         self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=self.path)
-        self.hash = checkpoint_hash(self.path)
         self.horizon = horizon
         self._torch = torch
 

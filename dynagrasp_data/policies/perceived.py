@@ -59,7 +59,7 @@ from torch import nn
 
 from dynagrasp_data.features import ACTION_NAMES, CAMERAS, OBS_IMAGES, OBS_STATE, OBS_TARGET, STATE_DIM
 from dynagrasp_data.images import resize_uint8
-from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec
+from dynagrasp_data.policies.base import POLICIES, PolicyRef, PolicySpec, verified_hash
 from dynagrasp_data.policies.lerobot import TASK_STATE_FIELDS, LeRobotPolicy, history_frames, iter_shard_chunks
 from dynagrasp_data.sim.success import current_goals
 from dynagrasp_data.stores.targets import MAX_GOALS
@@ -265,6 +265,7 @@ class PerceivedStateBase:
 
     def __init__(self, path: str | Path, device: str = "cpu"):
         self.path = str(path)
+        verified_hash(path)  # first: a damaged checkpoint is refused before either part's weights are read
         self.perception = Perception.load(path)
         self.policy = LeRobotPolicy(path, device=device)
         lag = self.perception.lag
@@ -429,7 +430,8 @@ class PerceivedStateBase:
 
 
 POLICIES.add("perceived", PolicySpec(
-    "perceived", "perception net (views -> target and basket positions) + Diffusion state policy, both from scratch",
+    "perceived", "perception net (views + instruction -> each goal's object, basket, placed) + Diffusion state policy, "
+    "both from scratch",
     PerceivedStateBase.from_ref, weights=True, fine_epochs=4.5, extra="diffusion",
     trainer="dynagrasp_data.cache.perceived:run_perceived_finetune",
     cost_knobs={"resize": "the perception net's input in px (default 96)",

@@ -160,5 +160,5 @@ def row_rng(dataset: str, episode: int, frame: int) -> np.random.Generator:
 
 POLICIES.add("reactive", PolicySpec(
     "reactive", "privileged diagnostic: aims at where the target is now (coarse: 1 cm observation noise)",
-    ReactivePolicy.from_ref, settings=NOISE, hash_format=HASH_FORMAT,
+    ReactivePolicy.from_ref, settings=NOISE, hash_format=HASH_FORMAT, privileged=True,
     note="aims at where the target is now; coarse adds observation noise"))

@@ -277,3 +277,35 @@ def test_a_multi_goal_task_trains_on_the_goal_being_worked_on_and_every_goal_slo
     assert all(torch.isfinite(v).all() for v in _weights(model).values())
     record = json.loads((model.parent / "training_record.json").read_text())["perception"]
     assert record["frame_stride"] == PERCEPTION["frame_stride"] and record["history"][-1]["loss"] > 0
+
+
+def test_a_checkpoint_changed_since_training_is_refused_before_its_weights_are_read(trained, tiny_root, tmp_path):
+    """The hash in ``training_record.json`` is checked at every load: a flipped byte (same length) in either part's
+    weights is refused by building the policy, and by ``cache-chunks`` and ``eval`` in one line (exit 2)."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    from dynagrasp_data.policies import DamagedCheckpointError
+
+    root = tmp_path / "ck"
+    shutil.copytree(trained.parent, root / "perceived" / "fine", ignore=shutil.ignore_patterns("run"))
+    resolve_policy("perceived", "fine", checkpoint_root=root).build()  # intact
+    for name in ("model.safetensors", "perception.safetensors"):
+        f = root / "perceived" / "fine" / "pretrained_model" / name
+        good = f.read_bytes()
+        bad = bytearray(good)
+        bad[-64:-56] = bytes(b ^ 0xFF for b in bad[-64:-56])
+        f.write_bytes(bytes(bad))
+        with pytest.raises(DamagedCheckpointError, match="training_record.json describes"):
+            resolve_policy("perceived", "fine", checkpoint_root=root).build()
+        f.write_bytes(good)
+    f.write_bytes(bytes(bad))
+    runner = CliRunner()
+    for args in (["cache-chunks", "--root", str(tiny_root), "--out", str(tmp_path / "c")],
+                 ["eval", "--episodes", "1", "--out", str(tmp_path / "e")]):
+        r = runner.invoke(app, [*args, "--vla", "perceived", "--ckpt", "fine", "--task", "speed-1", "--checkpoints",
+                                str(root)])
+        assert r.exit_code == 2 and "training_record.json describes" in r.output, r.output
+        assert "Traceback" not in r.output

@@ -72,7 +72,7 @@ def test_up_tie_down_on_unrounded_rates():
 
 def test_families_fine_vs_coarse_and_means(tmp_path):
     pair_results(tmp_path, "act", "coarse")
-    pair_results(tmp_path, "reactive", "coarse")
+    pair_results(tmp_path, "diffusion", "coarse")
     fine_base = episodes("base-1", "base", 3, 3, ckpt="fine") + episodes("objects-1", "objects", 0, 2, ckpt="fine")
     fine_new = episodes("base-1", "base", 2, 3, ckpt="fine", arm="dynawm", variant="full") + \
         episodes("objects-1", "objects", 2, 2, ckpt="fine", arm="dynawm", variant="full")
@@ -80,7 +80,7 @@ def test_families_fine_vs_coarse_and_means(tmp_path):
     write(tmp_path / "fine" / "d", fine_new)
     rep = build_report([tmp_path], plots=False)  # a folder of results dirs
     t1 = rep.data["table1"]
-    assert [(r["ckpt"], r["vla"]) for r in t1] == [("fine", "act"), ("coarse", "act"), ("coarse", "reactive"),
+    assert [(r["ckpt"], r["vla"]) for r in t1] == [("fine", "act"), ("coarse", "act"), ("coarse", "diffusion"),
                                                     ("coarse", "mean")]
     assert (t1[0]["up"], t1[0]["tie"], t1[0]["down"]) == (1, 0, 1)
     fam = rep.data["table2"]["dev"]
@@ -197,10 +197,36 @@ def test_a_pair_with_only_the_decision_base_is_shown_but_not_averaged_with_the_p
     rep = build_report([tmp_path], plots=False)
     assert [(r["latency_steps"], r["control"]) for r in rep.data["table1"]] == [(0, False), (3, True)]
     assert not any(r.get("vla") == "mean" for r in rep.data["table1"])  # one pair of the paper's arms: no mean
-    assert rep.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)
-    # with the decision base alone, it is what there is to average
+    fam = rep.data["table2"]["dev"]["base"]  # each condition its own column; K = 3 has only the decision base's pair
+    assert fam["coarse K=0, M=5"]["base_sr"] == pytest.approx(100 / 3) and fam["coarse K=3, M=5"]["base_sr"] == 100.0
     alone = build_report([tmp_path / "k3-base", tmp_path / "k3-dynawm"], plots=False)
     assert alone.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == 100.0
+    # where a setting has the paper's pair too, its decision-base control is left out of Table 2
+    write(tmp_path / "k0-hyst", episodes("base-1", "base", 3, 3, gripper="hysteresis"))
+    both = build_report([tmp_path / "act-coarse", tmp_path / "k0-hyst"], plots=False)
+    assert [r["control"] for r in both.data["table1"]] == [False, True]
+    assert both.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)
+
+
+def test_a_privileged_base_is_labelled_a_control_and_never_averaged_with_the_learned_ones(tmp_path):
+    """``reactive`` reads the simulator: its rows say so, the mean over base policies and Table 2 are the learned
+    bases' (its own where it is alone); a learned base run only with its chosen gripper decision is averaged."""
+    pair_results(tmp_path, "reactive", "coarse")
+    base = episodes("base-1", "base", 0, 3, vla="perceived", gripper="release") + \
+        episodes("objects-1", "objects", 1, 2, vla="perceived", gripper="release")
+    new = episodes("base-1", "base", 1, 3, vla="perceived", arm="dynawm", variant="direct-start", gripper="release") + \
+        episodes("objects-1", "objects", 2, 2, vla="perceived", arm="dynawm", variant="direct-start", gripper="release")
+    write(tmp_path / "perceived", base + new)
+    rep = build_report([tmp_path], plots=False)
+    rows = {r["vla"]: r for r in rep.data["table1"]}
+    assert set(rows) == {"reactive", "perceived"}  # one learned base: no mean row
+    line = next(x for x in rep.markdown.splitlines() if "| reactive" in x)
+    assert "(privileged control)" in line and "(privileged control)" not in next(
+        x for x in rep.markdown.splitlines() if "| perceived" in x)
+    fam = rep.data["table2"]["dev"]
+    assert fam["base"]["coarse"]["base_sr"] == 0.0 and fam["base"]["coarse"]["base_policies"] == 1  # perceived's
+    alone = build_report([tmp_path / "reactive-coarse"], plots=False)
+    assert alone.data["table2"]["dev"]["base"]["coarse"]["base_sr"] == pytest.approx(100 / 3)
 
 
 def test_dynawm_with_and_without_waiting_for_its_history_are_two_systems(tmp_path):
@@ -270,14 +296,14 @@ def test_two_dynawm_checkpoints_of_one_variant_on_one_base_are_told_apart(tmp_pa
 
 
 def test_the_means_count_a_base_arm_with_twin_dynawms_once(tmp_path):
-    # act: base 1/3 with two DynaWM trainings (1/3, 3/3); reactive: base 3/3 with one DynaWM (0/3). The mean is over
+    # act: base 1/3 with two DynaWM trainings (1/3, 3/3); diffusion: base 3/3 with one DynaWM (0/3). The mean is over
     # the two base policies: base (1/3 + 1) / 2, DynaWM ((1/3 + 1) / 2 + 0) / 2; counting rows would give base 5/9
     write(tmp_path / "b", episodes("base-1", "base", 1, 3))
     for name, h, wins in (("first", "c" * 64, 1), ("second", "d" * 64, 3)):
         write(tmp_path / name, episodes("base-1", "base", wins, 3, arm="dynawm", variant="full", dyn_hash=h,
                                         dynawm_name=name))
-    write(tmp_path / "rb", episodes("base-1", "base", 3, 3, vla="reactive"))
-    write(tmp_path / "rn", episodes("base-1", "base", 0, 3, vla="reactive", arm="dynawm", variant="full"))
+    write(tmp_path / "rb", episodes("base-1", "base", 3, 3, vla="diffusion"))
+    write(tmp_path / "rn", episodes("base-1", "base", 0, 3, vla="diffusion", arm="dynawm", variant="full"))
     rep = build_report([tmp_path], plots=False)
     mean = next(r for r in rep.data["table1"] if r["vla"] == "mean")
     assert mean["base_sr"] == pytest.approx(100 * 2 / 3) and mean["dynawm_sr"] == pytest.approx(100 * 1 / 3)
@@ -291,10 +317,10 @@ def test_the_means_count_a_base_arm_with_twin_dynawms_once(tmp_path):
 
 
 def test_means_and_families_never_average_two_latencies(tmp_path):
-    # act and reactive at K = 0, act alone at K = 3: the K = 0 mean is over the two policies, K = 3 has one policy and
-    # no mean; a mean of act's K = 0 and K = 3 rows would be no condition the paper reports
+    # act and diffusion at K = 0, act alone at K = 3: the K = 0 mean is over the two policies, K = 3 has one policy
+    # and no mean; a mean of act's K = 0 and K = 3 rows would be no condition the paper reports
     pair_results(tmp_path / "k0", "act", "coarse")
-    pair_results(tmp_path / "k0", "reactive", "coarse")
+    pair_results(tmp_path / "k0", "diffusion", "coarse")
     write(tmp_path / "k3" / "b", episodes("base-1", "base", 0, 3, latency_steps=3))
     write(tmp_path / "k3" / "d", episodes("base-1", "base", 3, 3, latency_steps=3, arm="dynawm", variant="full",
                                           dyn_hash="e" * 64, dynawm_name="retrained"))

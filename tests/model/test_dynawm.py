@@ -165,7 +165,7 @@ def trained(variant: str) -> DynaWM:
 def test_checkpoint_round_trip(tmp_path, variant):
     m = trained(variant)
     m.save_pretrained(tmp_path / "ckpt")
-    assert {p.name for p in (tmp_path / "ckpt").iterdir()} == {"config.json", "model.safetensors"}
+    assert {p.name for p in (tmp_path / "ckpt").iterdir()} == {"config.json", "model.safetensors", "manifest.json"}
     loaded = DynaWM.from_pretrained(tmp_path / "ckpt")
     assert loaded.config == m.config
     for k, v in m.state_dict().items():
@@ -179,6 +179,45 @@ def test_checkpoint_round_trip(tmp_path, variant):
 def test_checkpoint_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         DynaWM.from_pretrained(tmp_path)
+
+
+def _flip(path, at: int = -100) -> None:  # same length, other bytes
+    data = bytearray(path.read_bytes())
+    for i in range(8):
+        data[at + i] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_a_damaged_checkpoint_is_refused_naming_the_file_never_loaded(tmp_path):
+    """Flipped weight bytes (same length), a truncated weights file, a junk config: each is an error naming the file;
+    a run whose ``checkpoints/last`` is damaged is not passed over for another of its checkpoints."""
+    from dynagrasp_data.model.dynawm import find_dynawm_dir
+    from dynagrasp_data.policies import DamagedCheckpointError
+
+    for case in ("flip", "truncate", "config"):
+        d = trained("no-vision").save_pretrained(tmp_path / case)
+        DynaWM.from_pretrained(d)  # intact
+        weights = d / "model.safetensors"
+        if case == "flip":
+            _flip(weights)
+        elif case == "truncate":
+            weights.write_bytes(weights.read_bytes()[:-500])
+        else:
+            (d / "config.json").write_text("{not json")
+        with pytest.raises(DamagedCheckpointError, match="config.json" if case == "config" else "model.safetensors"):
+            DynaWM.from_pretrained(d)
+    (tmp_path / "manifest-less").mkdir()
+    d = trained("no-vision").save_pretrained(tmp_path / "manifest-less")
+    (d / "manifest.json").unlink()  # a checkpoint saved before manifests: loaded unchecked
+    (d / "model.safetensors").write_bytes((d / "model.safetensors").read_bytes()[:-500])
+    with pytest.raises(DamagedCheckpointError, match="unreadable"):  # safetensors' own error, as one line
+        DynaWM.from_pretrained(d)
+    run = tmp_path / "run" / "checkpoints"
+    for sub in ("step-0000004", "last"):
+        trained("no-vision").save_pretrained(run / sub)
+    (run / "last" / "config.json").write_text("{not json")
+    with pytest.raises(DamagedCheckpointError, match="last/config.json"):
+        find_dynawm_dir(tmp_path / "run")
 
 
 def test_nan_inputs_and_outputs_raise():
