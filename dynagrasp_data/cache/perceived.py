@@ -76,7 +76,7 @@ from dynagrasp_data.policies.perceived import (
 )
 from dynagrasp_data.stores.targets import MAX_GOALS
 
-#: the state policy's setting (the learned base's CPU setting, scripts/learned_base.sh)
+#: the state policy's setting (the CPU setting of lerobot's Diffusion Policy on the task state)
 STATE_POLICY = {"horizon": 16, "n_action_steps": 10, "n_obs_steps": 2, "obs_stride": 10, "down_dims": (64, 128, 256),
                 "noise_scheduler_type": "DDIM"}
 #: the DDIM denoising steps a chunk is sampled with (``--inference-steps``): not a training setting, so it is written

@@ -113,7 +113,7 @@ def test_script_calls_are_parsed_through_wrappers():
                                            ("eval", ["--vla", "--task"])]
 
 
-@pytest.mark.parametrize("script", ["demo.sh", "measured.sh", "learned_base.sh", "perceived_base.sh"])
+@pytest.mark.parametrize("script", ["demo.sh", "measured.sh", "benchmark.sh"])
 def test_the_scripts_call_commands_and_flags_that_exist(script):
     """The README's chains (``scripts/*.sh``) run hours before a renamed flag would stop them: every command they call
     exists and every flag they pass is one of its options."""
