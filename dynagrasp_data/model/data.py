@@ -302,7 +302,7 @@ class WindowDataset(torch.utils.data.Dataset):
             state[k], first[k] = h.low[OBS_STATE][i], h.start[e]
         out = {
             ACTION: torch.from_numpy(action),
-            ACTION_IS_PAD: torch.arange(H)[None] >= torch.from_numpy(valid)[:, None],  # (b, H)
+            ACTION_IS_PAD: torch.arange(H, device="cpu")[None] >= torch.from_numpy(valid)[:, None],  # (b, H)
             BASE_CHUNK: torch.from_numpy(np.ascontiguousarray(self._chunks[picked[:, 0]], dtype=np.float32)),
             OBS_STATE: torch.from_numpy(state),
             **{key: torch.from_numpy(np.ascontiguousarray(picked[:, c])) for c, key in enumerate(SOURCE_KEYS)},
@@ -317,7 +317,7 @@ class WindowDataset(torch.utils.data.Dataset):
         out[VIDEO_IS_PAD] = torch.from_numpy(want < first[:, None])  # (b, L) frames before the episode's start
         if self._frames is not None:
             S, K = self._frames.size, len(CAMERAS)
-            video = torch.empty((b, K, len(self.offsets), 3, S, S), dtype=torch.uint8)
+            video = torch.empty((b, K, len(self.offsets), 3, S, S), dtype=torch.uint8, device="cpu")  # host memory
             if torch.utils.data.get_worker_info() is not None:
                 video.share_memory_()  # filled below in place: the batch leaves the worker with no copy
             clamped = np.maximum(want, first[:, None])  # (b, L) clamped to the episode's first frame

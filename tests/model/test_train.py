@@ -1,5 +1,6 @@
 """``dynagrasp train`` on tiny data: overfitting, seeded repeats, checkpoints, resume, refusals, CLI, two processes."""
 
+import contextlib
 import json
 import math
 import os
@@ -472,3 +473,36 @@ def test_train_without_flags_runs_the_measured_recipe_that_the_docs_name(monkeyp
     commands = recipe.replace("\\\n", " ").splitlines()  # continuation lines joined
     k0 = next(c for c in commands if c.startswith("dynagrasp train") and "--out runs/direct " in c + " ")
     assert not any(flag in k0 for flag in ("--size", "--steps", "--lr", "--frame-stride", "--variant"))
+
+
+@contextlib.contextmanager
+def _stray_tensors_on_meta():
+    """Tensors made without a device (torch's default) land on ``meta``: one that meets the CPU model's tensors is an
+    error, as one left on the CPU would be beside a CUDA model."""
+    torch.set_default_device("meta")
+    try:
+        yield
+    finally:
+        torch.set_default_device(None)
+
+
+@pytest.mark.parametrize("variant", ["residual", "direct-start"])
+def test_a_training_step_makes_every_tensor_on_the_models_device(tiny, tmp_path, variant):
+    """The training step on a batch as the loop moves it (flow noise, DynaWM's loss and the target head's, backward,
+    clipping, optimiser, schedule, EMA): no tensor on torch's default device. A planted one is caught. (The loader
+    builds its batches in host memory, before the loop moves them.)"""
+    from dynagrasp_data.stores.targets import TargetsConfig, run_cache_targets
+
+    targets = tmp_path / "target-state.zarr"
+    run_cache_targets(TargetsConfig(root=tiny[0], tasks=["base-2"], out=targets))
+    job = TrainJob(config(tiny, tmp_path / variant, variant=variant, aux_target=1.0, targets=targets, ema=0.99))
+    batch = job.loader(0, 1).dataset.batch([0, 1])
+    batch = {k: v.to(job.acc.device) for k, v in batch.items()}  # as the training loop moves it
+    with _stray_tensors_on_meta():
+        for _ in range(2):  # the second step: the optimiser's and the EMA's state exist
+            loss, grad_norm, _ = job.update(batch)
+    assert loss.device.type == grad_norm.device.type == "cpu" and np.isfinite(loss.item())
+    real = job.model.dit.forward
+    job.model.dit.forward = lambda *a, **k: real(*a, **k) + torch.zeros(1)  # a tensor made on the default device
+    with _stray_tensors_on_meta(), pytest.raises((RuntimeError, NotImplementedError), match="device|meta"):
+        job.update(batch)
