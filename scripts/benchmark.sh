@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The paper's protocol on DynaGrasp-32, from a bare machine to the report, stage by stage:
-#   collect DynaGrasp-1600 -> the vision-only `perceived` base, one model for all tasks, coarse and fine
-#   (finetune-base) -> the 128 px frame cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th
+#   collect DynaGrasp-1600 -> the pretrained start (both parts of a `perceived` checkpoint trained on a separate
+#   collection, PRETRAIN_DEMOS per task from seed 500,000: the stand-in for the VLAs' pretraining, which both of the
+#   paper's checkpoints share) -> the vision-only `perceived` base, one model for all tasks, coarse and fine, both
+#   fine-tuned from that start on DynaGrasp-1600 (finetune-base --init-from) -> the 128 px frame cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th
 #   frame) -> its DynaWM (train, the cpu recipe) -> validation seeds (both arms, K = 0: the numbers choices are made
 #   on) -> the test split once: both arms at K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task)
 #   -> the privileged `reactive` control rows, coarse and fine, at K = 0 -> one report over every row.
@@ -9,7 +11,7 @@
 # stage costs seconds, so the same command continues an interrupted run. The fine base trains beside the coarse
 # chain (its state policy takes one core). Costs on the 2-core CPU machine: docs/results.md.
 # Settings (environment variables; the defaults are the protocol):
-#   W=outputs/benchmark TASKS=all DEMOS=50 EPISODES=50 K3_EPISODES=20 VAL_EPISODES=10 CKPTS="coarse fine"
+#   W=outputs/benchmark TASKS=all DEMOS=50 PRETRAIN_DEMOS=20 EPISODES=50 K3_EPISODES=20 VAL_EPISODES=10 CKPTS="coarse fine"
 #   REACTIVE="coarse fine" FRAME_STEP=3 WORKERS=(cores) NICE=10
 #   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS, MAX_STEPS (eval's episode cap): override the budgets (the suite's
 #   tiny run; empty: the recipe's)
@@ -20,6 +22,7 @@ export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}  # idle OpenMP threads sleep:
 W=${W:-outputs/benchmark}
 TASKS=${TASKS:-all}
 DEMOS=${DEMOS:-50}
+PRETRAIN_DEMOS=${PRETRAIN_DEMOS:-20}
 EPISODES=${EPISODES:-50}
 K3_EPISODES=${K3_EPISODES:-20}
 VAL_EPISODES=${VAL_EPISODES:-10}
@@ -40,10 +43,18 @@ dynawm_budget=(); [ -n "${DYNAWM_STEPS:-}" ] && dynawm_budget+=(--steps "$DYNAWM
 stage "collect $DEMOS demonstrations per task of $TASKS"
 dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$WORKERS" --root "$data"
 
-base() {  # the perceived base of checkpoint kind $1
+stage "the pretrained start: $PRETRAIN_DEMOS demonstrations per task from seed 500,000, both parts trained on them"
+dg collect --task "$TASKS" --episodes "$PRETRAIN_DEMOS" --seed-start 500000 --workers "$WORKERS" --root "$W/pretrain-data"
+start="$W/pretrain/perceived/fine/pretrained_model"
+if [ ! -f "$W/pretrain/perceived/fine/training_record.json" ]; then
+  dg finetune-base --vla perceived --ckpt fine --task "$TASKS" --root "$W/pretrain-data" --batch-size 16 --epochs 1.5 \
+    --perception-epochs 4 --out "$W/pretrain" "${base_budget[@]}"
+fi
+
+base() {  # the perceived base of checkpoint kind $1, fine-tuned from the pretrained start
   [ -f "$ckpts/perceived/$1/training_record.json" ] && return 0
-  dg finetune-base --vla perceived --ckpt "$1" --task "$TASKS" --root "$data" --batch-size 16 --out "$ckpts" \
-    "${base_budget[@]}"
+  dg finetune-base --vla perceived --ckpt "$1" --task "$TASKS" --root "$data" --batch-size 16 --init-from "$start" \
+    --out "$ckpts" "${base_budget[@]}"
 }
 first=${CKPTS%% *}
 rest=${CKPTS#"$first"}
