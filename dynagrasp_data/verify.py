@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from dynagrasp_data.datasets import check_dataset
 from dynagrasp_data.problems import DamagedError, Problem, raise_if
+from dynagrasp_data.stores.chunks import ChunkStore, rebuild_command
+from dynagrasp_data.stores.frames import FrameStore
 
 
 # ---------------------------------------------------------------------------------------------- stores
@@ -41,7 +44,6 @@ def check_chunk_store(path: str | Path) -> list[Problem]:
     """A chunk store: its schema, every shard marked written readable and finite (the values are read: ~280 bytes a
     row), its index equal to the one its episodes table implies. A damaged shard carries its number, so
     ``cache-chunks`` can rewrite just that shard."""
-    from dynagrasp_data.stores.chunks import ChunkStore
 
     path = Path(path)
     try:
@@ -84,38 +86,33 @@ def check_chunk_store(path: str | Path) -> list[Problem]:
 
 def check_frame_store(path: str | Path, full: bool = False) -> list[Problem]:
     """A frame cache: its schema, every episode marked written, every chunk (raw layout: with its exact size) or
-    shard file present; ``full``: every frame read."""
-    from dynagrasp_data.stores.frames import FrameStore
-
+    shard file present; ``full``: every frame read. The repair of each problem is ``cache-frames`` with the store's
+    own setting, which rewrites what is missing or damaged."""
     path = Path(path)
-    rebuild = f"rebuild it: `dynagrasp cache-frames --size S --out {path} --overwrite` (the size it was made at)"
     try:
         store = FrameStore.open(path)
     except (FileNotFoundError, ValueError) as e:
-        return [Problem(str(path), str(e).splitlines()[0], rebuild)]
-    rebuild = rebuild.replace("--size S", f"--size {store.size}").replace(" (the size it was made at)", "")
+        return [Problem(str(path), str(e).splitlines()[0], f"rebuild it: `dynagrasp cache-frames --size S --out {path} "
+                        "--overwrite` with the --root, --task and --size it was made with")]
+    refs = [SimpleNamespace(name=d["name"], root=d["root"]) for d in store.provenance["datasets"]]
+    fix = rebuild_command("cache-frames", f"--size {store.size} --compression {store.compression}", refs, path)
+    fix = fix.removesuffix(" --overwrite`") + "` rewrites it"
     problems: list[Problem] = []
     for name in store.names:
-        arr = store.group[name]["frames"]
         pending = store.pending(name)
         if pending:
-            problems.append(Problem(str(path / name), f"{len(pending)} episodes not written",
-                                    f"`dynagrasp cache-frames --size {store.size} --out {path}` finishes it"))
-        n = arr.shape[0]
-        per = int(arr.shards[0]) if getattr(arr, "shards", None) else int(arr.chunks[0])
-        size = int(np.prod(arr.chunks)) if store.compression == "none" else None
-        for c in range(-(-n // per)):
-            f = path / name / "frames" / arr.metadata.encode_chunk_key((c,) + (0,) * (arr.ndim - 1))
-            if not f.is_file():
-                problems.append(Problem(str(f), f"frames {c * per}..{min(n, (c + 1) * per) - 1} missing", rebuild))
-            elif size is not None and f.stat().st_size != size:
-                problems.append(Problem(str(f), f"{f.stat().st_size} bytes, expected {size} (truncated)", rebuild))
+            problems.append(Problem(str(path / name), f"{len(pending)} episodes not written", fix))
+        problems += [Problem(str(f), why, fix) for f, _, _, why in store.damaged_files(name)]
         if full and not problems:
+            arr = store.group[name]["frames"]
+            n = arr.shape[0]
+            per = int(arr.shards[0]) if getattr(arr, "shards", None) else int(arr.chunks[0])
             for lo in range(0, n, per):
                 try:
                     store.read(name, slice(lo, min(n, lo + per)))
                 except Exception as e:
-                    problems.append(Problem(str(path / name), f"frames {lo}.. unreadable ({type(e).__name__})", rebuild))
+                    problems.append(Problem(str(path / name), f"frames {lo}.. unreadable ({type(e).__name__})",
+                                            fix.replace("` rewrites it", " --overwrite` rebuilds it")))
     return problems
 
 
@@ -142,7 +139,6 @@ def kind_of(path: str | Path) -> str:
 
 def _incomplete_chunk_store(path: Path) -> list[Problem]:
     """A chunk store not yet complete, as ``train`` sees it (it refuses one): the command that finishes it."""
-    from dynagrasp_data.stores.chunks import ChunkStore
 
     try:
         store = ChunkStore.open(path)

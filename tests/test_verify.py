@@ -120,18 +120,36 @@ def test_damaged_datasets_are_found_and_refused(copy, tmp_path, damage):
     assert before == after  # nothing was touched
 
 
-@pytest.mark.parametrize("damage", ["deleted", "truncated"])
-def test_a_damaged_frame_cache_is_found(copy, tmp_path, damage):
-    from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
+@pytest.mark.parametrize("compression, damage", [("none", "deleted"), ("none", "truncated"), ("zstd", "deleted")])
+def test_a_damaged_frame_cache_is_found_and_the_printed_repair_rewrites_it_exactly(copy, tmp_path, compression, damage):
+    """``verify`` names the file and a command; that command, run as printed, rewrites the episodes the file held
+    (the store equals a clean one, byte for byte in its frames) and says it repaired it."""
+    import shlex
 
-    frames = run_cache_frames(FramesConfig(size=16, root=copy, tasks=TASKS, out=tmp_path / "f")).store
+    from dynagrasp_data.stores.frames import FramesConfig, FrameStore, run_cache_frames
+
+    cfg = dict(size=16, root=copy, tasks=TASKS, compression=compression)
+    frames = run_cache_frames(FramesConfig(out=tmp_path / "f", **cfg)).store
+    clean = run_cache_frames(FramesConfig(out=tmp_path / "clean", **cfg)).store
     f = next(p for p in (frames / "speed-1" / "frames").rglob("*") if p.is_file() and p.name != "zarr.json")
     if damage == "deleted":
         f.unlink()
     else:
         f.write_bytes(f.read_bytes()[:50])
     problems = check_frame_store(frames)
-    assert len(problems) == 1 and problems[0].path == str(f) and "cache-frames --size 16" in problems[0].fix
+    assert len(problems) == 1 and problems[0].path == str(f), problems
+    fix = problems[0].fix
+    assert f"--size 16 --compression {compression} --root {copy} --task base-2,speed-1" in fix and "--overwrite" not in fix
+    args = shlex.split(fix[fix.index("`") + 1: fix.rindex("`")])
+    assert args[0] == "dynagrasp"
+    r = CliRunner().invoke(app, args[1:])
+    assert r.exit_code == 0 and "repaired" in r.output, r.output
+    assert check_frame_store(frames) == []
+    a, b = FrameStore.open(frames), FrameStore.open(clean)
+    for name in TASKS:
+        np.testing.assert_array_equal(a.read(name, slice(None)), b.read(name, slice(None)))
+    r = CliRunner().invoke(app, args[1:])
+    assert r.exit_code == 0 and "up to date" in r.output
 
 
 def test_verify_bad_paths_exit_2(tmp_path):

@@ -124,8 +124,8 @@ def open_group(path: Path, mode: str, missing: str) -> zarr.Group:
     when the folder is not a Zarr v3 group."""
     if not path.exists():
         raise FileNotFoundError(missing)
-    try:
-        return zarr.open_group(str(path), mode=mode, zarr_format=3)
+    try:  # a writer reads every group's own metadata, never the consolidated copy a finished store carries
+        return zarr.open_group(str(path), mode=mode, zarr_format=3, use_consolidated=None if mode == "r" else False)
     except Exception as e:  # zarr raises several types for a non-store folder
         raise StoreSchemaError(f"{path} is not a Zarr v3 group: {e}") from e
 

@@ -246,6 +246,39 @@ class FrameStore(PerDatasetStore):
             sub["crc"][start:start + len(frames)] = frame_crcs(frames)
         sub["episode_done"][episode] = True
 
+    def damaged_files(self, name: str) -> list[tuple[Path, int, int, str]]:
+        """Dataset ``name``'s chunk (raw layout) or shard (zstd) files that are missing, or of another size than a
+        raw chunk has: (file, first frame, end frame, what is wrong) each. Cheap (no file is read); a damaged byte
+        inside a present file is found when it is read (CRC-32 / zstd checksum)."""
+        arr = self.group[name]["frames"]
+        n = arr.shape[0]
+        per = int(arr.shards[0]) if getattr(arr, "shards", None) else int(arr.chunks[0])
+        size = int(np.prod(arr.chunks)) if self.compression == "none" else None
+        out = []
+        for c in range(-(-n // per)):
+            f = self.path / name / "frames" / arr.metadata.encode_chunk_key((c,) + (0,) * (arr.ndim - 1))
+            lo, hi = c * per, min(n, (c + 1) * per)
+            if not f.is_file():
+                out.append((f, lo, hi, f"frames {lo}..{hi - 1} missing"))
+            elif size is not None and f.stat().st_size != size:
+                out.append((f, lo, hi, f"{f.stat().st_size} bytes, expected {size} (truncated)"))
+        return out
+
+    def reopen_damaged(self, name: str, damaged: list[tuple[Path, int, int, str]], lengths: list[int]) -> int:
+        """Mark every episode with a frame in a damaged file as not written and delete those files, so that
+        filling the store rewrites them whole (an episode's frames are a function of its recording). Returns the
+        episodes reopened."""
+        starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        done = self.group[name]["episode_done"]
+        flags = done[:]
+        for f, lo, hi, _ in damaged:
+            flags[(starts[:-1] < hi) & (starts[1:] > lo)] = False  # episodes overlapping the file's frames
+            f.unlink(missing_ok=True)
+        reopened = int(np.sum(done[:] & ~flags))
+        done[:] = flags
+        self.group.attrs["complete"] = False
+        return reopened
+
     def finalize(self) -> None:
         left = {n: len(self.pending(n)) for n in self.names if self.pending(n)}
         if left:
@@ -454,7 +487,7 @@ class FramesConfig:
 @dataclass
 class FramesResult:
     store: Path
-    status: str  # "up-to-date" | "written" | "resumed"
+    status: str  # "up-to-date" | "written" | "resumed" | "repaired" (missing or truncated files rewritten)
     frames: int
     frames_written: int
     seconds: float
@@ -488,10 +521,12 @@ def run_cache_frames(cfg: FramesConfig, on_event: OnEvent | None = None) -> Fram
         if diff:
             raise StoreMismatchError(f"{path} was made from something else and would be overwritten:\n  "
                                      + "\n  ".join(diff) + "\npass --overwrite to rebuild it, or --out elsewhere")
-        if store.complete:
+        damaged = {r.name: (store.damaged_files(r.name), r.episode_lengths) for r in refs}
+        repaired = sum(store.reopen_damaged(name, d, lengths) for name, (d, lengths) in damaged.items() if d)
+        if store.complete and not repaired:
             return FramesResult(path, "up-to-date", sum(r.frames for r in refs), 0, time.perf_counter() - t0,
                                 _disk_bytes(path))
-        status = "resumed"
+        status = "repaired" if repaired else "resumed"
     else:
         path.parent.mkdir(parents=True, exist_ok=True)
         store = FrameStore.create(path, refs, cfg.size, overwrite=cfg.overwrite, compression=cfg.compression)

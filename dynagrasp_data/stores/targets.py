@@ -23,7 +23,8 @@ Schema (checked by :meth:`TargetStore.open`; a mismatch raises :class:`StoreSche
         goals       attr int           G, the task's goal count
         target      (F, MAX_GOALS, 4) float32   goal g's object x, y, vx, vy at frame f (global frame index); NaN for
                                                 g >= G
-        placed      (F, MAX_GOALS) uint8        1 where goal g's object is placed at frame f
+        placed      (F, MAX_GOALS) uint8        1 where goal g's object is placed at frame f, else 0 (UNWRITTEN: the
+                                                fill value, read where the file is missing)
         basket      (E, MAX_GOALS, 2) float32   goal g's basket x, y in episode e ((0, 0) in a lift task; NaN g >= G)
         replay_err  (E,)   float32     max |replayed - recorded| robot state over episode e (rad or m)
 
@@ -61,6 +62,8 @@ from dynagrasp_data.stores.chunks import (
 FORMAT = "dynagrasp-target-state/2"
 #: the most goals a task has (Amount: three), the slots every dataset's labels have
 MAX_GOALS = 3
+#: the placed flags' fill value: a flag file that is missing reads as this, never as "not placed"
+UNWRITTEN = 255
 FIELDS = ("x", "y", "vx", "vy")
 STORE_NAME = "target-state.zarr"
 #: largest replayed-vs-recorded robot state difference accepted (joint rad / finger m); replays here are bit-exact
@@ -94,7 +97,8 @@ class TargetStore(PerDatasetStore):
             sub = group.create_group(r.name)
             f, e, g = r.frames, len(r.episode_lengths), MAX_GOALS
             for name, shape, dtype, fill in (("target", (f, g, len(FIELDS)), "float32", np.nan),
-                                             ("placed", (f, g), "uint8", 0), ("basket", (e, g, 2), "float32", np.nan),
+                                             ("placed", (f, g), "uint8", UNWRITTEN),
+                                             ("basket", (e, g, 2), "float32", np.nan),
                                              ("replay_err", (e,), "float32", np.nan)):
                 sub.create_array(name, shape=shape, dtype=dtype, fill_value=fill, chunks=(max(1, shape[0]), *shape[1:]),
                                  compressors=checked_zstd())  # one chunk an array
@@ -158,7 +162,10 @@ class TargetStore(PerDatasetStore):
 
     def placed(self, name: str) -> np.ndarray:
         """(F, MAX_GOALS) bool: goal g's object placed at frame f."""
-        return np.asarray(self.group[name]["placed"][:]).astype(bool)
+        flags = np.asarray(self.group[name]["placed"][:])
+        if not np.isin(flags, (0, 1)).all():
+            raise StoreSchemaError(f"{self.path / name}: placed flags missing; relabel with `dynagrasp cache-targets`")
+        return flags.astype(bool)
 
     def baskets(self, name: str) -> np.ndarray:
         """(E, MAX_GOALS, 2) float32: goal g's basket x, y in episode e."""
@@ -178,6 +185,22 @@ class TargetStore(PerDatasetStore):
                 raise ValueError(f"{name}: {key} {value.shape}, expected {sub[key].shape}")
             sub[key][:] = value.astype(sub[key].dtype)
         sub.attrs["done"] = True
+
+    def damaged(self, name: str) -> str | None:
+        """What is wrong with a written dataset's labels (an array file missing or unreadable, unlabelled frames),
+        or None. Cheap: the labels are small and read whole."""
+        if not self.done(name):
+            return None
+        sub = self.group[name]
+        try:  # a missing file reads as its array's fill value: NaN, or UNWRITTEN for the flags
+            target, goals = self.read(name), self.goals(name)
+            placed, basket, err = sub["placed"][:], self.baskets(name), self.replay_errors(name)
+        except Exception as e:  # the zstd checksum names damaged bytes; zarr raises several types
+            return f"{self.path / name} unreadable ({type(e).__name__})"
+        if not (np.isfinite(target[:, :goals]).all() and np.isfinite(basket[:, :goals]).all() and np.isfinite(err).all()
+                and np.isin(placed, (0, 1)).all()):
+            return f"{self.path / name}: labels missing (an array file deleted or never written)"
+        return None
 
     def finalize(self) -> None:
         left = [n for n in self.names if not self.done(n)]
@@ -289,7 +312,7 @@ class TargetsConfig:
 @dataclass
 class TargetsResult:
     store: Path
-    status: str  # "up-to-date" | "written" | "resumed"
+    status: str  # "up-to-date" | "written" | "resumed" | "repaired" (damaged datasets relabelled)
     frames: int
     frames_written: int
     seconds: float
@@ -311,7 +334,11 @@ def run_cache_targets(cfg: TargetsConfig, on_event: OnEvent | None = None) -> Ta
         if diff:
             raise StoreMismatchError(f"{path} was made from something else and would be overwritten:\n  "
                                      + "\n  ".join(diff) + "\npass --overwrite to rebuild it, or --out elsewhere")
-        status = "up-to-date" if store.complete else "resumed"
+        damaged = [r.name for r in refs if store.damaged(r.name)]
+        for name in damaged:  # relabelled whole: a dataset's labels are a function of its recording
+            store.group[name].attrs["done"] = False
+            store.group.attrs["complete"] = False
+        status = "repaired" if damaged else ("up-to-date" if store.complete else "resumed")
     else:
         path.parent.mkdir(parents=True, exist_ok=True)
         store = TargetStore.create(path, refs)

@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-TINY = {"TASKS": "base-2,speed-1", "DEMOS": "2", "PRETRAIN_DEMOS": "1", "EPISODES": "1", "K3_EPISODES": "1", "VAL_EPISODES": "1",
-        "BASE_STEPS": "4", "DYNAWM_STEPS": "4", "MAX_STEPS": "40", "REACTIVE": "coarse", "WORKERS": "1", "NICE": "0"}
+TINY = {"TASKS": "base-2,speed-1", "DEMOS": "2", "PRETRAIN_DEMOS": "1", "EPISODES": "1", "K3_EPISODES": "1",
+        "VAL_EPISODES": "1", "BASE_STEPS": "4", "DYNAWM_STEPS": "4", "MAX_STEPS": "40", "REACTIVE": "coarse",
+        "WORKERS": "1", "NICE": "0"}
 
 
 def _run(work: Path) -> str:

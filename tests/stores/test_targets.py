@@ -112,3 +112,25 @@ def test_a_multi_goal_task_is_labelled_goal_by_goal_in_instructed_order(amount_r
     # success that ends the recording, after its last observation
     first = int(np.argmax(placed[:, 0]))
     assert 0 < first < len(placed) - 30 and placed[first:, 0].all() and not placed[:, 1].any()
+
+
+@pytest.mark.parametrize("damage", ["deleted", "flipped"])
+def test_a_damaged_label_file_is_relabelled_by_the_same_command(tiny_root, tmp_path, damage):
+    """A label array's file deleted or with flipped bytes: ``cache-targets`` says it repaired the dataset and its
+    labels equal a clean run's; the dataset beside it is not replayed again."""
+    r = run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "t"))
+    store = TargetStore.open(r.store)
+    arr = store.group["speed-1"]["target"]
+    f = r.store / "speed-1" / "target" / arr.metadata.encode_chunk_key((0, 0, 0))
+    if damage == "deleted":
+        f.unlink()
+    else:
+        data = bytearray(f.read_bytes())
+        data[len(data) // 2: len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2: len(data) // 2 + 8])
+        f.write_bytes(bytes(data))
+    assert TargetStore.open(r.store).damaged("speed-1") and TargetStore.open(r.store).damaged("base-2") is None
+    again = run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "t"))
+    assert again.status == "repaired" and again.frames_written == dataset_refs(tiny_root, ["speed-1"])[0].frames
+    np.testing.assert_array_equal(TargetStore.open(r.store).read("speed-1"), TargetStore.open(
+        run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "clean")).store).read("speed-1"))
+    assert run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "t")).status == "up-to-date"
