@@ -111,6 +111,7 @@ def cache_chunks(
     from dynagrasp_data.cache.job import CacheConfig, run_cache
     from dynagrasp_data.files import BusyError
     from dynagrasp_data.policies import ChunkShapeError, DamagedCheckpointError, MissingCheckpointError
+    from dynagrasp_data.problems import DamagedError
     from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
 
     check_out(out)
@@ -124,12 +125,12 @@ def cache_chunks(
     with RichBar(console, f"cache {vla}-{ckpt}", "frames") as bar:
         try:
             result = run_cache(cfg, on_event=bar)
-        except (MissingCheckpointError, DamagedCheckpointError, StoreMismatchError, StoreSchemaError, FileNotFoundError,
-                FileExistsError, BusyError) as e:
-            raise bad_input(str(e)) from None
         except ChunkShapeError as e:
             console.print(f"[red]error:[/red] {e}", soft_wrap=True)
             raise typer.Exit(code=1) from None
+        except (MissingCheckpointError, DamagedCheckpointError, DamagedError, StoreMismatchError, StoreSchemaError,
+                FileNotFoundError, FileExistsError, BusyError, ValueError) as e:  # a bad --policy-path is a ValueError
+            raise bad_input(str(e)) from None
     if result.status == "up-to-date":
         console.print(f"{result.store} is up to date ({result.rows} chunks); nothing to do")
     else:

@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from cli.sim import bad_input, err
+from cli.sim import bad_input, check_out, err
 from dynagrasp_data.registry import UnknownNameError
 
 console = Console()
@@ -41,6 +41,7 @@ def collect(
     from dynagrasp_data.collect.runner import CollectConfig, collect
     from dynagrasp_data.sim.tasks import select_tasks
 
+    check_out(root, "--root")
     try:
         names = select_tasks(task)
         check_root(root)

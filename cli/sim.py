@@ -42,13 +42,22 @@ def guarded(command):
 
 
 def check_out(path: Path, flag: str = "--out", is_dir: bool = True) -> None:
-    """Raise bad input when ``path`` cannot be written: it (a directory output) or one of its parents is a file."""
+    """Raise bad input when ``path`` cannot be written: it (a directory output) or one of its parents is a file, or
+    nothing can be created in its nearest existing folder (a read-only or system path), found by creating and
+    removing a probe folder there."""
+    import tempfile
+
     if is_dir and path.is_file():
         raise bad_input(f"{flag} {path} is a file, not a directory; pick another {flag}")
-    for parent in path.parents:
+    for parent in (path, *path.parents) if is_dir else path.parents:
         if parent.exists():
             if not parent.is_dir():
                 raise bad_input(f"{flag} {path}: {parent} is a file, not a directory; pick another {flag}")
+            try:
+                Path(tempfile.mkdtemp(prefix=".dynagrasp-probe-", dir=parent)).rmdir()
+            except OSError as e:
+                raise bad_input(f"{flag} {path}: nothing can be written in {parent} ({e.strerror}); pick another "
+                                f"{flag}") from None
             break
 
 

@@ -201,7 +201,12 @@ def load_records(paths: Iterable[str | Path]) -> list[dict]:
     records, seen = [], {}
     for f in dict.fromkeys(files):
         grippers = _setting_grippers(f.parent)
-        for n, line in enumerate(f.read_text().splitlines(), 1):
+        try:
+            text = f.read_text()
+        except UnicodeDecodeError:
+            raise ResultsError(f"{f} is not a results file (not text: episodes.jsonl holds one JSON line per "
+                               "episode)") from None
+        for n, line in enumerate(text.splitlines(), 1):
             if not line.strip():
                 continue
             try:

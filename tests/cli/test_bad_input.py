@@ -21,6 +21,12 @@ def env(tmp_path_factory):
     collect(CollectConfig(tasks=["base-2"], episodes=1, root=root))
     (tmp / "file.txt").write_text("not a directory")
     (tmp / "empty.jsonl").write_text("")
+    (tmp / "binary.jsonl").write_bytes(bytes(range(256)) * 4)
+    import shutil
+
+    shutil.copytree(root, tmp / "damaged")  # the same dataset with half of its frame table cut away
+    table = next((tmp / "damaged" / "base-2" / "data").rglob("*.parquet"))
+    table.write_bytes(table.read_bytes()[: table.stat().st_size // 2])
     (tmp / "folder").mkdir()
     (tmp / "folder" / "x.txt").write_text("x")
     # what a collection killed before its first episode leaves: the metadata of a dataset with no episodes
@@ -32,7 +38,7 @@ def env(tmp_path_factory):
     (tmp / "unborn" / "base-2" / "meta" / "dynagrasp.json").write_text(json.dumps({**side, "episodes": []}))
     return {"root": str(root), "file": str(tmp / "file.txt"), "empty": str(tmp / "empty.jsonl"),
             "folder": str(tmp / "folder"), "missing": str(tmp / "missing"), "tmp": str(tmp),
-            "unborn": str(tmp / "unborn")}
+            "unborn": str(tmp / "unborn"), "binary": str(tmp / "binary.jsonl"), "damaged": str(tmp / "damaged")}
 
 
 R = ["--root", "{root}", "--task", "base-2"]
@@ -149,6 +155,17 @@ CASES = [
                                   "--out", "{tmp}/c"], "dynagrasp collect --task base-2"),
     ("finetune-base no episodes", ["finetune-base", "--vla", "act", "--root", "{unborn}", "--task", "base-2",
                                    "--out", "{tmp}/ft"], "no episodes yet"),
+    # outputs where nothing can be written, damaged inputs, inputs of the wrong kind (each was a traceback)
+    ("collect root under /proc", ["collect", "--task", "base-2", "--root", "/proc/dynagrasp"], "nothing can be written"),
+    ("render out under /proc", ["render", "--task", "base-1", "--out", "/proc/dynagrasp.png"], "nothing can be written"),
+    ("eval out under /proc", ["eval", "--vla", "expert", "--task", "base-2", "--out", "/proc/dynagrasp"],
+     "nothing can be written"),
+    ("report out under /proc", ["report", "--results", "{empty}", "--out", "/proc/dynagrasp"], "nothing can be written"),
+    ("report binary results", ["report", "--results", "{binary}", "--out", "{tmp}/rep2"], "not a results file"),
+    ("cache-chunks damaged dataset", ["cache-chunks", "--vla", "reactive", "--root", "{damaged}", "--task", "base-2",
+                                      "--out", "{tmp}/c2"], "unreadable parquet"),
+    ("cache-chunks policy path is no checkpoint", ["cache-chunks", "--vla", "act", "--policy-path", "{root}", *R,
+                                                   "--out", "{tmp}/c3"], "not a LeRobot pretrained model"),
 ]
 
 
