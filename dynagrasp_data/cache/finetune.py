@@ -40,6 +40,7 @@ from typing import ClassVar
 from dynagrasp_data.datasets import DatasetRef, dataset_refs, repo_id
 from dynagrasp_data.features import ACTION
 from dynagrasp_data.files import write_json
+from dynagrasp_data.paths import CHECKPOINT_ROOT, DATA_ROOT
 from dynagrasp_data.policies import POLICIES, check_ckpt_kind, check_policy_path, checkpoint_dir, checkpoint_hash
 
 SAMPLERS = ("DDPM", "DDIM")  # lerobot 0.6.1's Diffusion noise_scheduler_type values
@@ -57,9 +58,9 @@ class FinetuneConfig:
     INTERNAL: ClassVar[tuple[str, ...]] = ("extra_args",)
     vla: str
     ckpt: str
-    root: Path = Path("data/dynagrasp")
+    root: Path = DATA_ROOT
     tasks: list[str] = field(default_factory=list)
-    out: Path = Path("checkpoints")
+    out: Path = CHECKPOINT_ROOT
     batch_size: int = 8
     steps: int | None = None  # overrides the epoch budget
     epochs: float | None = None  # overrides the registry's budget

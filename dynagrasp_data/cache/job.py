@@ -23,6 +23,7 @@ from pathlib import Path
 
 from dynagrasp_data.datasets import dataset_refs
 from dynagrasp_data.features import HORIZON
+from dynagrasp_data.paths import CACHE_DIR, CHECKPOINT_ROOT, DATA_ROOT, chunk_store_name, store_at
 from dynagrasp_data.policies import PolicyRef, cacheable_spec, check_ckpt_kind, resolve_policy
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.stores.chunks import (
@@ -41,11 +42,11 @@ class CacheConfig:
 
     vla: str
     ckpt: str
-    root: Path = Path("data/dynagrasp")
+    root: Path = DATA_ROOT
     tasks: list[str] = field(default_factory=list)
-    out: Path = Path("caches")
+    out: Path = CACHE_DIR
     policy_path: str | None = None
-    checkpoint_root: Path = Path("checkpoints")
+    checkpoint_root: Path = CHECKPOINT_ROOT
     batch_size: int = 16
     #: DataLoader workers decoding frames. 0 on a CPU (decoding a frame is a small share of an ACT forward pass
     #: there; a worker would only compete for the two cores); raise it on a GPU machine, where decoding dominates.
@@ -70,7 +71,7 @@ class CacheConfig:
 
     @property
     def store_path(self) -> Path:
-        return self.out if self.out.suffix == ".zarr" else self.out / f"{self.vla}-{self.ckpt}.zarr"
+        return store_at(self.out, chunk_store_name(self.vla, self.ckpt))
 
 
 # ---------------------------------------------------------------------------------------------- the job

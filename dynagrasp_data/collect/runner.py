@@ -46,6 +46,7 @@ from dynagrasp_data.collect.recorder import Episode, TaskStore, WriterConfig
 from dynagrasp_data.collect.rollout import run_episode
 from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool, spool_drop, spool_in
 from dynagrasp_data.files import BusyError, writer_lock
+from dynagrasp_data.paths import DATA_ROOT
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import COLLECT_SEEDS, SEED_RANGES
 
@@ -62,7 +63,7 @@ class CollectConfig:
 
     tasks: list[str]
     episodes: int = 50
-    root: Path = Path("data/dynagrasp")
+    root: Path = DATA_ROOT
     workers: int = 1
     seed_start: int = COLLECT_SEEDS.start
     source: str = "scripted"

@@ -53,6 +53,7 @@ from dynagrasp_data import __version__
 from dynagrasp_data.eval.loop import DynaWMRef, Episode, LoopConfig, Regenerator, run_lockstep
 from dynagrasp_data.features import DEFAULT_N_ACTION_STEPS
 from dynagrasp_data.files import write_json, writer_lock
+from dynagrasp_data.paths import CHECKPOINT_ROOT, RESULTS_DIR, results_name, run_tag
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import SEED_RANGES, SPLIT_NAMES, SPLITS, split_of
@@ -87,7 +88,7 @@ class EvalConfig:
     tasks: list[str] = field(default_factory=list)  # empty: all 32
     episodes: int = 50
     policy_path: str | None = None
-    checkpoint_root: Path = Path("checkpoints")
+    checkpoint_root: Path = CHECKPOINT_ROOT
     dynawm: Path | None = None
     also_base: bool = False
     latency_steps: int = 0
@@ -174,14 +175,14 @@ class EvalConfig:
         if self.out is None:
             tag = "base"
             if self.dynawm is not None:  # runs/act-coarse-full -> results/act-coarse-dynawm-full
-                tag = "dynawm-" + Path(self.dynawm).resolve().name.removeprefix(f"{self.vla}-{self.ckpt}-")
+                tag = "dynawm-" + run_tag(self.dynawm, self.vla, self.ckpt)
             tag += f"-k{self.latency_steps}" if self.latency_steps else ""
             tag += f"-m{self.n_action_steps}" if self.n_action_steps != DEFAULT_N_ACTION_STEPS else ""
             tag += {"hysteresis": "-basegrip", "release": "-baserelease"}.get(self.base_gripper, "")
             tag += "-release" if self.dynawm is not None and self.gripper == "release" else ""
             tag += "-waithist" if self.wait_history else ""
             tag += "" if self.split == "dev" else f"-{self.split}"
-            self.out = Path("results") / f"{self.vla}-{self.ckpt}-{tag}"
+            self.out = RESULTS_DIR / results_name(self.vla, self.ckpt, tag)
         self.out = Path(self.out)
 
     @property

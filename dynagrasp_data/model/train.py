@@ -93,6 +93,7 @@ from dynagrasp_data.model.data import (
     open_sources,
 )
 from dynagrasp_data.model.dynawm import DynaWM
+from dynagrasp_data.paths import CACHE_DIR, DATA_ROOT, RUNS_DIR, chunk_store_name, run_name
 from dynagrasp_data.policies import cacheable_spec, check_ckpt_kind
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.settings import setting_diff
@@ -141,7 +142,7 @@ class TrainConfig:
 
     vla: str
     ckpt: str = "coarse"
-    root: Path = Path("data/dynagrasp")
+    root: Path = DATA_ROOT
     tasks: list[str] = field(default_factory=list)  # task names; empty: every dataset under root
     cache: Path | None = None  # the chunk store; None: caches/<vla>-<ckpt>.zarr
     size: str | None = None  # None: default_size() (paper with CUDA, cpu without)
@@ -245,8 +246,8 @@ class TrainConfig:
         VARIANTS.get(self.variant)
         self.root = Path(self.root)
         self.tasks = list(self.tasks)
-        self.cache = Path(self.cache) if self.cache is not None else Path("caches") / f"{self.vla}-{self.ckpt}.zarr"
-        self.out = Path(self.out) if self.out is not None else Path("runs") / f"{self.vla}-{self.ckpt}-{self.variant}"
+        self.cache = Path(self.cache) if self.cache is not None else CACHE_DIR / chunk_store_name(self.vla, self.ckpt)
+        self.out = Path(self.out) if self.out is not None else RUNS_DIR / run_name(self.vla, self.ckpt, self.variant)
         if self.latency_steps < 0:
             raise ValueError(f"latency_steps must be >= 0, got {self.latency_steps!r}")
         if self.takeover_skip < 0:

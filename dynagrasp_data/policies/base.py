@@ -33,10 +33,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from dynagrasp_data.features import ACTION_DIM, ACTION_NAMES
+from dynagrasp_data.paths import CHECKPOINT_ROOT
 from dynagrasp_data.registry import Registry
 
 CHECKPOINT_KINDS = ("fine", "coarse")
-DEFAULT_CHECKPOINT_ROOT = Path("checkpoints")
+DEFAULT_CHECKPOINT_ROOT = CHECKPOINT_ROOT
 
 
 class MissingCheckpointError(FileNotFoundError):

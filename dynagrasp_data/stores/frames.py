@@ -62,6 +62,7 @@ from dynagrasp_data import __version__
 from dynagrasp_data.datasets import repo_id
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
 from dynagrasp_data.images import RESIZE, RESIZE_ALIASES, resize_uint8
+from dynagrasp_data.paths import CACHE_DIR, DATA_ROOT, frames_store_name, store_at
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.stores.chunks import (
     DatasetRef,
@@ -86,7 +87,7 @@ COMPRESSIONS = ("none", "zstd")
 
 def default_frames_path(cache_dir: str | Path, size: int) -> Path:
     """Where ``cache-frames`` writes, and ``train`` looks for, the frame cache of input size ``size``."""
-    return Path(cache_dir) / f"frames-{size}px.zarr"
+    return Path(cache_dir) / frames_store_name(size)
 
 
 def resize_frames(frames: np.ndarray | Any, size: int) -> np.ndarray:
@@ -463,9 +464,9 @@ class FramesConfig:
     ``tasks``)."""
 
     size: int
-    root: Path = Path("data/dynagrasp")
+    root: Path = DATA_ROOT
     tasks: list[str] = field(default_factory=list)
-    out: Path = Path("caches")  # a directory (frames-<S>px.zarr inside) or a path ending in .zarr
+    out: Path = CACHE_DIR  # a directory (frames-<S>px.zarr inside) or a path ending in .zarr
     workers: int = 1
     overwrite: bool = False
     compression: str = "none"  # COMPRESSIONS: "none" reads faster, "zstd" is smaller on disk
@@ -481,7 +482,7 @@ class FramesConfig:
 
     @property
     def store_path(self) -> Path:
-        return self.out if self.out.suffix == ".zarr" else default_frames_path(self.out, self.size)
+        return store_at(self.out, frames_store_name(self.size))
 
 
 @dataclass

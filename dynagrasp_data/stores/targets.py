@@ -46,6 +46,7 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
+from dynagrasp_data.paths import CACHE_DIR, DATA_ROOT, TARGETS_STORE, store_at
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.stores.chunks import (
     DatasetRef,
@@ -65,7 +66,7 @@ MAX_GOALS = 3
 #: the placed flags' fill value: a flag file that is missing reads as this, never as "not placed"
 UNWRITTEN = 255
 FIELDS = ("x", "y", "vx", "vy")
-STORE_NAME = "target-state.zarr"
+STORE_NAME = TARGETS_STORE
 #: largest replayed-vs-recorded robot state difference accepted (joint rad / finger m); replays here are bit-exact
 REPLAY_TOLERANCE = 1e-4
 
@@ -293,9 +294,9 @@ class TargetsConfig:
     """One ``dynagrasp cache-targets`` run. The CLI has one flag per field with the same default (``--task`` sets
     ``tasks``)."""
 
-    root: Path = Path("data/dynagrasp")
+    root: Path = DATA_ROOT
     tasks: list[str] = field(default_factory=list)
-    out: Path = Path("caches")  # a directory (target-state.zarr inside) or a path ending in .zarr
+    out: Path = CACHE_DIR  # a directory (target-state.zarr inside) or a path ending in .zarr
     workers: int = 1
     overwrite: bool = False
 
@@ -306,7 +307,7 @@ class TargetsConfig:
 
     @property
     def store_path(self) -> Path:
-        return self.out if self.out.suffix == ".zarr" else default_targets_path(self.out)
+        return store_at(self.out, STORE_NAME)
 
 
 @dataclass
