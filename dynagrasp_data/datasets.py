@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
+from dynagrasp_data.files import file_sha256
 from dynagrasp_data.problems import Problem, raise_if
 
 REPO_PREFIX = "dynagrasp"
@@ -88,13 +89,6 @@ def read_sidecar(root: Path) -> dict[str, Any] | None:
 _NOT_CONTENT = (SIDECAR, "meta/dynagrasp_journal")
 
 
-def _sha256(f: Path) -> str:
-    h = hashlib.sha256()
-    with f.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
 
 def content_manifest(root: Path) -> dict[str, dict[str, Any]]:
     """{relative path: {"size", "sha256"}} of every file of the dataset at ``root`` but the sidecar and the journal:
@@ -105,7 +99,7 @@ def content_manifest(root: Path) -> dict[str, dict[str, Any]]:
         rel = f.relative_to(root).as_posix()
         if rel == _NOT_CONTENT[0] or rel.startswith(_NOT_CONTENT[1]) or "/." in f"/{rel}" or ".tmp" in rel:
             continue
-        out[rel] = {"size": f.stat().st_size, "sha256": _sha256(f)}
+        out[rel] = {"size": f.stat().st_size, "sha256": file_sha256(f)}
     return out
 
 
@@ -119,7 +113,7 @@ def _check_content(ds: Path, side: dict, full: bool, fix: str) -> list[Problem]:
             problems.append(Problem(str(f), "missing (listed in the dataset's content manifest)", fix))
         elif f.stat().st_size != want["size"]:
             problems.append(Problem(str(f), f"{f.stat().st_size} bytes, its manifest says {want['size']}", fix))
-        elif full and _sha256(f) != want["sha256"]:
+        elif full and file_sha256(f) != want["sha256"]:
             problems.append(Problem(str(f), "content differs from its manifest's sha256 (damaged)", fix))
     return problems
 

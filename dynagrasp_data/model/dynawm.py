@@ -20,7 +20,6 @@ Pipeline of one chunk:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from dynagrasp_data.files import file_sha256
 from dynagrasp_data.model.config import SIZES, VARIANTS, DynaWMConfig, StateEncoderConfig
 from dynagrasp_data.model.dit import Context, FlowDiT
 from dynagrasp_data.model.mamba3 import ActionEncoder
@@ -318,14 +318,6 @@ def _is_dynawm_dir(d: Path) -> bool:
         return False
     meta = read_config(d)
     return isinstance(meta, dict) and meta.get("format") == CHECKPOINT_FORMAT
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_config(d: Path) -> dict:
