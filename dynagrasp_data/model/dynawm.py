@@ -345,15 +345,16 @@ def check_manifest(d: Path) -> None:
                                          "sha256): the checkpoint is damaged; restore it, or train it again")
 
 
-def find_dynawm_dir(path: str | Path) -> Path:
+def find_dynawm_dir(path: str | Path, flag: str = "--dynawm") -> Path:
     """The DynaWM checkpoint directory (``config.json`` of format ``dynawm/1`` + ``model.safetensors``) at ``path``:
-    ``path`` itself, one of :data:`RUN_SUBDIRS` of a run directory, or the only checkpoint anywhere below it."""
+    ``path`` itself, one of :data:`RUN_SUBDIRS` of a run directory, or the only checkpoint anywhere below it. Messages
+    name ``flag``, the option it came from."""
     p = Path(path)
     if not p.exists():
-        raise MissingDynaWMError(f"--dynawm {p} does not exist; point it at a DynaWM checkpoint directory or a "
+        raise MissingDynaWMError(f"{flag} {p} does not exist; point it at a DynaWM checkpoint directory or a "
                                  "`dynagrasp train` run directory")
     if not p.is_dir():
-        raise MissingDynaWMError(f"--dynawm {p} is a file; point it at a directory")
+        raise MissingDynaWMError(f"{flag} {p} is a file; point it at a directory")
     for sub in ("", *RUN_SUBDIRS):
         if _is_dynawm_dir(p / sub):
             return p / sub if sub else p
@@ -362,6 +363,6 @@ def find_dynawm_dir(path: str | Path) -> Path:
         return found[0]
     if found:
         shown = ", ".join(str(f) for f in found[:6])
-        raise MissingDynaWMError(f"--dynawm {p} holds {len(found)} DynaWM checkpoints ({shown}); point it at one")
-    raise MissingDynaWMError(f"--dynawm {p} holds no DynaWM checkpoint (a directory with config.json of format "
+        raise MissingDynaWMError(f"{flag} {p} holds {len(found)} DynaWM checkpoints ({shown}); point it at one")
+    raise MissingDynaWMError(f"{flag} {p} holds no DynaWM checkpoint (a directory with config.json of format "
                              f"'dynawm/1' and model.safetensors, itself or in {', '.join(RUN_SUBDIRS)})")

@@ -311,7 +311,7 @@ class TrainConfig:
         """The DynaWM checkpoint directory ``init_from`` names (``MissingDynaWMError`` saying what is wrong)."""
         from dynagrasp_data.model.dynawm import find_dynawm_dir
 
-        return find_dynawm_dir(self.init_from)
+        return find_dynawm_dir(self.init_from, flag="--init-from")
 
     def model_config(self) -> DynaWMConfig:
         return make_config(self.size, self.variant, frame_stride=self.frame_stride, motion=self.motion,

@@ -21,6 +21,9 @@ def env(tmp_path_factory):
     collect(CollectConfig(tasks=["base-2"], episodes=1, root=root))
     (tmp / "file.txt").write_text("not a directory")
     (tmp / "empty.jsonl").write_text("")
+    from dynagrasp_data.cache.job import CacheConfig, run_cache
+
+    run_cache(CacheConfig(vla="reactive", ckpt="coarse", root=root, tasks=["base-2"], out=tmp / "caches"))
     (tmp / "binary.jsonl").write_bytes(bytes(range(256)) * 4)
     import shutil
 
@@ -161,6 +164,8 @@ CASES = [
     ("eval out under /proc", ["eval", "--vla", "expert", "--task", "base-2", "--out", "/proc/dynagrasp"],
      "nothing can be written"),
     ("report out under /proc", ["report", "--results", "{empty}", "--out", "/proc/dynagrasp"], "nothing can be written"),
+    ("train init-from no checkpoint", ["train", "--vla", "reactive", *R, "--cache", "{tmp}/caches/reactive-coarse.zarr",
+                                       "--init-from", "{folder}", "--out", "{tmp}/t"], "--init-from {folder}"),
     ("report binary results", ["report", "--results", "{binary}", "--out", "{tmp}/rep2"], "not a results file"),
     ("cache-chunks damaged dataset", ["cache-chunks", "--vla", "reactive", "--root", "{damaged}", "--task", "base-2",
                                       "--out", "{tmp}/c2"], "unreadable parquet"),
