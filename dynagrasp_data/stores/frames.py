@@ -326,12 +326,14 @@ class _RawFrames:
             try:
                 fd = os.open(file, os.O_RDONLY)
             except FileNotFoundError:
-                raise StoreSchemaError(f"frame cache chunk {file} is missing; rebuild the store with "
-                                       "`dynagrasp cache-frames --overwrite`") from None
+                raise StoreSchemaError(f"frame cache chunk {file} is missing; run the `dynagrasp cache-frames` that made "
+                                       f"the store again (`dynagrasp verify {self.path.parent.parent}` prints it): it "
+                                       "rewrites what is missing") from None
             if os.fstat(fd).st_size != want:
                 os.close(fd)
                 raise StoreSchemaError(f"frame cache chunk {file} has {os.path.getsize(file)} bytes, expected {want} "
-                                       "(damaged); rebuild the store with `dynagrasp cache-frames --overwrite`")
+                                       "(damaged); run the `dynagrasp cache-frames` that made the store again "
+                                       f"(`dynagrasp verify {self.path.parent.parent}` prints it): it rewrites it")
             self._fds[c] = fd
         return fd
 
@@ -355,8 +357,9 @@ class _RawFrames:
         if self.crc is not None and crc != int(self.crc[f]):
             c = f // self.per_chunk
             file = self.path / self._key((c,) + (0,) * (len(self.shape) - 1))
-            raise StoreSchemaError(f"frame cache chunk {file}: frame {f} fails its CRC-32 (damaged); rebuild the store "
-                                   "with `dynagrasp cache-frames --overwrite`")
+            raise StoreSchemaError(f"frame cache chunk {file}: frame {f} fails its CRC-32 (damaged); delete the file "
+                                   "and run the `dynagrasp cache-frames` that made the store again (`dynagrasp verify "
+                                   f"{self.path.parent.parent}` prints it): it rewrites the file's episodes")
 
     def read_windows(self, windows: np.ndarray, out: np.ndarray, rows: np.ndarray) -> None:
         """See :meth:`FrameStore.read_windows`: one ``preadv`` per (sample, frame) scatters the frame's K views straight
