@@ -222,8 +222,6 @@ def test_a_full_disk_is_a_clear_error_and_the_run_resumes_to_the_same_result(tin
     fix, no traceback; after space is freed, --resume ends where an uninterrupted run does."""
     import errno
 
-    import dynagrasp_data.model.train as train_mod
-
     root, store = tiny
     args = ["train", "--vla", "reactive", "--root", str(root), "--cache", str(store), "--size", "debug",
             "--variant", "no-vision", "--steps", "6", "--warmup-steps", "2", "--batch-size", "4", "--num-workers", "0",
@@ -239,12 +237,12 @@ def test_a_full_disk_is_a_clear_error_and_the_run_resumes_to_the_same_result(tin
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(obj, path, *a, **k)
 
-    monkeypatch.setattr(train_mod.torch, "save", full_disk)
+    monkeypatch.setattr(torch, "save", full_disk)
     r = runner.invoke(app, args)
     assert r.exit_code == 2, r.output
     out = " ".join(r.output.split())
     assert "no space left on the device writing" in out and "--resume" in out and "Traceback" not in out
-    monkeypatch.setattr(train_mod.torch, "save", real)
+    monkeypatch.setattr(torch, "save", real)
     r = runner.invoke(app, [*args, "--resume"])
     assert r.exit_code == 0, r.output
     straight = run_train(config(tiny, tmp_path / "straight", steps=6, warmup_steps=2, save_every=2))
