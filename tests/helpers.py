@@ -156,3 +156,17 @@ def check_progress(events: list[dict], job: str) -> dict:
     pairs = list(zip(done, total, strict=True))
     assert all(0 <= d <= t for d, t in pairs), pairs
     return start
+
+
+def run_script(script: str, env: dict, work) -> str:
+    """``scripts/<script>`` run with ``env`` (and ``W=work``) added to the environment; its output, after asserting
+    it exited 0."""
+    import os
+    import subprocess
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / script
+    r = subprocess.run(["bash", str(path)], env={**os.environ, **env, "W": str(work)}, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r.stdout + r.stderr

@@ -4,24 +4,19 @@ every row, and a second run of the same command finds every stage done and write
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.helpers import run_script
+
 TINY = {"TASKS": "base-2,speed-1", "DEMOS": "2", "PRETRAIN_DEMOS": "1", "EPISODES": "1", "K3_EPISODES": "1",
         "VAL_EPISODES": "1", "BASE_STEPS": "4", "DYNAWM_STEPS": "4", "MAX_STEPS": "40", "REACTIVE": "coarse",
         "WORKERS": "1", "NICE": "0"}
 
 
 def _run(work: Path) -> str:
-    env = {**os.environ, **TINY, "W": str(work)}
-    r = subprocess.run(["bash", str(REPO / "scripts" / "benchmark.sh")], env=env, capture_output=True, text=True,
-                       timeout=900)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return r.stdout + r.stderr
+    return run_script("benchmark.sh", TINY, work)
 
 
 @pytest.mark.slow

@@ -4,22 +4,18 @@ both arms on validation and test seeds, the report, and a rerun that finds every
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.helpers import run_script
+
 TINY = {"VLA": "reactive", "TASKS": "base-2", "DEMOS": "2", "EPISODES": "1", "VAL_EPISODES": "1", "LATENCIES": "0 3",
         "DYNAWM_STEPS": "4", "MAX_STEPS": "40", "WORKERS": "1"}
 
 
 def _run(work: Path) -> str:
-    r = subprocess.run(["bash", str(REPO / "scripts" / "measured.sh")], env={**os.environ, **TINY, "W": str(work)},
-                       capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return r.stdout + r.stderr
+    return run_script("measured.sh", TINY, work)
 
 
 @pytest.mark.slow
