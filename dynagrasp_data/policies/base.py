@@ -24,6 +24,7 @@ Checkpoints live in ``checkpoints/<name>/<fine|coarse>/`` in lerobot's layout (`
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -292,8 +293,6 @@ def verified_hash(path: str | Path) -> str:
     h = checkpoint_hash(path)
     record = Path(path).parent / "training_record.json"
     if Path(path).is_dir() and record.is_file():
-        import json
-
         try:
             want = json.loads(record.read_text()).get("hash")
         except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):

@@ -151,7 +151,7 @@ class LeRobotPolicy:
     #: lerobot types whose inference draws no random numbers: any batch of episodes is one forward pass
     DETERMINISTIC = ("act",)
 
-    def __init__(self, path: str | Path, device: str = "cpu", horizon: int = HORIZON):
+    def __init__(self, path: str | Path, device: str = "cpu", horizon: int = HORIZON, checked_hash: str | None = None):
         import torch
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -159,7 +159,8 @@ class LeRobotPolicy:
 
         register_third_party_plugins()  # as lerobot's own scripts do: the plugin's types (dynagrasp_diffusion)
         self.path = str(path)
-        self.hash = verified_hash(self.path)  # first: a damaged checkpoint is refused before its weights are read
+        # first: a damaged checkpoint is refused before its weights are read (``checked_hash``: one resolve_policy verified)
+        self.hash = checked_hash or verified_hash(self.path)
         cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = device
         self.config = cfg
@@ -184,7 +185,7 @@ class LeRobotPolicy:
 
     @classmethod
     def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> LeRobotPolicy:
-        return cls(ref.path, device=device)
+        return cls(ref.path, device=device, checked_hash=ref.hash)
 
     # ------------------------------------------------------------------------------------------- one batch
     def chunk_batch(self, batch: dict, seed: int | None = None, noise=None) -> np.ndarray:

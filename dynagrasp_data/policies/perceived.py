@@ -263,11 +263,13 @@ class PerceivedStateBase:
     type = "perceived"
     needs_images = True
 
-    def __init__(self, path: str | Path, device: str = "cpu"):
+    def __init__(self, path: str | Path, device: str = "cpu", checked_hash: str | None = None):
         self.path = str(path)
-        verified_hash(path)  # first: a damaged checkpoint is refused before either part's weights are read
+        # first: a damaged checkpoint is refused before either part's weights are read (``checked_hash``: one resolve_policy
+        # verified)
+        checked_hash = checked_hash or verified_hash(path)
         self.perception = Perception.load(path)
-        self.policy = LeRobotPolicy(path, device=device)
+        self.policy = LeRobotPolicy(path, device=device, checked_hash=checked_hash)
         lag = self.perception.lag
         if not self.policy.reads_target or self.policy.needs_images or self.policy.frame_offsets != (-lag, 0):
             raise ValueError(f"{path}: the state policy must read the state and the task state (no views) at t - {lag} "
@@ -293,7 +295,7 @@ class PerceivedStateBase:
 
     @classmethod
     def from_ref(cls, ref: PolicyRef, device: str = "cpu") -> PerceivedStateBase:
-        return cls(ref.path, device=device)
+        return cls(ref.path, device=device, checked_hash=ref.hash)
 
     def chunks(self, target: np.ndarray, states: np.ndarray, tasks: list[str], seed: int | None = None,
                noise=None) -> np.ndarray:
