@@ -170,3 +170,12 @@ def run_script(script: str, env: dict, work) -> str:
                        timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return r.stdout + r.stderr
+
+
+def free_port() -> int:
+    """A TCP port free on this machine now (for a launched job's rendezvous; a fixed one collides across workers)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -16,7 +16,7 @@ from dynagrasp_data.policies.reactive import ReactivePolicy
 from dynagrasp_data.sim.env import make_env
 from dynagrasp_data.stores.chunks import ChunkStore, StoreMismatchError
 from dynagrasp_data.testing.checkpoints import init_act_checkpoint, init_diffusion_checkpoint
-from tests.helpers import check_progress
+from tests.helpers import check_progress, free_port
 
 TASKS = ["base-2", "speed-1"]
 
@@ -124,7 +124,8 @@ def test_two_ranks_split_shards_and_match_one_process(tiny_root, tmp_path, vla, 
         extra = ["--policy-path", str(_tiny_diffusion(tiny_root / "base-2", tmp_path / "ckpt")), "--batch-size", "24"]
     args = ["-m", "cli.main", "cache-chunks", "--vla", vla, "--ckpt", ckpt, "--root", str(tiny_root), "--task",
             ",".join(tasks), "--rows-per-shard", "128", *extra]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517", *args,
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", str(free_port()), *args,
            "--out", str(tmp_path / "dist")]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]

@@ -328,15 +328,13 @@ def test_lockstep_with_dynawm_and_latency_gives_the_serial_records_in_both_arms(
 
 
 def _torchrun(args, nproc=2, env=None):
-    import socket
     import subprocess
     import sys
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    from tests.helpers import free_port
+
     cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}", "--master-addr=127.0.0.1",
-           f"--master-port={port}", "-m", "cli.main", "eval", *args]
+           f"--master-port={free_port()}", "-m", "cli.main", "eval", *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[2],
                           env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
 
