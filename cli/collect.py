@@ -118,6 +118,27 @@ def _recovery_spec(vla, ckpt, dynawm, takeover, latency_steps, policy_path, chec
                                 checkpoint_root=checkpoints)
 
 
+def split_tasks(
+    dataset: Path = typer.Argument(..., help="a LeRobot dataset with dynagrasp's columns (e.g. lerobot-edit-dataset's "
+                                             "merge or split of collected datasets)"),
+    root: Path = typer.Option(..., "--root", help="the collection root to write, one dataset per task under it"),
+) -> None:
+    """Lay out a dataset that LeRobot's edit tools wrote as a collection root: one dataset per task at <root>/<task>,
+    each with the sidecar `collect` writes (seeds and sources from the dataset's own dynagrasp.* columns)."""
+    from dynagrasp_data.collect.layout import split_tasks as split
+    from dynagrasp_data.collect.recorder import DatasetError
+
+    check_out(root, "--root")
+    if not dataset.is_dir():
+        raise bad_input(f"{dataset} is not a directory; pass a LeRobot dataset's folder")
+    try:
+        parts = split(dataset, root)
+    except (DatasetError, ValueError) as e:
+        raise bad_input(str(e)) from None
+    for task, path in parts.items():
+        console.print(f"{task}: {path}")
+
+
 def info(
     root: Path = typer.Option(Path("data/dynagrasp"), "--root", help="a collection root (one dataset per task)"),
     as_json: bool = typer.Option(False, "--json", help="print JSON instead of tables"),

@@ -11,11 +11,23 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
+from dynagrasp_data.features import (
+    CAMERAS,
+    EPISODE_COLUMNS,
+    EPISODE_EXPERT_FROM,
+    EPISODE_SEED,
+    EPISODE_SOURCE,
+    EPISODE_SPEEDS,
+    EPISODE_TASK,
+    FPS,
+    OBS_IMAGES,
+    SOURCES,
+)
 from dynagrasp_data.files import file_sha256
 from dynagrasp_data.problems import Problem, raise_if
 
@@ -126,9 +138,100 @@ def sidecar(root: Path) -> dict[str, Any]:
     return side
 
 
+def task_code(task: str) -> int:
+    """What a dataset's ``dynagrasp.task`` column holds for ``task``: the crc32 of its name (stable whatever order
+    the registry lists the tasks in)."""
+    return zlib.crc32(task.encode())
+
+
+def task_of_code(code: int) -> str:
+    """The task whose :func:`task_code` is ``code``; ValueError for a code no registered task has."""
+    from dynagrasp_data.sim.tasks import task_names
+
+    names = {task_code(n): n for n in task_names()}
+    if int(code) not in names:
+        raise ValueError(f"task code {int(code)} is no DynaGrasp-32 task's")
+    return names[int(code)]
+
+
+class EpisodeFactsError(FileNotFoundError):
+    """A dataset whose episodes' seeds (and sources) are recorded nowhere: no sidecar and no ``dynagrasp.*`` columns."""
+
+
+def episode_columns(ds: str | Path) -> dict[str, Any] | None:
+    """Per episode, in episode order, the values of the dataset's ``dynagrasp.*`` columns
+    (:data:`~dynagrasp_data.features.EPISODE_COLUMNS`) and its length: ``{column: array (episodes, width),
+    "length": array (episodes,)}``; None where the dataset lacks the columns (collected before they existed)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ds = Path(ds)
+    info = json.loads((ds / "meta" / "info.json").read_text())
+    if not all(k in info.get("features", {}) for k in EPISODE_COLUMNS):
+        return None
+    cols = ["episode_index", "frame_index", *EPISODE_COLUMNS]
+    files = sorted((ds / "data").glob("chunk-*/file-*.parquet"))
+    if not files:
+        return {**{k: np.zeros((0, w)) for k, (_, w) in EPISODE_COLUMNS.items()}, "length": np.zeros(0, np.int64)}
+    table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
+    ep = table["episode_index"].to_numpy()
+    first = table["frame_index"].to_numpy() == 0
+    order = np.argsort(ep[first], kind="stable")
+    out: dict[str, Any] = {}
+    for k, (_, width) in EPISODE_COLUMNS.items():
+        vals = np.asarray(table[k].to_pylist(), dtype=np.float64 if k == EPISODE_SPEEDS else np.int64)
+        out[k] = vals.reshape(len(ep), width)[first][order]
+    out["length"] = np.bincount(ep)[np.sort(ep[first])]
+    return out
+
+
+def episode_records(ds: str | Path) -> list[dict[str, Any]]:
+    """Per episode of the dataset at ``ds``, in episode order, what the jobs need of it (``seed``, ``source``,
+    ``length``, ``expert_from`` where the expert took over late, ``target_speeds``): the sidecar's records, or,
+    where the dataset has no sidecar describing its episodes (a LeRobot edit tool wrote it), its ``dynagrasp.*``
+    columns. :class:`EpisodeFactsError` where it has neither."""
+    ds = Path(ds)
+    info = json.loads((ds / "meta" / "info.json").read_text())
+    side = read_sidecar(ds)
+    if side is not None and len(side.get("episodes", [])) == info.get("total_episodes"):
+        return list(side["episodes"])
+    cols = episode_columns(ds)
+    if cols is None:
+        raise EpisodeFactsError(
+            f"{ds}: its episodes' seeds are recorded nowhere (no {SIDECAR} describing them, no dynagrasp.* columns: "
+            "a LeRobot edit tool drops the sidecar, and datasets collected by an older dynagrasp lack the columns); "
+            f"re-collect it with `dynagrasp collect --task <task> --root {ds.parent}` and edit that one")
+    instructions = _instructions(ds)
+    out = []
+    for i in range(len(cols["length"])):
+        rec: dict[str, Any] = {
+            "episode_index": i, "seed": int(cols[EPISODE_SEED][i, 0]), "length": int(cols["length"][i]),
+            "instruction": instructions.get(i),
+            "task": task_of_code(cols[EPISODE_TASK][i, 0]), "source": SOURCES[int(cols[EPISODE_SOURCE][i, 0])],
+            "target_speeds": [round(float(v), 5) for v in cols[EPISODE_SPEEDS][i] if v >= 0],
+        }
+        if cols[EPISODE_EXPERT_FROM][i, 0]:
+            rec["expert_from"] = int(cols[EPISODE_EXPERT_FROM][i, 0])
+        out.append(rec)
+    return out
+
+
+def _instructions(ds: Path) -> dict[int, str]:
+    """{episode index: its instruction} from lerobot's episodes table (each episode has one task string)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    files = sorted((ds / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        return {}
+    t = pa.concat_tables([pq.read_table(f, columns=["episode_index", "tasks"]) for f in files]).to_pydict()
+    return {int(i): (tasks[0] if tasks else None) for i, tasks in zip(t["episode_index"], t["tasks"], strict=True)}
+
+
 def episode_seeds(root: Path) -> list[int]:
-    """The seed each episode of a dataset was collected from, in episode order."""
-    return [int(e["seed"]) for e in sidecar(root)["episodes"]]
+    """The seed each episode of a dataset was collected from, in episode order (:func:`episode_records`)."""
+    return [int(e["seed"]) for e in episode_records(root)]
 
 
 # ---------------------------------------------------------------------------------------------- datasets
@@ -217,7 +320,38 @@ def check_dataset(ds: str | Path, decode: bool = False, open_videos: bool = True
                                 f"episodes, the dataset has {n_eps}", fix))
     if side is not None:
         problems += _check_content(ds, side, decode, fix)
+    elif n_eps:
+        problems += _check_columns(ds, n_eps, fix)
     return problems
+
+
+def _check_columns(ds: Path, n_eps: int, fix: str) -> list[Problem]:
+    """A dataset without our sidecar (one a LeRobot edit tool wrote): its ``dynagrasp.*`` columns describe every
+    episode, and of one task, the one its directory is named after (the jobs find a task's dataset at
+    ``<root>/<task>``)."""
+    where = str(ds / SIDECAR)
+    try:
+        cols = episode_columns(ds)
+    except Exception as e:  # pyarrow raises several types for a damaged file
+        return [Problem(str(ds / "data"), f"dynagrasp.* columns unreadable ({type(e).__name__}: {e})", fix)]
+    if cols is None:
+        return [Problem(where, "missing, and the dataset has no dynagrasp.* columns: its episodes' seeds are unknown",
+                        fix + " (LeRobot's edit tools keep the seeds of datasets collected with those columns)")]
+    if len(cols["length"]) != n_eps:
+        return [Problem(str(ds / "data"), f"the dynagrasp.* columns describe {len(cols['length'])} episodes, the "
+                        f"dataset has {n_eps}", fix)]
+    try:
+        tasks = sorted({task_of_code(c) for c in cols[EPISODE_TASK][:, 0]})
+    except ValueError as e:
+        return [Problem(str(ds / "data"), str(e), fix)]
+    split = f"lay it out one dataset per task with `dynagrasp split-tasks {ds} --root <new root>`"
+    if len(tasks) > 1:
+        return [Problem(str(ds), f"holds {len(tasks)} tasks ({', '.join(tasks)}); the jobs read one task per "
+                        "dataset", split)]
+    if tasks[0] != ds.name:
+        return [Problem(str(ds), f"holds task {tasks[0]}, but the jobs find a task's dataset at <root>/<task>",
+                        f"move it to {ds.parent / tasks[0]}, or {split}")]
+    return []
 
 
 def _check_video(f: Path, to_timestamps: list[float], decode: bool, fix: str, open_it: bool) -> list[Problem]:

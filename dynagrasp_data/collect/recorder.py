@@ -14,8 +14,10 @@ Features (keys from :mod:`dynagrasp_data.features`), fps 30, the episode's instr
     observation.images.front|side|wrist   video (256, 256, 3), h264 (libx264 ultrafast, crf 30, GOP 2) or AV1
     observation.state                      float32 (9,)  names STATE_NAMES
     action                                 float32 (7,)  names ACTION_NAMES
+    dynagrasp.seed|task|source|expert_from int64 (1,)    the episode's own facts, on each of its frames
+    dynagrasp.target_speeds                float32 (3,)  (features.EPISODE_COLUMNS: what survives LeRobot's edit tools)
 
-Sidecar ``meta/dynagrasp.json`` (lerobot has no place for per-episode fields of our own)::
+Sidecar ``meta/dynagrasp.json`` (the whole record of a collection: failed attempts, seed ranges, content manifest)::
 
     format: 1                 task, family, repo_id, vcodec
     seed_ranges: {collection: [lo, hi), validation: [lo, hi), development: [lo, hi), test: [lo, hi)}
@@ -63,8 +65,25 @@ from typing import Any
 
 import numpy as np
 
-from dynagrasp_data.datasets import SIDECAR, content_manifest, read_sidecar, repo_id
-from dynagrasp_data.features import ACTION, ACTION_NAMES, CAMERAS, FPS, IMAGE_SIZE, OBS_IMAGES, OBS_STATE, STATE_NAMES
+from dynagrasp_data.datasets import SIDECAR, content_manifest, read_sidecar, repo_id, task_code
+from dynagrasp_data.features import (
+    ACTION,
+    ACTION_NAMES,
+    CAMERAS,
+    EPISODE_COLUMNS,
+    EPISODE_EXPERT_FROM,
+    EPISODE_SEED,
+    EPISODE_SOURCE,
+    EPISODE_SPEEDS,
+    EPISODE_TASK,
+    FPS,
+    IMAGE_SIZE,
+    MAX_TARGETS,
+    OBS_IMAGES,
+    OBS_STATE,
+    SOURCES,
+    STATE_NAMES,
+)
 from dynagrasp_data.files import fsync_dir, write_json
 from dynagrasp_data.settings import setting_diff
 
@@ -79,8 +98,10 @@ class DatasetError(ValueError):
     """A root or dataset that cannot be written as asked (bad path, other features, other codec, not ours)."""
 
 
-def dataset_features() -> dict[str, dict]:
-    """The lerobot ``features`` of every DynaGrasp dataset (lerobot adds its index/timestamp columns)."""
+def dataset_features(episode_columns: bool = True) -> dict[str, dict]:
+    """The lerobot ``features`` of every DynaGrasp dataset (lerobot adds its index/timestamp columns); with
+    ``episode_columns``, the per-episode facts as columns too (:data:`~dynagrasp_data.features.EPISODE_COLUMNS`),
+    which datasets collected before those columns existed lack (they are appended to without them)."""
     feats: dict[str, dict] = {
         OBS_IMAGES[cam]: {
             "dtype": "video",
@@ -91,14 +112,33 @@ def dataset_features() -> dict[str, dict]:
     }
     feats[OBS_STATE] = {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)}
     feats[ACTION] = {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)}
+    if episode_columns:
+        for key, (dtype, width) in EPISODE_COLUMNS.items():
+            feats[key] = {"dtype": dtype, "shape": (width,), "names": None}
     return feats
+
+
+def has_episode_columns(features: dict[str, dict]) -> bool:
+    """Whether a dataset's ``info.json`` features include any of the per-episode columns."""
+    return any(k in features for k in EPISODE_COLUMNS)
+
+
+def episode_column_values(task: str, episode: Episode) -> dict[str, np.ndarray]:
+    """The per-episode columns' values of ``episode`` (the same on each of its frames)."""
+    speeds = np.full(MAX_TARGETS, -1.0, np.float32)
+    drawn = episode.meta.get("target_speeds") or []
+    speeds[: len(drawn)] = drawn[:MAX_TARGETS]
+    one = lambda v: np.asarray([v], np.int64)  # noqa: E731
+    return {EPISODE_SEED: one(episode.seed), EPISODE_TASK: one(task_code(task)),
+            EPISODE_SOURCE: one(SOURCES.index(episode.source)),
+            EPISODE_EXPERT_FROM: one(episode.meta.get("expert_from") or 0), EPISODE_SPEEDS: speeds}
 
 
 def feature_mismatch(existing: dict[str, dict]) -> list[str]:
     """Human-readable differences between a dataset's ``info.json`` features and :func:`dataset_features`."""
     from lerobot.utils.constants import DEFAULT_FEATURES
 
-    want = dataset_features()
+    want = dataset_features(episode_columns=has_episode_columns(existing))
     have = {k: v for k, v in existing.items() if k not in DEFAULT_FEATURES}
     out = [f"missing feature {k!r}" for k in want if k not in have]
     out += [f"unexpected feature {k!r}" for k in have if k not in want]
@@ -253,6 +293,7 @@ class TaskStore:
         self._pending: list[dict] = []  # records of episodes saved in the open session
         self._pending_failed: list[dict] = []
         self._broken = False  # a save failed half-way: the open session is left to the journal's rollback
+        self.columns = True  # the dataset has the per-episode columns (one collected before them has not)
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -322,6 +363,7 @@ class TaskStore:
         info = read_info(path)
         if info is None:
             raise DatasetError(f"{path} exists but is not a LeRobot dataset (no meta/info.json); refusing to touch it")
+        self.columns = has_episode_columns(info.get("features", {}))
         diffs = feature_mismatch(info.get("features", {}))
         if diffs or info.get("fps") != FPS:
             if info.get("fps") != FPS:
@@ -418,10 +460,11 @@ class TaskStore:
             self._begin()
         ds = self._ds
         saving = False
+        columns = episode_column_values(self.task, episode) if self.columns else {}
         with _subsampled_image_stats(self.writer.stats_stride):
             try:
                 for t in range(episode.steps):
-                    frame = {OBS_IMAGES[cam]: episode.images[cam][t] for cam in CAMERAS}
+                    frame = {**columns, **{OBS_IMAGES[cam]: episode.images[cam][t] for cam in CAMERAS}}
                     frame[OBS_STATE] = episode.state[t]
                     frame[ACTION] = episode.action[t]
                     frame["task"] = episode.instruction

@@ -45,12 +45,11 @@ from typing import Any, ClassVar
 from dynagrasp_data.collect.recorder import Episode, TaskStore, WriterConfig
 from dynagrasp_data.collect.rollout import run_episode
 from dynagrasp_data.collect.workers import WorkerPool, collect_worker, make_spool, spool_drop, spool_in
+from dynagrasp_data.features import SOURCES
 from dynagrasp_data.files import BusyError, writer_lock
 from dynagrasp_data.paths import DATA_ROOT
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.seeds import COLLECT_SEEDS, SEED_RANGES
-
-SOURCES = ("scripted", "teleop", "recovery")
 
 
 @dataclass

@@ -183,10 +183,9 @@ def expert_from(ref: DatasetRef) -> np.ndarray | None:
     """Per episode of ``ref``, the first frame whose action is the expert's (0 for a demonstration, ``T`` for a
     recovery episode, :mod:`dynagrasp_data.eval.recovery`); None when every episode is a demonstration. A sample at
     frame t trains on the actions t .. t+H-1, so rows before it are history only, never a target."""
-    from dynagrasp_data.datasets import read_sidecar
+    from dynagrasp_data.datasets import episode_records
 
-    side = read_sidecar(Path(ref.root)) or {}
-    firsts = [int(e.get("expert_from") or 0) for e in side.get("episodes", [])]
+    firsts = [int(e.get("expert_from") or 0) for e in episode_records(Path(ref.root))]
     if not any(firsts):
         return None
     if len(firsts) != len(ref.episode_lengths):

@@ -171,6 +171,12 @@ CASES = [
                                       "--out", "{tmp}/c2"], "unreadable parquet"),
     ("cache-chunks policy path is no checkpoint", ["cache-chunks", "--vla", "act", "--policy-path", "{root}", *R,
                                                    "--out", "{tmp}/c3"], "not a LeRobot pretrained model"),
+    # laying out a dataset LeRobot's edit tools wrote
+    ("split-tasks not a dataset", ["split-tasks", "{folder}", "--root", "{tmp}/laid"], "not a LeRobot dataset"),
+    ("split-tasks dataset is a file", ["split-tasks", "{file}", "--root", "{tmp}/laid"], "not a directory"),
+    ("split-tasks root holds the task", ["split-tasks", "{root}/base-2", "--root", "{root}"], "already exist"),
+    ("split-tasks root under a file", ["split-tasks", "{root}/base-2", "--root", "{file}/laid"], "file.txt"),
+    ("split-tasks root under /proc", ["split-tasks", "{root}/base-2", "--root", "/proc/laid"], "nothing can be written"),
 ]
 
 
