@@ -102,10 +102,10 @@ def test_resume_runs_only_what_is_missing_and_refuses_another_setting(tmp_path):
 
 
 def test_a_resume_with_nothing_to_run_leaves_the_results_byte_for_byte(tmp_path, monkeypatch):
-    import dynagrasp_data.eval.job as job
+    import dynagrasp_data.eval.results as results
 
     clock = iter(f"2026-01-0{d}T00:00:00+00:00" for d in range(1, 10))
-    monkeypatch.setattr(job, "_now", lambda: next(clock))
+    monkeypatch.setattr(results, "utc_now", lambda: next(clock))
     kw = dict(vla="random", tasks=["base-1"], max_steps=10, out=tmp_path / "r")
     run_eval(EvalConfig(**kw, episodes=1))
     files = {n: (tmp_path / "r" / n).read_bytes() for n in ("config.json", "episodes.jsonl", "summary.json")}
