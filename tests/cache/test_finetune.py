@@ -276,9 +276,10 @@ def test_a_resumed_finetune_reports_the_wall_time_of_every_invocation(tiny_root,
     """A fine run spans sessions: its record sums each invocation's time up to the checkpoint the next one resumed
     from (what came after it in a killed invocation is lost work), not only the last invocation's."""
     import dynagrasp_data.cache.finetune as ft
+    import dynagrasp_data.cache.train_runs as runs
 
     clock = iter([1000.0, 5000.0, 5500.0])  # t0 of the killed run; t0 and end of the resumed one
-    monkeypatch.setattr(ft, "_now", lambda: next(clock))
+    monkeypatch.setattr(runs, "clock", lambda: next(clock))
     cfg = dict(vla="act", ckpt="coarse", root=tiny_root, tasks=["base-2"], out=tmp_path, batch_size=2, steps=2,
                save_every=1)
     monkeypatch.setattr(ft.subprocess, "run", _FakeLerobotTrain(step=1, rc=-9))
@@ -302,8 +303,9 @@ def test_keep_checkpoints_thins_older_ones_while_the_run_goes_on(tiny_root, tmp_
     import time
 
     import dynagrasp_data.cache.finetune as ft
+    import dynagrasp_data.cache.train_runs as runs
 
-    monkeypatch.setattr(ft, "THIN_EVERY_S", 0.01)
+    monkeypatch.setattr(runs, "THIN_EVERY_S", 0.01)
     seen = {}
 
     def run(cmd, stdout, stderr, env):
@@ -346,7 +348,8 @@ def test_keep_checkpoints_thins_older_ones_while_the_run_goes_on(tiny_root, tmp_
 def test_a_checkpoint_still_being_written_is_neither_resumed_from_nor_kept_for_it(tmp_path):
     """lerobot writes a checkpoint's training step first and re-points ``last`` once the whole checkpoint is
     written: a newer directory than ``last`` (being written, or cut short by a kill) does not count."""
-    from dynagrasp_data.cache.finetune import _last_checkpoint, thin_checkpoints
+    from dynagrasp_data.cache.train_runs import last_checkpoint as _last_checkpoint
+    from dynagrasp_data.cache.train_runs import thin_checkpoints
 
     ckpts = tmp_path / "run" / "checkpoints"
     for step in (1, 2, 3):
