@@ -1,20 +1,28 @@
 #!/usr/bin/env bash
 # The paper's protocol on DynaGrasp-32, from a bare machine to the report, stage by stage:
-#   collect DynaGrasp-1600 -> the pretrained start (both parts of a `perceived` checkpoint trained on a separate
-#   collection, PRETRAIN_DEMOS per task from seed 500,000: the stand-in for the VLAs' pretraining, which both of the
-#   paper's checkpoints share) -> the vision-only `perceived` base, one model for all tasks, coarse and fine, both
-#   fine-tuned from that start on DynaGrasp-1600 (finetune-base --init-from) -> the 128 px frame cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th
-#   frame) -> its DynaWM (train, the cpu recipe) -> validation seeds (both arms, K = 0: the numbers choices are made
-#   on) -> the test split once: both arms at K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task)
-#   -> the privileged `reactive` control rows, coarse and fine, at K = 0 -> one report over every row.
+#   the pretrained start (both parts of a `perceived` checkpoint trained on a separate collection, PRETRAIN_DEMOS per
+#   task from seed 500,000: the stand-in for the VLAs' pretraining, which both of the paper's checkpoints share; it
+#   trains beside the collection of DynaGrasp-1600) -> the vision-only `perceived` base, one model for all tasks,
+#   coarse and fine, both fine-tuned from that start on DynaGrasp-1600 (finetune-base --init-from) -> the 128 px frame
+#   cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th frame) -> its DynaWM (train, the cpu
+#   recipe) -> validation seeds (both arms, K = 0: the numbers choices are made on) -> the test split once: both arms at
+#   K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task) -> the privileged `reactive` control rows, coarse and
+#   fine, at K = 0 -> one report over every row.
 # Every stage resumes (collect, finetune-base, cache-*, train --resume, eval from its episodes.jsonl); a finished
-# stage costs seconds, so the same command continues an interrupted run. The fine base trains beside the coarse
-# chain (its state policy takes one core). Costs on the 2-core CPU machine: docs/results.md.
+# stage costs seconds, so the same command continues an interrupted run. A stage's products are small (the start and
+# base checkpoints, each DynaWM run's checkpoints and `done`, the results directories: `products` below), and the data
+# and stores are collected or built only when a stage still needs them, so a new machine given the products of
+# another (RESTORE=<a copy of them>) goes on from the first unfinished stage without collecting anything it does not
+# need. The fine base trains beside the coarse chain (its state policy takes one core). Costs on the 2-core CPU
+# machine: docs/results.md.
 # Settings (environment variables; the defaults are the protocol):
 #   W=outputs/benchmark TASKS=all DEMOS=50 PRETRAIN_DEMOS=20 EPISODES=50 K3_EPISODES=20 VAL_EPISODES=10 CKPTS="coarse fine"
 #   REACTIVE="coarse fine" FRAME_STEP=3 WORKERS=(cores) NICE=10
+#   RESTORE: a directory of products (the layout of W) copied into W first, never over a file W has
+#   STOP_AFTER: "bases" stops once the base checkpoints are trained (a machine's share of the work)
 #   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS, MAX_STEPS (eval's episode cap): override the budgets (the suite's
 #   tiny run; empty: the recipe's)
+# `bash scripts/benchmark.sh products` lists the products of W (what to keep when the machine goes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -40,19 +48,47 @@ base_budget=(); [ -n "${BASE_STEPS:-}" ] && base_budget+=(--steps "$BASE_STEPS")
 dynawm_budget=(); [ -n "${DYNAWM_STEPS:-}" ] && dynawm_budget+=(--steps "$DYNAWM_STEPS" --save-every "$DYNAWM_STEPS" \
   --val-every "$DYNAWM_STEPS")
 
-stage "collect $DEMOS demonstrations per task of $TASKS"
-dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$WORKERS" --root "$data"
 
-stage "the pretrained start: $PRETRAIN_DEMOS demonstrations per task from seed 500,000, both parts trained on them"
-dg collect --task "$TASKS" --episodes "$PRETRAIN_DEMOS" --seed-start 500000 --workers "$WORKERS" --root "$W/pretrain-data"
+products() {  # the small files each finished stage leaves: copy them to another machine and RESTORE from them there
+  (cd "$W" && ls -d {pretrain,checkpoints}/*/*/{pretrained_model,training_record.json} results/ 2>/dev/null || true
+   cd "$W" && for r in runs/*/; do [ -f "$r/done" ] && ls -d "$r"done "$r"checkpoints/step-*/; done 2>/dev/null || true)
+}
+if [ "${1:-}" = products ]; then products; exit 0; fi
+if [ -n "${RESTORE:-}" ]; then
+  stage "restore the products in $RESTORE"
+  mkdir -p "$W" && cp -rn "$RESTORE"/. "$W"/
+fi
+
+collected=""
+need_data() {  # DynaGrasp-1600, collected (or finished) the first time a stage needs it
+  [ -n "$collected" ] && return 0
+  stage "collect $DEMOS demonstrations per task of $TASKS" >&2
+  dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$@" --root "$data" >&2
+  collected=1
+}
+framed=""
+need_frames() {
+  [ -n "$framed" ] && return 0
+  need_data "$WORKERS"
+  stage "cache-frames 128 px, zstd (DynaWM's training reads them instead of decoding video)" >&2
+  dg cache-frames --size 128 --compression zstd --root "$data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS" >&2
+  framed=1
+}
+
 start="$W/pretrain/perceived/fine/pretrained_model"
 if [ ! -f "$W/pretrain/perceived/fine/training_record.json" ]; then
+  stage "the pretrained start: $PRETRAIN_DEMOS demonstrations per task from seed 500,000, both parts trained on them"
+  dg collect --task "$TASKS" --episodes "$PRETRAIN_DEMOS" --seed-start 500000 --workers "$WORKERS" --root "$W/pretrain-data"
   dg finetune-base --vla perceived --ckpt fine --task "$TASKS" --root "$W/pretrain-data" --batch-size 16 --epochs 1.5 \
-    --perception-epochs 4 --out "$W/pretrain" "${base_budget[@]}"
+    --perception-epochs 4 --out "$W/pretrain" "${base_budget[@]}" > "$W/pretrain.log" 2>&1 &
+  pretraining=$!
+  need_data 1  # one worker: the start's state policy has the other core
+  wait "$pretraining" || { echo "the pretrained start failed: $W/pretrain.log" >&2; exit 1; }
 fi
 
 base() {  # the perceived base of checkpoint kind $1, fine-tuned from the pretrained start
   [ -f "$ckpts/perceived/$1/training_record.json" ] && return 0
+  need_data "$WORKERS"
   dg finetune-base --vla perceived --ckpt "$1" --task "$TASKS" --root "$data" --batch-size 16 --init-from "$start" \
     --out "$ckpts" "${base_budget[@]}"
 }
@@ -62,15 +98,21 @@ stage "the perceived base, $first (then$rest beside the $first chain)"
 base "$first"
 pids=()
 for CK in $rest; do
+  [ -f "$ckpts/perceived/$CK/training_record.json" ] && continue
+  need_data "$WORKERS"
   base "$CK" > "$W/base-$CK.log" 2>&1 &
   pids+=("$!")
 done
-
-stage "cache-frames 128 px, zstd (DynaWM's training reads them instead of decoding video)"
-dg cache-frames --size 128 --compression zstd --root "$data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS"
+if [ "${STOP_AFTER:-}" = bases ]; then
+  for p in "${pids[@]}"; do wait "$p" || { echo "a base failed: $W/base-*.log" >&2; exit 1; }; done
+  stage "stopped after the bases (STOP_AFTER=bases); the products: bash scripts/benchmark.sh products"
+  exit 0
+fi
 
 dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; prints the checkpoint's path
   local run="$W/runs/d$1-$2" resume=()
+  if [ -f "$run/done" ]; then ls -d "$run"/checkpoints/step-* | tail -1; return 0; fi
+  need_frames
   dg cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" --root "$data" --task "$TASKS" --frame-step "$FRAME_STEP" \
     --out "$W/caches/$1-$2.zarr" >&2
   if [ -f "$run/checkpoints/last/training_state.pt" ]; then

@@ -1,9 +1,12 @@
 """``scripts/benchmark.sh``, the protocol's recipe, end to end at a tiny scale: every stage runs, the report holds
-every row, and a second run of the same command finds every stage done and writes the same report."""
+every row, a second run of the same command finds every stage done and writes the same report, and a new machine
+given only the stages' products goes on from them without collecting or caching anything."""
 
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -47,4 +50,21 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
     again = _run(work)
     assert (work / "report" / "report.json").read_bytes() == before
     assert [p.stat().st_mtime_ns for p in weights] == stamps and len(weights) == 3  # nothing retrained
-    assert "up to date" in again and (res / "test-ledger.jsonl").read_text().count("\n") == 5  # no test run again
+    assert (res / "test-ledger.jsonl").read_text().count("\n") == 5  # no test run again
+    assert "collect" not in again and "cache-frames" not in again  # no finished stage needs the data
+
+    # another machine: only the products travel (checkpoints, finished DynaWM runs, results), nothing is rebuilt
+    script = Path(__file__).resolve().parents[2] / "scripts" / "benchmark.sh"
+    listed = subprocess.run(["bash", str(script), "products"], env={"W": str(work), "PATH": "/usr/bin:/bin"},
+                            capture_output=True, text=True, check=True).stdout.split()
+    assert {"pretrain/perceived/fine/pretrained_model", "checkpoints/perceived/coarse/training_record.json",
+            "results/"} <= set(listed)
+    kept = tmp_path / "kept"
+    for rel in listed:
+        (kept / rel).parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree if (work / rel).is_dir() else shutil.copyfile)(work / rel, kept / rel)
+    fresh = tmp_path / "fresh"
+    out = run_script("benchmark.sh", {**TINY, "RESTORE": str(kept)}, fresh)
+    assert "collect" not in out and not (fresh / "data").exists() and not (fresh / "caches").exists()
+    same = (fresh / "report" / "report.md").read_text().replace(str(fresh), str(work))
+    assert same == (work / "report" / "report.md").read_text()
