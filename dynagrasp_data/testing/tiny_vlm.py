@@ -20,9 +20,11 @@ the actions they produce are meaningless. Real checkpoints need the real files (
 
 * :func:`build_tokenizer` — a word-level fast tokenizer with the given special tokens.
 * :func:`write_tokenizer` — the same, saved to a directory loadable with ``AutoTokenizer.from_pretrained``.
-* :func:`write_tiny_smolvlm` — a SmolVLM2-style directory (config, tokenizer, processor) loadable with
-  ``AutoConfig`` / ``AutoTokenizer`` / ``AutoProcessor.from_pretrained``: what ``SmolVLAConfig.vlm_model_name``
+* :func:`write_smolvlm` — a SmolVLM2-style directory (config, tokenizer, processor) of any dimensions, loadable
+  with ``AutoConfig`` / ``AutoTokenizer`` / ``AutoProcessor.from_pretrained``: what ``SmolVLAConfig.vlm_model_name``
   may point at together with ``load_vlm_weights=False``.
+* :func:`write_tiny_smolvlm` — :func:`write_smolvlm` at a tiny size (a few layers of width 64, 32 px images).
+  :mod:`dynagrasp_data.testing.published_vlm` writes the published size of the VLM SmolVLA is built on.
 * :func:`place_in_hub_cache` — copies such a directory into a Hugging Face cache under a Hub id, so that code
   which loads that id by name (lerobot's pi0/pi0.5 pre-processor) resolves it offline (``HF_HUB_OFFLINE=1``).
   Only ever point it at a private, throw-away cache: the files there are *not* the real repository's.
@@ -62,13 +64,17 @@ def build_tokenizer(
     bos: str = "<bos>",
     eos: str = "<eos>",
     model_max_length: int = 512,
+    vocab_size: int | None = None,
 ):
     """A small word-level ``PreTrainedTokenizerFast`` built offline.
 
     Lower-cases, splits on whitespace and punctuation, and knows ``words``, every digit string 0..255 (pi0.5
     writes the discretised state as such numbers), printable ASCII characters and the special tokens.
     ``extra_special_tokens`` maps attribute names to tokens (e.g. ``{"image_token": "<image>"}``); each becomes
-    ``tokenizer.<name>`` and ``tokenizer.<name>_id``, as on the real SmolVLM tokenizer.
+    ``tokenizer.<name>`` and ``tokenizer.<name>_id``, as on the real SmolVLM tokenizer. ``vocab_size`` pads the
+    vocabulary with filler words (``<unused0>``, ``<unused1>``, ...) to exactly that many tokens, so that a model
+    whose embedding has a real model's vocabulary size gets a tokenizer of that length; the filler words never
+    occur in text, so the encoding of an instruction is the same as without them.
     """
     from tokenizers import Tokenizer, normalizers, pre_tokenizers
     from tokenizers.models import WordLevel
@@ -79,6 +85,10 @@ def build_tokenizer(
     vocab: dict[str, int] = {}
     for tok in [*specials, *words, *(str(i) for i in range(256)), *(chr(c) for c in range(33, 127))]:
         vocab.setdefault(tok, len(vocab))
+    if vocab_size is not None:
+        if vocab_size < len(vocab):
+            raise ValueError(f"vocab_size={vocab_size} is smaller than the tokenizer's own {len(vocab)} tokens")
+        vocab.update({f"<unused{i}>": n for i, n in enumerate(range(len(vocab), vocab_size))})
     backend = Tokenizer(WordLevel(vocab, unk_token=unk))
     backend.normalizer = normalizers.Lowercase()
     backend.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
@@ -104,6 +114,58 @@ def write_tokenizer(out: str | Path, model_type: str | None = None, **kwargs) ->
     return out
 
 
+def write_smolvlm(
+    out: str | Path,
+    text: dict,
+    vision: dict,
+    scale_factor: int,
+    vocab_size: int | None = None,
+    longest_edge: int | None = None,
+    image_splitting: bool = False,
+) -> Path:
+    """A SmolVLM2-style directory at ``out``: ``config.json``, tokenizer and processor files, of any dimensions.
+
+    ``text`` holds the text model's config fields (a Llama: ``hidden_size``, ``num_hidden_layers``, ...; the token
+    ids and the vocabulary size are filled in from the tokenizer), ``vision`` the vision encoder's (SigLIP-style:
+    ``hidden_size``, ..., ``image_size``, ``patch_size``). Each image becomes ``(image_size / patch_size)**2`` patch
+    tokens, which the connector pixel-shuffles by ``scale_factor`` into ``(image_size / patch_size /
+    scale_factor)**2`` tokens (the processor's ``image_seq_len``). The tokenizer is :func:`build_tokenizer`'s
+    word-level one with SmolVLM's special tokens, padded to ``vocab_size`` tokens where given. The image processor
+    resizes the longest edge to ``longest_edge`` (default ``image_size``) and, with ``image_splitting``, cuts
+    larger images into ``image_size`` tiles. No weights are written: point ``SmolVLAConfig(vlm_model_name=str(out),
+    load_vlm_weights=False)`` at it and lerobot builds the VLM from this config with random weights.
+    """
+    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
+
+    image_size, patch_size = vision["image_size"], vision["patch_size"]
+    grid = image_size // patch_size
+    if image_size % patch_size or grid % scale_factor:
+        raise ValueError(f"image_size/patch_size ({image_size}/{patch_size}) must be an integer divisible by "
+                         f"scale_factor={scale_factor}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tokenizer = build_tokenizer(extra_special_tokens=SMOLVLM_SPECIAL_TOKENS, vocab_size=vocab_size)
+    text = {"model_type": "llama", **text, "vocab_size": len(tokenizer), "pad_token_id": tokenizer.pad_token_id,
+            "bos_token_id": tokenizer.bos_token_id, "eos_token_id": tokenizer.eos_token_id}
+    config = SmolVLMConfig(
+        text_config=text, vision_config=dict(vision), scale_factor=scale_factor,
+        image_token_id=tokenizer.convert_tokens_to_ids(SMOLVLM_SPECIAL_TOKENS["image_token"]),
+        pad_token_id=tokenizer.pad_token_id,
+    )
+    config.save_pretrained(out)
+    tile = {"longest_edge": image_size}
+    image_processor = SmolVLMImageProcessor(
+        size={"longest_edge": longest_edge or image_size}, max_image_size=tile, do_image_splitting=image_splitting,
+    )
+    video_processor = SmolVLMVideoProcessor(size=tile, max_image_size=tile)
+    processor = SmolVLMProcessor(
+        image_processor=image_processor, tokenizer=tokenizer, video_processor=video_processor,
+        image_seq_len=(grid // scale_factor) ** 2,
+    )
+    processor.save_pretrained(out)
+    return out
+
+
 def write_tiny_smolvlm(
     out: str | Path,
     image_size: int = 32,
@@ -116,51 +178,21 @@ def write_tiny_smolvlm(
     vision_hidden_size: int = 32,
     vision_layers: int = 1,
 ) -> Path:
-    """A SmolVLM2-style directory at ``out``: ``config.json``, tokenizer and processor files.
-
-    The text model is a ``num_layers``-layer Llama of width ``hidden_size``; the vision encoder a
-    ``vision_layers``-layer SigLIP-style encoder on ``image_size`` px images cut into ``patch_size`` patches, whose
-    ``(image_size / patch_size)**2`` patch tokens the connector pixel-shuffles by ``scale_factor`` (so each image
-    becomes ``(image_size / patch_size / scale_factor)**2`` tokens). No weights are written: point
-    ``SmolVLAConfig(vlm_model_name=str(out), load_vlm_weights=False, resize_imgs_with_padding=(image_size,
-    image_size))`` at it and lerobot builds the VLM from this config with random weights.
+    """:func:`write_smolvlm` at a tiny size: a ``num_layers``-layer Llama text model of width ``hidden_size``, a
+    ``vision_layers``-layer vision encoder of width ``vision_hidden_size`` on ``image_size`` px images cut into
+    ``patch_size`` patches, and the word-level tokenizer's few hundred words. Point ``SmolVLAConfig(
+    vlm_model_name=str(out), load_vlm_weights=False, resize_imgs_with_padding=(image_size, image_size))`` at it.
     """
-    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
-
-    grid = image_size // patch_size
-    if image_size % patch_size or grid % scale_factor:
-        raise ValueError(f"image_size/patch_size ({image_size}/{patch_size}) must be an integer divisible by "
-                         f"scale_factor={scale_factor}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tokenizer = build_tokenizer(extra_special_tokens=SMOLVLM_SPECIAL_TOKENS)
     text = dict(
-        model_type="llama", vocab_size=len(tokenizer), hidden_size=hidden_size, intermediate_size=2 * hidden_size,
-        num_hidden_layers=num_layers, num_attention_heads=num_heads, num_key_value_heads=num_kv_heads,
-        head_dim=hidden_size // num_heads, max_position_embeddings=512, rms_norm_eps=1e-5, rope_theta=10000.0,
-        pad_token_id=tokenizer.pad_token_id, bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
-        tie_word_embeddings=False,
+        hidden_size=hidden_size, intermediate_size=2 * hidden_size, num_hidden_layers=num_layers,
+        num_attention_heads=num_heads, num_key_value_heads=num_kv_heads, head_dim=hidden_size // num_heads,
+        max_position_embeddings=512, rms_norm_eps=1e-5, rope_theta=10000.0, tie_word_embeddings=False,
     )
     vision = dict(
         hidden_size=vision_hidden_size, intermediate_size=2 * vision_hidden_size, num_hidden_layers=vision_layers,
         num_attention_heads=2, image_size=image_size, patch_size=patch_size,
     )
-    config = SmolVLMConfig(
-        text_config=text, vision_config=vision, scale_factor=scale_factor,
-        image_token_id=tokenizer.convert_tokens_to_ids(SMOLVLM_SPECIAL_TOKENS["image_token"]),
-        pad_token_id=tokenizer.pad_token_id,
-    )
-    config.save_pretrained(out)
-    image_processor = SmolVLMImageProcessor(
-        size={"longest_edge": image_size}, max_image_size={"longest_edge": image_size}, do_image_splitting=False,
-    )
-    video_processor = SmolVLMVideoProcessor(size={"longest_edge": image_size}, max_image_size={"longest_edge": image_size})
-    processor = SmolVLMProcessor(
-        image_processor=image_processor, tokenizer=tokenizer, video_processor=video_processor,
-        image_seq_len=(grid // scale_factor) ** 2,
-    )
-    processor.save_pretrained(out)
-    return out
+    return write_smolvlm(out, text, vision, scale_factor)
 
 
 def place_in_hub_cache(src: str | Path, repo_id: str, cache_dir: str | Path) -> Path:
