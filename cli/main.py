@@ -39,6 +39,7 @@ app.command("eval")(guarded(eval_cmds.eval_cmd))
 app.command("report")(guarded(eval_cmds.report))
 app.command("train")(guarded(train_cmds.train))
 app.command("probe")(guarded(train_cmds.probe))
+app.command("curves")(guarded(train_cmds.curves))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -196,3 +196,22 @@ def probe(
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=1))
+
+
+def curves(
+    run: Path = typer.Argument(..., help="a `dynagrasp train` run directory (its metrics.jsonl)"),
+    out: Path = typer.Option(None, "--out", help="the PNG to write (default: <run>/curves.png)"),
+) -> None:
+    """Plot a DynaWM run's training curves: loss, open-loop validation per channel, closed-loop success."""
+    from dynagrasp_data.model.train.curves import plot_training_curves
+
+    out = out if out is not None else run / "curves.png"
+    check_out(out, "--out", is_dir=False)
+    if out.suffix.lower() != ".png":
+        raise bad_input(f"--out {out}: the curves are a .png")
+    try:
+        path = plot_training_curves(run, out)
+    except (FileNotFoundError, ValueError) as e:
+        raise bad_input(str(e)) from None
+    console.print(f"curves of {run}: {path}")
+

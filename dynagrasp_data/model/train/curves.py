@@ -1,27 +1,37 @@
-"""Training curves of one `dynagrasp train` run: open-loop validation per channel and closed-loop validation success
-against steps, DynaWM next to the raw base chunk, and (runs that log them) ``motion_mm``, how much the chunk depends
-on the motion in the history, and ``aux_r2``, the target head's held-out R^2 per field (``--aux-target``), as one PNG.
-
-    .venv/bin/python scripts/plot_run.py runs/reactive-coarse-residual docs/img/measured/curves.png
-"""
+"""Training curves of one ``dynagrasp train`` run, as one PNG (``dynagrasp curves``): the flow-matching loss, the
+open-loop validation per channel and the closed-loop validation success against steps, DynaWM next to the raw base
+chunk, and (runs that log them) ``motion_mm``, how much the chunk depends on the motion in the history, and
+``aux_r2``, the target head's held-out R^2 per field (``--aux-target``)."""
 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 
-def main(run: Path, out: Path) -> None:
+def plot_training_curves(run: Path, out: Path) -> Path:
+    """Write the curves of the run directory ``run`` (its ``metrics.jsonl``) as one PNG at ``out``; returns it.
+    FileNotFoundError where the run has no metrics, ValueError where they hold no training step."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    recs = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines() if ln]
-    train = [r for r in recs if r["event"] == "train"]
-    val = [r for r in recs if r["event"] == "val"]
-    loop = [r for r in recs if r["event"] == "closed_loop"]
+    run, out = Path(run), Path(out)
+    metrics = run / "metrics.jsonl"
+    if not metrics.is_file():
+        raise FileNotFoundError(f"{metrics} does not exist: pass a `dynagrasp train` run directory")
+    recs = []
+    for ln in metrics.read_text().splitlines():
+        try:
+            recs.append(json.loads(ln))
+        except json.JSONDecodeError:  # a line cut short by a kill
+            continue
+    train = [r for r in recs if r.get("event") == "train"]
+    if not train:
+        raise ValueError(f"{metrics} holds no training step yet")
+    val = [r for r in recs if r.get("event") == "val"]
+    loop = [r for r in recs if r.get("event") == "closed_loop"]
     motion = [r for r in val if r.get("motion_mm") is not None]
     aux = [r for r in val if r.get("aux_r2")]
     panels = 4 + bool(motion) + bool(aux)
@@ -53,7 +63,6 @@ def main(run: Path, out: Path) -> None:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
 
-
-if __name__ == "__main__":
-    main(Path(sys.argv[1]), Path(sys.argv[2]))
