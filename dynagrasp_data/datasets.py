@@ -58,16 +58,47 @@ class DatasetRef:
                 "episodes": len(self.episode_lengths), "frames": self.frames}
 
 
+#: the sidecar's fields that say how a dataset was written, not what it holds: the last write session's id and the
+#: content manifest of its files (whose boundaries depend on when each session was committed)
+_WRITE_FIELDS = ("session", "content")
+
+
 def dataset_fingerprint(root: Path) -> str:
-    """sha256 of a dataset's metadata files and the names and sizes of its data and video files."""
-    h = hashlib.sha256()
-    for f in sorted(p for p in Path(root).rglob("*") if p.is_file() and "dynagrasp_journal" not in p.parts):
-        rel = f.relative_to(root).as_posix()
-        h.update(rel.encode())
-        if rel.startswith("meta/") and f.suffix in (".json", ".parquet", ".jsonl"):
-            h.update(f.read_bytes())
-        else:
-            h.update(str(f.stat().st_size).encode())
+    """sha256 of what a dataset holds, not of how its files are laid out: ``meta/info.json``, the task table, the
+    sidecar's records (without :data:`_WRITE_FIELDS`) and every column of every frame row in ``index`` order. Two
+    collections of the same seeds give the same fingerprint however their write sessions split the files; any
+    changed, added or removed row changes it. The videos enter through their features in ``info.json``: they are
+    rendered from these rows, and their bytes are checked by the content manifest (``verify --full``) instead."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    h = hashlib.sha256(b"dynagrasp-dataset-content/2\0")
+
+    def canonical(obj: Any) -> None:
+        h.update(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode() + b"\0")
+
+    canonical(json.loads((root / "meta" / "info.json").read_text()))
+    tasks = root / "meta" / "tasks.parquet"
+    if tasks.is_file():
+        canonical(pq.read_table(tasks).to_pylist())
+    side = read_sidecar(root)
+    if side is not None:
+        canonical({k: v for k, v in side.items() if k not in _WRITE_FIELDS})
+    files = sorted((root / "data").rglob("*.parquet"))
+    if files:
+        rows = pa.concat_tables([pq.read_table(f) for f in files], promote_options="default")
+        rows = rows.sort_by("index") if "index" in rows.column_names else rows
+        for name in sorted(rows.column_names):
+            col = rows.column(name).combine_chunks()
+            while pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or \
+                    pa.types.is_large_list(col.type):
+                col = col.flatten()
+            h.update(f"{name}:{rows.column(name).type}:{len(col)}\0".encode())
+            if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+                canonical(col.to_pylist())
+            else:
+                h.update(col.to_numpy(zero_copy_only=False).tobytes())
     return h.hexdigest()
 
 

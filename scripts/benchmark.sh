@@ -22,7 +22,9 @@
 #   STOP_AFTER: "bases" stops once the base checkpoints are trained (a machine's share of the work)
 #   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS, MAX_STEPS (eval's episode cap): override the budgets (the suite's
 #   tiny run; empty: the recipe's)
-# `bash scripts/benchmark.sh products` lists the products of W (what to keep when the machine goes).
+# `bash scripts/benchmark.sh products` lists the products of W (what to keep when the machine goes): the finished
+# stages' checkpoints and results, and the resume points of a base or DynaWM run still training, which go on from
+# there on a machine that collects the same seeds again (a dataset's fingerprint is its content, not its files).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -39,6 +41,21 @@ REACTIVE=${REACTIVE:-"coarse fine"}
 FRAME_STEP=${FRAME_STEP:-3}
 WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
 NICE=${NICE:-10}
+products() (  # what each stage leaves that the next machine needs: copy them there and RESTORE from them
+  cd "$W" || exit 0
+  # finished stages: the start's and the bases' checkpoints, the DynaWM runs' checkpoints, the results (a row's
+  # episodes.jsonl included: an interrupted row goes on from its last episode)
+  ls -d {pretrain,checkpoints}/*/*/{pretrained_model,training_record.json} results/ 2>/dev/null || true
+  # a base still training: its setting and resume points (its label and frame stores are rebuilt from the data)
+  for b in checkpoints/*/*/; do
+    [ -f "$b"training_record.json ] || ls -d "$b"run/{setting.json,state,perception} 2>/dev/null || true
+  done
+  # a DynaWM run: finished, its checkpoints and `done`; still training, all of it (train --resume goes on from it)
+  for r in runs/*/; do
+    if [ -f "$r"done ]; then ls -d "$r"done "$r"checkpoints/step-*/; elif [ -f "$r"run.json ]; then ls -d "$r"; fi
+  done 2>/dev/null || true
+)
+if [ "${1:-}" = products ]; then products; exit 0; fi
 [ -x .venv/bin/dynagrasp ] || scripts/setup.sh
 dg() { nice -n "$NICE" ${LAUNCH:-} .venv/bin/dynagrasp "$@"; }
 stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
@@ -49,11 +66,6 @@ dynawm_budget=(); [ -n "${DYNAWM_STEPS:-}" ] && dynawm_budget+=(--steps "$DYNAWM
   --val-every "$DYNAWM_STEPS")
 
 
-products() {  # the small files each finished stage leaves: copy them to another machine and RESTORE from them there
-  (cd "$W" && ls -d {pretrain,checkpoints}/*/*/{pretrained_model,training_record.json} results/ 2>/dev/null || true
-   cd "$W" && for r in runs/*/; do [ -f "$r/done" ] && ls -d "$r"done "$r"checkpoints/step-*/; done 2>/dev/null || true)
-}
-if [ "${1:-}" = products ]; then products; exit 0; fi
 if [ -n "${RESTORE:-}" ]; then
   stage "restore the products in $RESTORE"
   mkdir -p "$W" && cp -rn "$RESTORE"/. "$W"/

@@ -100,3 +100,26 @@ def test_tasks_merge_into_one_dataset_for_lerobot_train(tiny_base_root, tmp_path
     item = merged[len(merged) - 1]
     assert item[OBS_IMAGES["front"]].shape == (5, 3, 256, 256) and item["action_is_pad"][1:].all()
     assert {merged[0]["task"], item["task"]} == {"pick up the moving red ball and lift it"}
+
+
+def test_fingerprint_is_the_content_not_the_file_layout(tiny_base_root, tmp_path):
+    """The same seeds collected in one write session (one file per kind) and committed episode by episode (a file
+    each) hold the same rows: one fingerprint, so a store or a run made from either resumes on the other. A changed
+    value in one row changes it."""
+    import pyarrow.parquet as pq
+
+    from dynagrasp_data.collect.runner import CollectConfig, collect
+    from dynagrasp_data.datasets import dataset_fingerprint
+
+    each = tiny_base_root / "base-1"  # commit_every_s=0: a session per episode
+    collect(CollectConfig(tasks=["base-1"], episodes=2, root=tmp_path, workers=1, commit_every_s=1e9))
+    once = tmp_path / "base-1"
+    files = lambda d: sorted(p.relative_to(d) for p in (d / "data").rglob("*.parquet"))  # noqa: E731
+    assert files(each) != files(once)  # two layouts
+    assert dataset_fingerprint(each) == dataset_fingerprint(once)
+
+    f = (once / "data").rglob("*.parquet").__next__()
+    rows = pq.read_table(f).to_pydict()
+    rows[OBS_STATE][5] = [x + 1e-3 for x in rows[OBS_STATE][5]]
+    pq.write_table(pq.read_table(f).from_pydict(rows, schema=pq.read_schema(f)), f)
+    assert dataset_fingerprint(each) != dataset_fingerprint(once)

@@ -68,3 +68,35 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
     assert "collect" not in out and not (fresh / "data").exists() and not (fresh / "caches").exists()
     same = (fresh / "report" / "report.md").read_text().replace(str(fresh), str(work))
     assert same == (work / "report" / "report.md").read_text()
+
+
+def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
+    """A machine that stops mid-way hands on, beside its finished stages, a base's setting and resume points (not
+    its label and frame stores, rebuilt from the data) and an unfinished DynaWM run whole (``train --resume``); a
+    finished run hands on its checkpoints and ``done`` only."""
+    w = tmp_path / "w"
+    files = ["pretrain/perceived/fine/training_record.json", "pretrain/perceived/fine/pretrained_model/model.safetensors",
+             "checkpoints/perceived/coarse/training_record.json",
+             "checkpoints/perceived/coarse/pretrained_model/model.safetensors",
+             "checkpoints/perceived/coarse/run/state/train_state.pt",  # finished: its run directory stays behind
+             "checkpoints/perceived/fine/run/setting.json", "checkpoints/perceived/fine/run/state/train_state.pt",
+             "checkpoints/perceived/fine/run/perception/train_state.pt",
+             "checkpoints/perceived/fine/run/targets/target-state.zarr/zarr.json",
+             "checkpoints/perceived/fine/run/frames/frames-96px.zarr/zarr.json",
+             "runs/dperceived-coarse/done", "runs/dperceived-coarse/run.json",
+             "runs/dperceived-coarse/checkpoints/step-001500/model.safetensors",
+             "runs/dperceived-fine/run.json", "runs/dperceived-fine/checkpoints/step-000500/training_state.pt",
+             "runs/dreactive-coarse/metrics.jsonl",  # killed before it wrote its run: nothing to resume
+             "results/val-perceived-coarse-K0/episodes.jsonl"]
+    for f in files:
+        (w / f).parent.mkdir(parents=True, exist_ok=True)
+        (w / f).write_text("x")
+    script = Path(__file__).resolve().parents[2] / "scripts" / "benchmark.sh"
+    listed = subprocess.run(["bash", str(script), "products"], env={"W": str(w), "PATH": "/usr/bin:/bin"},
+                            capture_output=True, text=True, check=True).stdout.split()
+    assert sorted(p.rstrip("/") for p in listed) == sorted([
+        "pretrain/perceived/fine/pretrained_model", "pretrain/perceived/fine/training_record.json",
+        "checkpoints/perceived/coarse/pretrained_model", "checkpoints/perceived/coarse/training_record.json",
+        "checkpoints/perceived/fine/run/setting.json", "checkpoints/perceived/fine/run/state",
+        "checkpoints/perceived/fine/run/perception", "runs/dperceived-coarse/done",
+        "runs/dperceived-coarse/checkpoints/step-001500", "runs/dperceived-fine", "results"])
