@@ -150,6 +150,7 @@ def cache_frames(
                                           "zstd: ~5x smaller, read through Zarr"),
 ) -> None:
     """Decode every frame's three views once, resized to the model's input size, into a Zarr frame cache."""
+    from dynagrasp_data.files import BusyError
     from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
     from dynagrasp_data.stores.frames import FramesConfig, run_cache_frames
 
@@ -162,7 +163,7 @@ def cache_frames(
     with RichBar(console, f"frames {size}px", "frames") as bar:
         try:
             result = run_cache_frames(cfg, on_event=bar)
-        except (StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError, ValueError) as e:
+        except (StoreMismatchError, StoreSchemaError, FileNotFoundError, FileExistsError, ValueError, BusyError) as e:
             raise bad_input(str(e)) from None
     if result.status == "up-to-date":
         console.print(f"{result.store} is up to date ({result.frames} frames); nothing to do")
@@ -181,6 +182,7 @@ def cache_targets(
 ) -> None:
     """Replay every episode (physics only) and store the target's x, y, vx, vy at each frame: privileged labels
     for ``train --aux-target``; never an input of a policy."""
+    from dynagrasp_data.files import BusyError
     from dynagrasp_data.stores.chunks import StoreMismatchError, StoreSchemaError
     from dynagrasp_data.stores.targets import ReplayMismatchError, TargetsConfig, run_cache_targets
 
@@ -192,7 +194,8 @@ def cache_targets(
     with RichBar(console, "target state", "frames") as bar:
         try:
             result = run_cache_targets(cfg, on_event=bar)
-        except (StoreMismatchError, StoreSchemaError, ReplayMismatchError, FileNotFoundError, ValueError) as e:
+        except (StoreMismatchError, StoreSchemaError, ReplayMismatchError, FileNotFoundError, ValueError,
+                BusyError) as e:
             raise bad_input(str(e)) from None
     if result.status == "up-to-date":
         console.print(f"{result.store} is up to date ({result.frames} frames); nothing to do")

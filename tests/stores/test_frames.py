@@ -145,3 +145,14 @@ def test_a_flipped_byte_in_a_frame_is_named_in_both_layouts_never_read_as_pixels
     out = np.zeros((1, 3, 2, 3, 16, 16), np.uint8)
     with pytest.raises(StoreSchemaError, match="frame 0 fails its CRC-32"):
         FrameStore.open(raw.store).read_windows("speed-1", np.array([[0, 1]]), out, np.array([0]))
+
+
+def test_a_second_cache_frames_on_a_store_being_written_is_refused(tiny_root, tmp_path):
+    from dynagrasp_data.files import writer_lock
+
+    store = tmp_path / "frames-16px.zarr"
+    with writer_lock(tmp_path / ".frames-16px.zarr.lock", "held"):
+        r = CliRunner().invoke(app, ["cache-frames", "--size", "16", "--root", str(tiny_root), "--task", "base-2",
+                                     "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "another dynagrasp cache-frames is writing to" in r.output, r.output
+    assert not store.exists()

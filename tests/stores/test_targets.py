@@ -134,3 +134,13 @@ def test_a_damaged_label_file_is_relabelled_by_the_same_command(tiny_root, tmp_p
     np.testing.assert_array_equal(TargetStore.open(r.store).read("speed-1"), TargetStore.open(
         run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "clean")).store).read("speed-1"))
     assert run_cache_targets(TargetsConfig(root=tiny_root, tasks=TASKS, out=tmp_path / "t")).status == "up-to-date"
+
+
+def test_a_second_cache_targets_on_a_store_being_written_is_refused(tiny_root, tmp_path):
+    from dynagrasp_data.files import writer_lock
+
+    with writer_lock(tmp_path / ".target-state.zarr.lock", "held"):
+        r = CliRunner().invoke(app, ["cache-targets", "--root", str(tiny_root), "--task", "base-2",
+                                     "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "another dynagrasp cache-targets is writing to" in r.output, r.output
+    assert not (tmp_path / "target-state.zarr").exists()
