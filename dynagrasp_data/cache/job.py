@@ -32,6 +32,7 @@ from dynagrasp_data.stores.chunks import (
     ChunkStore,
     StoreMismatchError,
     provenance_diff,
+    store_lock,
 )
 
 
@@ -105,12 +106,7 @@ def run_cache(cfg: CacheConfig, on_event: OnEvent | None = None) -> CacheResult:
 
     An existing store is checked first (:func:`dynagrasp_data.verify.check_chunk_store`): damaged shards (missing,
     unreadable, NaN) are marked unwritten and written again, so "up to date" means intact."""
-    from dynagrasp_data.files import writer_lock
-
-    rank = _dist()[0]
-    store = Path(cfg.store_path).resolve()
-    lock = store.parent / f".{store.name}.rank-{rank}.lock"  # ranks write disjoint shards; one process a rank
-    with writer_lock(lock, f"another dynagrasp cache-chunks is writing to {cfg.store_path}; wait for it or stop it"):
+    with store_lock(cfg.store_path, "cache-chunks", rank=_dist()[0]):  # ranks write disjoint shards
         return _run_cache(cfg, on_event)
 
 

@@ -43,6 +43,7 @@ import zarr
 from dynagrasp_data import __version__
 from dynagrasp_data.datasets import DatasetRef
 from dynagrasp_data.features import ACTION_DIM, ACTION_NAMES, HORIZON
+from dynagrasp_data.files import writer_lock
 from dynagrasp_data.settings import setting_diff
 
 SCHEMA_VERSION = 2
@@ -117,6 +118,16 @@ def dataset_problems(provenance: dict[str, Any], refs: list[DatasetRef], what: s
     chosen = [r for r in refs if r.name in have]
     return problems + provenance_diff({"datasets": [have[r.name] for r in chosen]},
                                       {"datasets": [r.to_json() for r in chosen]})
+
+
+def store_lock(store: str | Path, command: str, rank: int | None = None):
+    """The writer lock of the store at ``store`` (one per rank where ranks write disjoint parts), held by the job
+    ``command`` while it fills the store: a second writer is refused at once with one line naming both
+    (:class:`~dynagrasp_data.files.BusyError`)."""
+    path = Path(store).resolve()
+    suffix = "" if rank is None else f".rank-{rank}"
+    return writer_lock(path.parent / f".{path.name}{suffix}.lock",
+                       f"another dynagrasp {command} is writing to {store}; wait for it or stop it")
 
 
 def open_group(path: Path, mode: str, missing: str) -> zarr.Group:

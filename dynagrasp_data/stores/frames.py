@@ -61,7 +61,6 @@ import zarr
 from dynagrasp_data import __version__
 from dynagrasp_data.datasets import repo_id
 from dynagrasp_data.features import CAMERAS, FPS, OBS_IMAGES
-from dynagrasp_data.files import writer_lock
 from dynagrasp_data.images import RESIZE, RESIZE_ALIASES, resize_uint8
 from dynagrasp_data.paths import CACHE_DIR, DATA_ROOT, frames_store_name, store_at
 from dynagrasp_data.progress import OnEvent, Reporter
@@ -75,6 +74,7 @@ from dynagrasp_data.stores.chunks import (
     open_group,
     provenance_diff,
     rebuild_command,
+    store_lock,
 )
 
 FORMAT = "dynagrasp-frames/2"
@@ -507,9 +507,7 @@ def run_cache_frames(cfg: FramesConfig, on_event: OnEvent | None = None) -> Fram
     """Fill (or bring up to date) the frame cache of ``cfg``; ``on_event`` gets the job's progress
     (:mod:`dynagrasp_data.progress`; units are frames). A second writer of the same store is
     refused at once (:class:`~dynagrasp_data.files.BusyError`)."""
-    path = Path(cfg.store_path).resolve()
-    with writer_lock(path.parent / f".{path.name}.lock",
-                     f"another dynagrasp cache-frames is writing to {cfg.store_path}; wait for it or stop it"):
+    with store_lock(cfg.store_path, "cache-frames"):
         return _run_cache_frames(cfg, on_event)
 
 

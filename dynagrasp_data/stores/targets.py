@@ -46,7 +46,6 @@ import numpy as np
 import zarr
 
 from dynagrasp_data import __version__
-from dynagrasp_data.files import writer_lock
 from dynagrasp_data.paths import CACHE_DIR, DATA_ROOT, TARGETS_STORE, store_at
 from dynagrasp_data.progress import OnEvent, Reporter
 from dynagrasp_data.stores.chunks import (
@@ -59,6 +58,7 @@ from dynagrasp_data.stores.chunks import (
     open_group,
     provenance_diff,
     rebuild_command,
+    store_lock,
 )
 
 FORMAT = "dynagrasp-target-state/2"
@@ -325,9 +325,7 @@ def run_cache_targets(cfg: TargetsConfig, on_event: OnEvent | None = None) -> Ta
     """Fill (or bring up to date) the target-state store of ``cfg``; ``on_event`` gets the job's progress
     (:mod:`dynagrasp_data.progress`; units are frames). A second writer of the same store is
     refused at once (:class:`~dynagrasp_data.files.BusyError`)."""
-    path = Path(cfg.store_path).resolve()
-    with writer_lock(path.parent / f".{path.name}.lock",
-                     f"another dynagrasp cache-targets is writing to {cfg.store_path}; wait for it or stop it"):
+    with store_lock(cfg.store_path, "cache-targets"):
         return _run_cache_targets(cfg, on_event)
 
 
