@@ -23,8 +23,9 @@
 #   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS, MAX_STEPS (eval's episode cap): override the budgets (the suite's
 #   tiny run; empty: the recipe's)
 # `bash scripts/benchmark.sh products` lists the products of W (what to keep when the machine goes): the finished
-# stages' checkpoints and results, and the resume points of a base or DynaWM run still training, which go on from
-# there on a machine that collects the same seeds again (a dataset's fingerprint is its content, not its files).
+# stages' checkpoints and results, the chunk stores of the DynaWMs still to train, and the resume points of a base or
+# DynaWM run still training, which go on from there on a machine that collects the same seeds again (a dataset's
+# fingerprint is its content, not its files).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -49,6 +50,11 @@ products() (  # what each stage leaves that the next machine needs: copy them th
   # a base still training: its setting and resume points (its label and frame stores are rebuilt from the data)
   for b in checkpoints/*/*/; do
     [ -f "$b"training_record.json ] || ls -d "$b"run/{setting.json,state,perception} 2>/dev/null || true
+  done
+  # a DynaWM still to train: its base's chunk store (cache-chunks checks it and goes on; the frame cache is rebuilt)
+  for c in caches/*.zarr; do
+    n=${c#caches/}; n=${n%.zarr}
+    [[ "$n" == frames-* || -f "runs/d$n/done" || ! -d "$c" ]] || echo "$c"
   done
   # a DynaWM run: finished, its checkpoints and `done`; still training, all of it (train --resume goes on from it)
   for r in runs/*/; do

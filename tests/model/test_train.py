@@ -1,6 +1,7 @@
 """``dynagrasp train`` on tiny data: overfitting, seeded repeats, checkpoints, resume, refusals, CLI, two processes."""
 
 import contextlib
+import copy
 import json
 import math
 import os
@@ -504,3 +505,23 @@ def test_a_training_step_makes_every_tensor_on_the_models_device(tiny, tmp_path,
     job.model.dit.forward = lambda *a, **k: real(*a, **k) + torch.zeros(1)  # a tensor made on the default device
     with _stray_tensors_on_meta(), pytest.raises((RuntimeError, NotImplementedError), match="device|meta"):
         job.update(batch)
+
+
+def test_a_resume_takes_the_same_base_from_another_path_and_refuses_another_checkpoint(tiny, tmp_path):
+    """A run carried to another machine finds its base checkpoint elsewhere: the same checkpoint (its hash) goes on,
+    another one is refused."""
+    kw = dict(steps=4, val_every=4)
+    run_train(config(tiny, tmp_path / "r", stop_after=2, **kw))
+    run_file = tmp_path / "r" / "run.json"
+    saved = json.loads(run_file.read_text())
+
+    def with_policy(**change):
+        rec = copy.deepcopy(saved)
+        rec["data"]["store_provenance"]["policy"] = {**(rec["data"]["store_provenance"].get("policy") or {}), **change}
+        run_file.write_text(json.dumps(rec))
+
+    with_policy(path="/elsewhere/checkpoints/reactive/coarse")
+    assert TrainJob(config(tiny, tmp_path / "r", resume=True, **kw)).step == 2
+    with_policy(hash="0" * 64)
+    with pytest.raises(ValueError, match="base policy changed"):
+        TrainJob(config(tiny, tmp_path / "r", resume=True, **kw))

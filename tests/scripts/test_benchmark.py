@@ -72,8 +72,9 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
 
 def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
     """A machine that stops mid-way hands on, beside its finished stages, a base's setting and resume points (not
-    its label and frame stores, rebuilt from the data) and an unfinished DynaWM run whole (``train --resume``); a
-    finished run hands on its checkpoints and ``done`` only."""
+    its label and frame stores, rebuilt from the data), the chunk store of a DynaWM still to train (not the frame
+    cache) and an unfinished DynaWM run whole (``train --resume``); a finished run hands on its checkpoints and
+    ``done`` only."""
     w = tmp_path / "w"
     files = ["pretrain/perceived/fine/training_record.json", "pretrain/perceived/fine/pretrained_model/model.safetensors",
              "checkpoints/perceived/coarse/training_record.json",
@@ -87,7 +88,9 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
              "runs/dperceived-coarse/checkpoints/step-001500/model.safetensors",
              "runs/dperceived-fine/run.json", "runs/dperceived-fine/checkpoints/step-000500/training_state.pt",
              "runs/dreactive-coarse/metrics.jsonl",  # killed before it wrote its run: nothing to resume
-             "results/val-perceived-coarse-K0/episodes.jsonl"]
+             "results/val-perceived-coarse-K0/episodes.jsonl",
+             "caches/frames-128px.zarr/zarr.json", "caches/perceived-coarse.zarr/zarr.json",
+             "caches/perceived-fine.zarr/zarr.json"]
     for f in files:
         (w / f).parent.mkdir(parents=True, exist_ok=True)
         (w / f).write_text("x")
@@ -98,5 +101,5 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
         "pretrain/perceived/fine/pretrained_model", "pretrain/perceived/fine/training_record.json",
         "checkpoints/perceived/coarse/pretrained_model", "checkpoints/perceived/coarse/training_record.json",
         "checkpoints/perceived/fine/run/setting.json", "checkpoints/perceived/fine/run/state",
-        "checkpoints/perceived/fine/run/perception", "runs/dperceived-coarse/done",
+        "checkpoints/perceived/fine/run/perception", "caches/perceived-fine.zarr", "runs/dperceived-coarse/done",
         "runs/dperceived-coarse/checkpoints/step-001500", "runs/dperceived-fine", "results"])

@@ -219,12 +219,16 @@ class TrainJob:
         if saved.get("world_size") != self.world:
             diffs.append(f"processes: run has {saved.get('world_size')}, now {self.world} (the data order depends on it)")
 
-        def same(d: dict) -> list:  # the datasets by content, wherever they now live
+        def same(d: dict) -> list:  # the datasets by content and the base by checkpoint, wherever they now live
             return [{k: v for k, v in x.items() if k != "root"} for x in d["datasets"]] + [d["split"]]
 
-        if same(saved["data"]) != same(json.loads(json.dumps(self.data_record))):
+        def base(d: dict) -> dict:
+            return {k: v for k, v in (d["store_provenance"].get("policy") or {}).items() if k != "path"}
+
+        now = json.loads(json.dumps(self.data_record))
+        if same(saved["data"]) != same(now):
             diffs.append("data: the datasets (fingerprints, episodes) or the split changed since the run started")
-        if saved["data"]["store_provenance"].get("policy") != self.data_record["store_provenance"].get("policy"):
+        if base(saved["data"]) != base(now):
             diffs.append("the chunk store's base policy changed since the run started")
         if diffs:
             raise ValueError(f"--resume: {self.run_dir} was started with another recipe or data:\n  " + "\n  ".join(diffs))
