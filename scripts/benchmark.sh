@@ -47,9 +47,13 @@ products() (  # what each stage leaves that the next machine needs: copy them th
   # finished stages: the start's and the bases' checkpoints, the DynaWM runs' checkpoints, the results (a row's
   # episodes.jsonl included: an interrupted row goes on from its last episode)
   ls -d {pretrain,checkpoints}/*/*/{pretrained_model,training_record.json} results/ 2>/dev/null || true
-  # a base still training: its setting and resume points (its label and frame stores are rebuilt from the data)
+  # a base still training: its setting and resume points (its label and frame stores are rebuilt from the data); a
+  # finished state policy by its checkpoint and record alone (its resume point holds 4x the weights)
   for b in checkpoints/*/*/; do
-    [ -f "$b"training_record.json ] || ls -d "$b"run/{setting.json,state,perception} 2>/dev/null || true
+    [ -f "$b"training_record.json ] && continue
+    ls -d "$b"run/{setting.json,perception} 2>/dev/null || true
+    if [ -f "$b"run/state/record.json ]; then ls -d "$b"run/state/{record.json,pretrained_model} 2>/dev/null || true
+    else ls -d "$b"run/state 2>/dev/null || true; fi
   done
   # a DynaWM still to train: its base's chunk store (cache-chunks checks it and goes on; the frame cache is rebuilt)
   for c in caches/*.zarr; do

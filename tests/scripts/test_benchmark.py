@@ -72,9 +72,9 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
 
 def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
     """A machine that stops mid-way hands on, beside its finished stages, a base's setting and resume points (not
-    its label and frame stores, rebuilt from the data), the chunk store of a DynaWM still to train (not the frame
-    cache) and an unfinished DynaWM run whole (``train --resume``); a finished run hands on its checkpoints and
-    ``done`` only."""
+    its label and frame stores, rebuilt from the data; a finished state policy by its checkpoint and record), the
+    chunk store of a DynaWM still to train (not the frame cache) and an unfinished DynaWM run whole
+    (``train --resume``); a finished run hands on its checkpoints and ``done`` only."""
     w = tmp_path / "w"
     files = ["pretrain/perceived/fine/training_record.json", "pretrain/perceived/fine/pretrained_model/model.safetensors",
              "checkpoints/perceived/coarse/training_record.json",
@@ -82,6 +82,9 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
              "checkpoints/perceived/coarse/run/state/train_state.pt",  # finished: its run directory stays behind
              "checkpoints/perceived/fine/run/setting.json", "checkpoints/perceived/fine/run/state/train_state.pt",
              "checkpoints/perceived/fine/run/perception/train_state.pt",
+             "checkpoints/perceived/mid/run/setting.json", "checkpoints/perceived/mid/run/state/train_state.pt",
+             "checkpoints/perceived/mid/run/state/record.json",
+             "checkpoints/perceived/mid/run/state/pretrained_model/model.safetensors",
              "checkpoints/perceived/fine/run/targets/target-state.zarr/zarr.json",
              "checkpoints/perceived/fine/run/frames/frames-96px.zarr/zarr.json",
              "runs/dperceived-coarse/done", "runs/dperceived-coarse/run.json",
@@ -101,5 +104,7 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
         "pretrain/perceived/fine/pretrained_model", "pretrain/perceived/fine/training_record.json",
         "checkpoints/perceived/coarse/pretrained_model", "checkpoints/perceived/coarse/training_record.json",
         "checkpoints/perceived/fine/run/setting.json", "checkpoints/perceived/fine/run/state",
-        "checkpoints/perceived/fine/run/perception", "caches/perceived-fine.zarr", "runs/dperceived-coarse/done",
+        "checkpoints/perceived/fine/run/perception", "checkpoints/perceived/mid/run/setting.json",
+        "checkpoints/perceived/mid/run/state/record.json", "checkpoints/perceived/mid/run/state/pretrained_model",
+        "caches/perceived-fine.zarr", "runs/dperceived-coarse/done",
         "runs/dperceived-coarse/checkpoints/step-001500", "runs/dperceived-fine", "results"])
