@@ -7,7 +7,7 @@
 #   cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th frame) -> its DynaWM (train, the cpu
 #   recipe) -> validation seeds (both arms, K = 0: the numbers choices are made on) -> the test split once: both arms at
 #   K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task) -> the privileged `reactive` control rows, coarse and
-#   fine, at K = 0 -> one report over every row.
+#   fine, at K = 0 -> the scripted expert on the test split (the ceiling) -> one report over every row.
 # Every stage resumes (collect, finetune-base, cache-*, train --resume, eval from its episodes.jsonl); a finished
 # stage costs seconds, so the same command continues an interrupted run. A stage's products are small (the start and
 # base checkpoints, each DynaWM run's checkpoints and `done`, the results directories: `products` below), and the data
@@ -186,6 +186,10 @@ for CK in $REACTIVE; do
   d=$(dynawm reactive "$CK")
   evals reactive "$CK" "$d"
 done
+stage "the scripted expert on the test split: the ceiling beside Tables 1 and 2"
+ex=(eval --vla expert --task "$TASKS" --workers "$WORKERS" --split test --episodes "$EPISODES" --out "$res/test-expert")
+[ -n "${MAX_STEPS:-}" ] && ex+=(--max-steps "$MAX_STEPS")
+dg "${ex[@]}"
 stage "report"
 dg report --results "$res" --out "$W/report"
 stage "done: $W/report/report.md"

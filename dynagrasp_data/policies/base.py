@@ -109,6 +109,9 @@ class PolicySpec:
     #: reads the simulator's state (not a deployable policy): its rows are controls, labelled so, never averaged with
     #: the learned bases'
     privileged: bool = False
+    #: the benchmark's ceiling (the scripted expert that collected the demonstrations): the report sets its rates
+    #: beside Tables 1 and 2 instead of pairing it with a DynaWM
+    ceiling: bool = False
     note: str = ""
 
     def setting(self, ckpt: str) -> Any:

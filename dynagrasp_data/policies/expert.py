@@ -115,4 +115,5 @@ class ExpertPolicy:
 
 
 POLICIES.add("expert", PolicySpec("expert", "the scripted expert's next H actions (sanity check, evaluation only)",
-                                  ExpertPolicy.from_ref, cacheable=False, privileged=True))
+                                  ExpertPolicy.from_ref, cacheable=False, privileged=True,
+                                  ceiling=True))

@@ -404,3 +404,51 @@ def test_arms_in_two_directories_on_disjoint_seeds_are_two_runs():
     write(d / "n", [rec("base-1", "base", 1_000_010 + i, True, arm="dynawm", variant="full") for i in range(3)])
     with pytest.raises(ResultsError, match="come from two runs"):
         build_one_run_report([d], plots=False)
+
+
+def test_won_lost_pairs_episodes_by_seed_with_their_sign_test(tmp_path):
+    # base-1: the base succeeds on its first seed, DynaWM on the first two: won 1, lost 0; objects-1: both arms
+    # succeed on the same first seed only, no discordant pair
+    rep = build_one_run_report([pair_results(tmp_path)], plots=False)
+    row = rep.data["table1"][0]
+    assert (row["won"], row["lost"], row["sign_p"]) == (1, 0, 1.0)
+    line = next(x for x in rep.markdown.splitlines() if x.startswith("| Coarse-tuned"))
+    assert "| 1/0 (p = 1) |" in line
+    # 10 won, 0 lost: p = 2 / 2**10; a loss on another seed of the same task counts
+    d = tmp_path / "ten"
+    base = [rec("base-1", "base", s, s >= 10) for s in range(11)]
+    new = [rec("base-1", "base", s, s < 10, arm="dynawm", variant="full") for s in range(11)]
+    row = build_one_run_report([write(d, base + new)], plots=False).data["table1"][0]
+    assert (row["won"], row["lost"]) == (10, 1) and row["sign_p"] == pytest.approx(2 * 12 / 2**11)
+
+
+def test_an_episode_only_one_arm_ran_is_no_pair():
+    from dynagrasp_data.eval.report import sign_test, won_lost
+
+    base = [rec("base-1", "base", 1, False), rec("base-1", "base", 2, True)]
+    new = [rec("base-1", "base", 1, True, arm="dynawm"), rec("base-1", "base", 3, False, arm="dynawm")]
+    assert won_lost(base, new, ["base-1"]) == (1, 0)
+    assert won_lost(base, new, ["objects-1"]) == (0, 0) and sign_test(0, 0) == 1.0
+    assert sign_test(44, 1) == pytest.approx(2.6148e-12, rel=1e-4) and sign_test(62, 49) == pytest.approx(0.2546, abs=1e-4)
+
+
+def test_the_scripted_expert_is_the_ceiling_beside_tables_1_and_2(tmp_path):
+    pair_results(tmp_path, "act", "coarse")
+    write(tmp_path / "expert", episodes("base-1", "base", 3, 3, vla="expert") +
+          episodes("objects-1", "objects", 1, 2, vla="expert"))
+    rep = build_report([tmp_path], plots=False)
+    assert [r["vla"] for r in rep.data["table1"]] == ["act"]  # the expert is no row: it has no DynaWM arm
+    (ceiling,) = rep.data["ceiling"]["dev"]
+    assert ceiling["vla"] == "expert" and ceiling["success_rate"] == pytest.approx(75.0) and ceiling["tasks"] == 2
+    assert ceiling["families"] == {"base": 100.0, "objects": 50.0}
+    fam = rep.data["table2"]["dev"]
+    assert fam["base"]["expert"] == {"ceiling_sr": 100.0} and fam["objects"]["expert"] == {"ceiling_sr": 50.0}
+    lines = rep.markdown.splitlines()
+    header = next(x for x in lines if x.startswith("| Family"))
+    assert header.endswith("| Expert (ceiling) |")
+    assert next(x for x in lines if x.startswith("| Objects")).endswith("| 50.00 |")
+    assert any(x.startswith("**Ceiling:** expert") and "75.00 % over 2 tasks" in x for x in lines)
+    # a ceiling run on another split is not this split's ceiling
+    write(tmp_path / "expert", [rec("base-1", "base", 2_000_000 + i, True, vla="expert") for i in range(3)])
+    rep = build_report([tmp_path], plots=False)
+    assert rep.data["ceiling"]["dev"] == [] and "Expert (ceiling)" not in rep.markdown.split("## Ablations")[0]

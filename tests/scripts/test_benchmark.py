@@ -30,19 +30,20 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
     rows = {p.name for p in res.iterdir() if p.is_dir()}
     assert rows == {f"{s}-perceived-{ck}-K{k}" for ck in ("coarse", "fine") for s, k in (("val", 0), ("test", 0),
                                                                                              ("test", 3))
-                    if not (s == "val" and k == 3)} | {"val-reactive-coarse-K0", "test-reactive-coarse-K0"}
-    for row in rows:  # both arms on the row's split, one episode per task
+                    if not (s == "val" and k == 3)} | {"val-reactive-coarse-K0", "test-reactive-coarse-K0", "test-expert"}
+    for row in rows:  # both arms on the row's split, one episode per task (the expert, the ceiling, has no DynaWM)
         setting = json.loads((res / row / "config.json").read_text())["setting"]
         summary = json.loads((res / row / "summary.json").read_text())
-        assert setting["split"] == row.split("-")[0] and set(summary["arms"]) == {"base", "dynawm"}, row
+        arms = {"base"} if row == "test-expert" else {"base", "dynawm"}
+        assert setting["split"] == row.split("-")[0] and set(summary["arms"]) == arms, row
     ledger = [json.loads(line) for line in (res / "test-ledger.jsonl").read_text().splitlines()]
-    assert len(ledger) == 5 and not any(e.get("retest") for e in ledger)  # the test split once per final setting
+    assert len(ledger) == 6 and not any(e.get("retest") for e in ledger)  # the test split once per final setting
     coarse, fine = (json.loads((res / f"test-perceived-{ck}-K0" / "config.json").read_text())["setting"]
                     for ck in ("coarse", "fine"))
     assert coarse["policy_hash"] != fine["policy_hash"]  # two checkpoints, each with its own DynaWM
     assert coarse["dynawm"]["trained_on"]["hash"] == coarse["policy_hash"] != fine["dynawm"]["trained_on"]["hash"]
     report = (work / "report" / "report.md").read_text()
-    assert "Table 1, test split" in report and "Table 1, val split" in report
+    assert "Table 1, test split" in report and "Table 1, val split" in report and "**Ceiling:** expert" in report
     before = (work / "report" / "report.json").read_bytes()
     weights = sorted(work.glob("runs/*/checkpoints/step-*/model.safetensors"))
     stamps = [p.stat().st_mtime_ns for p in weights]
@@ -50,7 +51,7 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
     again = _run(work)
     assert (work / "report" / "report.json").read_bytes() == before
     assert [p.stat().st_mtime_ns for p in weights] == stamps and len(weights) == 3  # nothing retrained
-    assert (res / "test-ledger.jsonl").read_text().count("\n") == 5  # no test run again
+    assert (res / "test-ledger.jsonl").read_text().count("\n") == 6  # no test run again
     assert "collect" not in again and "cache-frames" not in again  # no finished stage needs the data
 
     # another machine: only the products travel (checkpoints, finished DynaWM runs, results), nothing is rebuilt

@@ -8,7 +8,9 @@ paper computes them is reproduced literally:
   rate); a family's rate is the macro average over the family's tasks;
 * Gain = rate(+DynaWM) - rate(base) from the unrounded rates, *then* rounded, so it may differ in the last digit
   from the difference of the two rounded numbers printed beside it;
-* Up/Tie/Down counts the tasks whose unrounded rate went up, stayed exactly equal, or went down.
+* Up/Tie/Down counts the tasks whose unrounded rate went up, stayed exactly equal, or went down;
+* Won/Lost counts the episodes, paired by (task, seed), that only the DynaWM arm / only the base arm succeeds on,
+  with the two-sided exact sign test on them (its p).
 
 A *system* is what one arm of an evaluation ran: the split (``val``, ``dev`` or ``test``, from its seeds), base
 policy, checkpoint kind and hash, latency K, executed actions M, step-limit override, and for the DynaWM arm the DynaWM
@@ -18,13 +20,15 @@ where both arms come from one run (one results directory, ``eval --also-base``):
 machine and code, so pairing them is refused unless ``allow_cross_run`` asks for it, and then the row says so. Splits
 are never pooled: every table is of one split and names it. Tables, per split:
 
-* Table 1 (main results): per checkpoint kind and base policy, base SR, +DynaWM SR, gain, Up/Tie/Down, for the
+* Table 1 (main results): per checkpoint kind and base policy, base SR, +DynaWM SR, gain, Up/Tie/Down, Won/Lost, for the
   ``full`` DynaWM variant (every DynaWM variant if no ``full`` one was evaluated), with the equal-weight mean over
   the base policies of each checkpoint kind and loop condition (K, M, step limit: a K = 0 and a K = 3 row are never
   averaged; a base arm paired with two DynaWM checkpoints counts once, their rates averaged);
 * Table 2 (families): per family, averaged within the family and then over the learned base policies of Table 1
   (a privileged base, ``reactive``, is a labelled control row, averaged only where it is alone), fine vs
-  coarse side by side where both exist, one column group per condition where a kind was run under several;
+  coarse side by side where both exist, one column group per condition where a kind was run under several, and
+  the ceiling (``--vla expert`` run on the same split: the scripted expert that collected the demonstrations) as
+  the last column, stated under Table 1 too;
 * ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
 * per task, and success against the first target's drawn speed (binned).
 Plots (matplotlib): per-family bars base vs +DynaWM per setting, success rate against target speed.
@@ -49,9 +53,11 @@ from dynagrasp_data.eval.report.stats import (  # noqa: F401
     fmt,
     macro,
     pct,
+    sign_test,
     summarize,
     task_stats,
     up_tie_down,
+    won_lost,
 )
 from dynagrasp_data.eval.report.systems import (  # noqa: F401
     GRIPPER_NAMES,
@@ -84,7 +90,9 @@ from dynagrasp_data.eval.report.tables import (  # noqa: F401
     _system_name,
     _variant_label,
     averaged,
+    ceiling_line,
     gripper_notes,
+    is_ceiling,
     privileged,
     speed_bins,
     speed_curve,
@@ -123,7 +131,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
           "Success rates in %, the macro average over tasks; gains from unrounded rates; Up/Tie/Down over tasks. "
           "Splits: " + ", ".join(f"{s} ({SPLIT_NAMES.get(s, s)})" for s in splits) + ".", ""]
     data: dict = {"splits": splits, "systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [],
-                  "speed": {}, "test_runs": []}
+                  "speed": {}, "test_runs": [], "ceiling": {}}
     for s in systems:
         data["systems"].append({**_key_json(s.setting), "arm": s.arm, "variant": s.variant, "dynawm_hash": s.dynawm_hash,
                                 "dynawm_name": s.dynawm_name, "gripper": s.gripper,
@@ -148,12 +156,14 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
         name = f"{split} split ({SPLIT_NAMES.get(split, split)} seeds)"
         mine = [p for p in pairs if p.base.setting.split == split]
         if mine:
+            ceilings = [s for s in systems if is_ceiling(s) and s.setting.split == split]
             t1, rows1 = table_main(mine, labels)
-            t2, data["table2"][split] = table_families(mine)
+            t2, data["table2"][split] = table_families(mine, ceilings)
+            ceiling_md, data["ceiling"][split] = ceiling_line(ceilings, labels)
             for r in rows1:
                 r.setdefault("split", split)
             data["table1"] += rows1
-            md += [f"## Table 1, {name}: success rate, base policy vs + DynaWM", "", t1, "",
+            md += [f"## Table 1, {name}: success rate, base policy vs + DynaWM", "", t1, "", *ceiling_md,
                    f"## Table 2, {name}: success rate per family (averaged within the family, then over base "
                    "policies)", "", t2, ""]
             if not all(p.same_seeds for p in mine):

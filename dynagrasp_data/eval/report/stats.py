@@ -1,10 +1,12 @@
-"""The report's arithmetic: success per task, macro averages over tasks, Up/Tie/Down, exact fractions."""
+"""The report's arithmetic: success per task, macro averages over tasks, Up/Tie/Down, paired wins and losses with
+their sign test, exact fractions."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
 from fractions import Fraction
+from math import comb
 
 from dynagrasp_data.sim.tasks.spec import FAMILIES
 
@@ -60,6 +62,25 @@ def up_tie_down(base: dict[str, TaskStat], new: dict[str, TaskStat], tasks: Iter
         a, b = base[t].rate, new[t].rate
         up, tie, down = up + (b > a), tie + (b == a), down + (b < a)
     return up, tie, down
+
+
+def won_lost(base: Iterable[dict], new: Iterable[dict], tasks: Iterable[str]) -> tuple[int, int]:
+    """Episodes paired by (task, seed) over ``tasks`` that only the ``new`` arm succeeds on (won) and that only the
+    ``base`` arm succeeds on (lost); an episode one arm did not run is no pair."""
+    tasks = set(tasks)
+    b = {(r["task"], r["seed"]): bool(r["success"]) for r in base if r["task"] in tasks}
+    n = {(r["task"], r["seed"]): bool(r["success"]) for r in new if r["task"] in tasks}
+    common = b.keys() & n.keys()
+    return sum(n[k] and not b[k] for k in common), sum(b[k] and not n[k] for k in common)
+
+
+def sign_test(won: int, lost: int) -> float:
+    """Two-sided exact sign test of ``won`` against ``lost`` (ties dropped): the probability, were either arm as likely
+    to win a discordant pair, of a split at least as uneven; 1.0 with no discordant pair."""
+    n = won + lost
+    k = min(won, lost)
+    tail = Fraction(sum(comb(n, i) for i in range(k + 1)), 2**n)
+    return float(min(Fraction(1), 2 * tail))
 
 
 def pct(x: Fraction | None) -> float | None:

@@ -9,7 +9,17 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
-from dynagrasp_data.eval.report.stats import CKPT_LABEL, RESULTS_FILE, ResultsError, TaskStat, macro, task_stats, up_tie_down
+from dynagrasp_data.eval.report.stats import (
+    CKPT_LABEL,
+    RESULTS_FILE,
+    ResultsError,
+    TaskStat,
+    macro,
+    sign_test,
+    task_stats,
+    up_tie_down,
+    won_lost,
+)
 from dynagrasp_data.policies import POLICIES
 from dynagrasp_data.seeds import split_of
 
@@ -189,6 +199,9 @@ class Pair:
         self.b_rate, self.n_rate = macro(b, self.tasks), macro(n, self.tasks)
         self.gain = None if self.b_rate is None else self.n_rate - self.b_rate
         self.utd = up_tie_down(b, n, self.tasks)
+        #: episodes paired by (task, seed) that only DynaWM's arm / only the base arm succeeds on, and their sign test
+        self.won, self.lost = won_lost(self.base.records, self.new.records, self.tasks)
+        self.sign_p = sign_test(self.won, self.lost)
         bs = {(r["task"], r["seed"]): r["source"] for r in self.base.records if r["task"] in self.tasks}
         ns = {(r["task"], r["seed"]): r["source"] for r in self.new.records if r["task"] in self.tasks}
         self.same_seeds = set(bs) == set(ns)

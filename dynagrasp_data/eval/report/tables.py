@@ -101,7 +101,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
     show_variant = (len({p.new.variant for p in pairs}) > 1 or any(p.new.variant not in MAIN_VARIANTS for p in pairs)
                     or any(_variant_label(p, pairs) != (p.new.variant or "-") for p in pairs))
     header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Base SR (%)", "+ DynaWM (%)",
-              "Gain (%)", "Up/Tie/Down", "Tasks", "Episodes/task"]
+              "Gain (%)", "Up/Tie/Down", "Won/Lost (p)", "Tasks", "Episodes/task"]
     rows, data = [], []
     for kind in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]:
         group = [p for p in pairs if p.base.setting.ckpt == kind]
@@ -113,14 +113,16 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                 + (" (privileged control)" if privileged(p.base.setting) else "")
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
                          *([_variant_label(p, pairs)] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
-                         fmt(p.gain, sign=True), f"{u}/{t}/{d}", str(len(p.tasks)),
+                         fmt(p.gain, sign=True), f"{u}/{t}/{d}", f"{p.won}/{p.lost} ({p_value(p.sign_p)})",
+                         str(len(p.tasks)),
                          episodes + ("" if p.same_seeds else " (seeds differ)")
                          + ("" if p.one_run else " (arms from two runs)")])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant, "dynawm_hash": p.new.dynawm_hash,
                          "dynawm_name": p.new.dynawm_name, "dynawm_gripper": p.new.gripper,
                          "dynawm_wait_history": p.new.wait_history,
                          "base_sr": pct(p.b_rate), "dynawm_sr": pct(p.n_rate), "gain": pct(p.gain), "up": u, "tie": t,
-                         "down": d, "tasks": len(p.tasks), "same_seeds": p.same_seeds, "one_run": p.one_run,
+                         "down": d, "won": p.won, "lost": p.lost, "sign_p": p.sign_p,
+                         "tasks": len(p.tasks), "same_seeds": p.same_seeds, "one_run": p.one_run,
                          "split": p.base.setting.split, "base_gripper": p.base.gripper,
                          "control": p.control})
         conditions = list(dict.fromkeys(condition(p.base.setting) for p in group))
@@ -131,10 +133,15 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                 b = _mean([_mean([p.b_rate for p in arm]) for arm in arms])
                 n = _mean([_mean([p.n_rate for p in arm]) for arm in arms])
                 name = "**mean**" + (f" ({condition_label(c)})" if len(conditions) > 1 else "")
-                rows.append(["", name, *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", ""])
+                rows.append(["", name, *([""] if show_variant else []), fmt(b), fmt(n), fmt(n - b, sign=True), "", "", "", ""])
                 data.append({"ckpt": kind, "vla": "mean", "latency_steps": c[0], "n_action_steps": c[1],
                              "max_steps": c[2], "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
-    return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrr"), data
+    return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrrr"), data
+
+
+def p_value(p: float) -> str:
+    """A sign test's p as the tables print it: two significant digits, small ones in exponent form."""
+    return f"p = {p:.2g}" if p >= 1e-3 else f"p = {p:.1e}"
 
 
 def privileged(setting: SettingKey) -> bool:
@@ -151,7 +158,31 @@ def averaged(pairs: list[Pair]) -> list[Pair]:
     return [p for p in pairs if not p.control or p.base.setting not in mains]
 
 
-def table_families(pairs: list[Pair]) -> tuple[str, dict]:
+def is_ceiling(s: System) -> bool:
+    """A base arm of the benchmark's ceiling (a registered policy's ``ceiling``: the scripted expert)."""
+    return s.arm == "base" and s.setting.vla in POLICIES and POLICIES.get(s.setting.vla).ceiling
+
+
+def ceiling_line(ceilings: list[System], labels: Labels) -> tuple[list[str], list[dict]]:
+    """The sentence under Table 1 for each ceiling run of the split: its rate over its tasks, with its episodes."""
+    lines, data = [], []
+    for s in ceilings:
+        st = s.stats
+        per_task = sorted({x.episodes for x in st.values()})
+        episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
+        lines += [f"**Ceiling:** {labels.setting(s.setting)}, the scripted expert that collected the demonstrations "
+                  f"(privileged), succeeds on {fmt(macro(st))} % over {len(st)} tasks ({episodes} "
+                  f"episode{'' if episodes == '1' else 's'} a task); "
+                  "its families are Table 2's last column.", ""]
+        data.append({**_key_json(s.setting), "success_rate": pct(macro(st)), "tasks": len(st),
+                     "episodes": sum(x.episodes for x in st.values()),
+                     "families": {f: pct(v) for f, v in family_rates(st).items()}})
+    return lines, data
+
+
+def table_families(pairs: list[Pair], ceilings: list[System] = ()) -> tuple[str, dict]:
+    """Per family: each column group's base and + DynaWM rates and gain, then each ceiling run's rate (the
+    scripted expert: what a perfect base would reach on these seeds)."""
     pairs = averaged(pairs)
     cols = columns(pairs)
     several = {k for k, _ in cols if sum(k2 == k for k2, _ in cols) > 1}  # kinds run under several conditions
@@ -163,6 +194,10 @@ def table_families(pairs: list[Pair]) -> tuple[str, dict]:
     for k, c in cols:
         header += [f"{CKPT_LABEL.get(k, k)}" + (f" ({condition_label(c)})" if k in several else "") + ": Base",
                    "+ DynaWM", "Gain"]
+    ceiling_rates = [family_rates(c.stats) for c in ceilings]
+    several_ceilings = len({condition(c.setting) for c in ceilings}) > 1
+    header += ["Expert (ceiling)" + (f" ({condition_label(condition(c.setting))})" if several_ceilings else "")
+               for c in ceilings]
     rows, data = [], {}
     for fam in FAMILIES:
         row, any_value = [fam.capitalize()], False
@@ -182,6 +217,11 @@ def table_families(pairs: list[Pair]) -> tuple[str, dict]:
                 any_value = True
             else:
                 row += ["-", "-", "-"]
+        for c, rates in zip(ceilings, ceiling_rates, strict=True):
+            row.append(fmt(rates.get(fam)))
+            if fam in rates:
+                name = "expert" + (f" {condition_label(condition(c.setting))}" if several_ceilings else "")
+                data.setdefault(fam, {})[name] = {"ceiling_sr": pct(rates[fam])}
         if any_value:
             rows.append(row)
     return _md(header, rows), data
