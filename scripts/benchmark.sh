@@ -13,7 +13,7 @@
 # base checkpoints, each DynaWM run's checkpoints and `done`, the results directories: `products` below), and the data
 # and stores are collected or built only when a stage still needs them, so a new machine given the products of
 # another (RESTORE=<a copy of them>) goes on from the first unfinished stage without collecting anything it does not
-# need. The fine base trains beside the coarse chain (its state policy takes one core). Costs on the 2-core CPU
+# need. The fine base trains beside the coarse base and then the coarse chain (its state policy takes one core). Costs on the 2-core CPU
 # machine: docs/results.md.
 # Settings (environment variables; the defaults are the protocol):
 #   W=outputs/benchmark TASKS=all DEMOS=50 PRETRAIN_DEMOS=20 EPISODES=50 K3_EPISODES=20 VAL_EPISODES=10 CKPTS="coarse fine"
@@ -116,8 +116,7 @@ base() {  # the perceived base of checkpoint kind $1, fine-tuned from the pretra
 }
 first=${CKPTS%% *}
 rest=${CKPTS#"$first"}
-stage "the perceived base, $first (then$rest beside the $first chain)"
-base "$first"
+stage "the perceived base, $first (and$rest beside it, then beside the $first chain)"
 pids=()
 for CK in $rest; do
   [ -f "$ckpts/perceived/$CK/training_record.json" ] && continue
@@ -125,6 +124,7 @@ for CK in $rest; do
   base "$CK" > "$W/base-$CK.log" 2>&1 &
   pids+=("$!")
 done
+base "$first"
 if [ "${STOP_AFTER:-}" = bases ]; then
   for p in "${pids[@]}"; do wait "$p" || { echo "a base failed: $W/base-*.log" >&2; exit 1; }; done
   stage "stopped after the bases (STOP_AFTER=bases); the products: bash scripts/benchmark.sh products"
