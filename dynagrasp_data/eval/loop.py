@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dynagrasp_data.eval.outcomes import OutcomeTracker
 from dynagrasp_data.features import ACTION_DIM, CAMERAS, DEFAULT_N_ACTION_STEPS, HISTORY, HORIZON
 from dynagrasp_data.model.dynawm import find_dynawm_dir
 from dynagrasp_data.policies import checkpoint_hash, chunk_many, frame_offsets, reads_history
@@ -294,6 +295,8 @@ class EpisodeResult:
     wall_s: float
     instruction: str
     actions: np.ndarray = field(repr=False)  # (steps, 7) float32, what was executed
+    outcome: str = "success"  # how it ended (:mod:`dynagrasp_data.eval.outcomes`)
+    goals_placed: int = 0
 
 
 def planned_frames(offsets: tuple[int, ...], period: int, fixed: tuple[int, ...] = ()) -> Callable[[int], bool]:
@@ -358,6 +361,7 @@ class Episode:
             on_frame(self.obs, self.info)
         target = env.spec_task.targets[0]
         self.speed = float(self.info["episode"].objects[target].speed)
+        self.outcome = OutcomeTracker()
         self.executed: list[np.ndarray] = []
         self.base_s: list[float] = []
         self.dynawm_s: list[float] = []
@@ -402,6 +406,7 @@ class Episode:
         if self.sparse:
             env.render_images = self.wanted(env.steps + 1)  # a chunk is planned from (or reads) this observation
         self.obs, _, terminated, truncated, self.info = env.step(a)
+        self.outcome.update(env, self.info)
         if self.observes and self.wanted(env.steps) and (env.render_images or not self.base.needs_images):
             t0 = time.perf_counter()  # only the observations a chunk reads: the same in both arms
             self.base.observe(env.steps, self.obs)
@@ -424,6 +429,7 @@ class Episode:
 
     def result(self) -> EpisodeResult:
         self.close()
+        outcome, placed = self.outcome.result()
         return EpisodeResult(
             task=self.env.spec_task.name,
             family=self.env.spec_task.family,
@@ -438,6 +444,8 @@ class Episode:
             wall_s=time.perf_counter() - self.t_start,
             instruction=self.info["instruction"],
             actions=np.stack(self.executed),
+            outcome=outcome,
+            goals_placed=placed,
         )
 
 

@@ -100,7 +100,8 @@ class EpisodeRunner:
         d = plan.dynawm if job.arm == "dynawm" else None
         record = {
             "arm": job.arm, "split": plan.split, "task": r.task, "family": r.family, "seed": r.seed,
-            "episode": job.episode, "success": r.success, "steps": r.steps, "target_speed": r.target_speed,
+            "episode": job.episode, "success": r.success, "outcome": r.outcome, "goals_placed": r.goals_placed,
+            "steps": r.steps, "target_speed": r.target_speed,
             "latency_steps": plan.loop.latency_steps, "n_action_steps": plan.loop.n_action_steps,
             "max_steps": plan.max_steps,  # the step-limit override (None: the task's own)
             "vla": plan.base.vla, "ckpt": plan.base.ckpt, "policy_hash": plan.base.hash,

@@ -14,10 +14,10 @@ from dynagrasp_data.paths import CHECKPOINT_ROOT, RESULTS_DIR, results_name, run
 from dynagrasp_data.policies import POLICIES, PolicyRef, check_ckpt_kind, resolve_policy, short_hash
 from dynagrasp_data.seeds import SPLIT_NAMES, SPLITS
 
-RECORD_FIELDS = ("arm", "split", "task", "family", "seed", "episode", "success", "steps", "target_speed", "latency_steps",
-                 "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash", "dynawm_variant", "dynawm_hash", "dynawm_name",
-                 "gripper", "wait_history", "gripper_partial", "chunks", "dynawm_chunks", "base_ms", "dynawm_ms", "wall_s",
-                 "instruction", "video")
+RECORD_FIELDS = ("arm", "split", "task", "family", "seed", "episode", "success", "outcome", "goals_placed", "steps",
+                 "target_speed", "latency_steps", "n_action_steps", "max_steps", "vla", "ckpt", "policy_hash",
+                 "dynawm_variant", "dynawm_hash", "dynawm_name", "gripper", "wait_history", "gripper_partial", "chunks",
+                 "dynawm_chunks", "base_ms", "dynawm_ms", "wall_s", "instruction", "video")
 
 TIMING_FIELDS = ("base_ms", "dynawm_ms", "wall_s")  # differ between runs; everything else is a function of the seed
 

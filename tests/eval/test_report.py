@@ -452,3 +452,21 @@ def test_the_scripted_expert_is_the_ceiling_beside_tables_1_and_2(tmp_path):
     write(tmp_path / "expert", [rec("base-1", "base", 2_000_000 + i, True, vla="expert") for i in range(3)])
     rep = build_report([tmp_path], plots=False)
     assert rep.data["ceiling"]["dev"] == [] and "Expert (ceiling)" not in rep.markdown.split("## Ablations")[0]
+
+
+def test_outcomes_per_family_count_how_each_arms_episodes_ended(tmp_path):
+    base = [rec("base-1", "base", s, s == 0, outcome="success" if s == 0 else "knocked off") for s in range(3)]
+    base += [rec("objects-1", "objects", s, False, outcome="never reached") for s in range(2)]
+    new = [rec("base-1", "base", s, True, arm="dynawm", variant="full", outcome="success") for s in range(3)]
+    new += [rec("objects-1", "objects", s, False, arm="dynawm", variant="full", outcome="dropped") for s in range(2)]
+    rep = build_one_run_report([write(tmp_path / "r", base + new)], plots=False)
+    b, n = rep.data["outcomes"]
+    assert b["arm"] == "base" and b["families"]["base"] == {"episodes": 3, "success": 1, "knocked off": 2,
+                                                             "never reached": 0}
+    assert b["families"]["all"]["never reached"] == 2 and n["families"]["objects"] == {"episodes": 2, "success": 0,
+                                                                                        "dropped": 2}
+    section = rep.markdown.split("## How the episodes ended")[1]
+    assert "| Family | Episodes | success | knocked off | never reached |" in section
+    # records written before they carried an outcome: no table
+    old = [{k: v for k, v in r.items() if k != "outcome"} for r in base + new]
+    assert "How the episodes ended" not in build_one_run_report([write(tmp_path / "old", old)], plots=False).markdown

@@ -30,7 +30,8 @@ are never pooled: every table is of one split and names it. Tables, per split:
   the ceiling (``--vla expert`` run on the same split: the scripted expert that collected the demonstrations) as
   the last column, stated under Table 1 too;
 * ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
-* per task, and success against the first target's drawn speed (binned).
+* per task; how each arm's episodes ended, per family (the outcome every record carries); and success against the
+  first target's drawn speed (binned).
 Plots (matplotlib): per-family bars base vs +DynaWM per setting, success rate against target speed.
 """
 
@@ -40,6 +41,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from dynagrasp_data.eval.outcomes import REACH_M
 from dynagrasp_data.eval.report.plots import (  # noqa: F401
     plot_families,
     plot_speed,
@@ -99,6 +101,7 @@ from dynagrasp_data.eval.report.tables import (  # noqa: F401
     table_ablation,
     table_families,
     table_main,
+    table_outcomes,
     table_tasks,
 )
 from dynagrasp_data.files import write_json
@@ -131,7 +134,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
           "Success rates in %, the macro average over tasks; gains from unrounded rates; Up/Tie/Down over tasks. "
           "Splits: " + ", ".join(f"{s} ({SPLIT_NAMES.get(s, s)})" for s in splits) + ".", ""]
     data: dict = {"splits": splits, "systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [],
-                  "speed": {}, "test_runs": [], "ceiling": {}}
+                  "speed": {}, "test_runs": [], "ceiling": {}, "outcomes": []}
     for s in systems:
         data["systems"].append({**_key_json(s.setting), "arm": s.arm, "variant": s.variant, "dynawm_hash": s.dynawm_hash,
                                 "dynawm_name": s.dynawm_name, "gripper": s.gripper,
@@ -186,6 +189,18 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
         t, d = table_tasks(systems, k)
         md += [f"### {labels.setting(k)}, {k.ckpt}, {k.split} split", "", t, ""]
         data["tasks"].append({**_key_json(k), "rates": d})
+    outcomes = [(s, table_outcomes(s)) for s in systems]
+    if any(t is not None for _, t in outcomes):
+        md += ["## How the episodes ended (outcomes per family)", "",
+               "The furthest stage each episode's goal reached (`dynagrasp_data/eval/outcomes.py`): knocked off = "
+               f"reached, pushed off the table, never held; never reached = the end-effector never within "
+               f"{100 * REACH_M:.0f} cm of it.",
+               ""]
+        for s, t in outcomes:
+            if t is not None:
+                md += [f"### {_system_name(s, labels)}", "", t[0], ""]
+                data["outcomes"].append({"system": _system_name(s, labels), **_key_json(s.setting), "arm": s.arm,
+                                         "families": t[1]})
     edges = speed_bins(records, speed_bins_n)
     if edges:
         header = ["System", *[f"{lo:.3f}-{hi:.3f}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]]

@@ -268,6 +268,27 @@ def table_tasks(systems: list[System], setting: SettingKey) -> tuple[str, dict]:
     return _md(header, rows, "ll" + "r" * len(mine)), data
 
 
+def table_outcomes(system: System) -> tuple[str, dict] | None:
+    """How one arm's episodes ended, per family (:mod:`dynagrasp_data.eval.outcomes`): episodes per outcome, the
+    outcomes that occurred as columns; None where its records carry no outcome (written before they did)."""
+    from dynagrasp_data.eval.outcomes import OUTCOMES
+
+    records = [r for r in system.records if r.get("outcome")]
+    if not records:
+        return None
+    seen = {r["outcome"] for r in records}
+    cols = [o for o in OUTCOMES if o in seen] + sorted(seen - set(OUTCOMES))
+    rows, data = [], {}
+    for fam in [*FAMILIES, "all"]:
+        mine = [r for r in records if fam == "all" or r["family"] == fam]
+        if not mine:
+            continue
+        counts = {o: sum(r["outcome"] == o for r in mine) for o in cols}
+        rows.append([fam.capitalize() if fam != "all" else "**all**", str(len(mine)), *[str(counts[o]) for o in cols]])
+        data[fam] = {"episodes": len(mine), **counts}
+    return _md(["Family", "Episodes", *cols], rows), data
+
+
 def speed_bins(records: list[dict], n_bins: int = 6) -> list[float]:
     speeds = [float(r["target_speed"]) for r in records if r.get("target_speed") is not None]
     if not speeds:
