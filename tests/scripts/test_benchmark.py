@@ -52,7 +52,7 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
     assert (work / "report" / "report.json").read_bytes() == before
     assert [p.stat().st_mtime_ns for p in weights] == stamps and len(weights) == 3  # nothing retrained
     assert (res / "test-ledger.jsonl").read_text().count("\n") == 6  # no test run again
-    assert "collect" not in again and "cache-frames" not in again  # no finished stage needs the data
+    assert "] collect " not in again and "] cache-frames " not in again  # no finished stage needs the data
 
     # another machine: only the products travel (checkpoints, finished DynaWM runs, results), nothing is rebuilt
     script = Path(__file__).resolve().parents[2] / "scripts" / "benchmark.sh"
@@ -66,7 +66,7 @@ def test_the_recipe_runs_every_stage_and_a_rerun_resumes_to_the_same_report(tmp_
         (shutil.copytree if (work / rel).is_dir() else shutil.copyfile)(work / rel, kept / rel)
     fresh = tmp_path / "fresh"
     out = run_script("benchmark.sh", {**TINY, "RESTORE": str(kept)}, fresh)
-    assert "collect" not in out and not (fresh / "data").exists() and not (fresh / "caches").exists()
+    assert "] collect " not in out and not (fresh / "data").exists() and not (fresh / "caches").exists()
     same = (fresh / "report" / "report.md").read_text().replace(str(fresh), str(work))
     assert same == (work / "report" / "report.md").read_text()
 
