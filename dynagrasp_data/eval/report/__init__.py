@@ -194,7 +194,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
         md += ["## How the episodes ended (outcomes per family)", "",
                "The furthest stage each episode's goal reached (`dynagrasp_data/eval/outcomes.py`): knocked off = "
                f"reached, pushed off the table, never held; never reached = the end-effector never within "
-               f"{100 * REACH_M:.0f} cm of it.",
+               f"{100 * REACH_M:.0f} cm of it and the robot never touching it.",
                ""]
         for s, t in outcomes:
             if t is not None:
