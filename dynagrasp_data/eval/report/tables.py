@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from fractions import Fraction
 
+from dynagrasp_data.eval.outcomes import OUTCOMES
 from dynagrasp_data.eval.report.stats import CKPT_LABEL, family_rates, fmt, macro, pct
 from dynagrasp_data.eval.report.systems import (
     MAIN_VARIANTS,
@@ -107,8 +108,7 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
         group = [p for p in pairs if p.base.setting.ckpt == kind]
         for i, p in enumerate(group):
             u, t, d = p.utd
-            per_task = sorted({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
-            episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
+            episodes = episodes_label({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
             base_label = labels.setting(p.base.setting) + base_gripper_label(p.base.gripper) \
                 + (" (privileged control)" if privileged(p.base.setting) else "")
             rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
@@ -137,6 +137,12 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                 data.append({"ckpt": kind, "vla": "mean", "latency_steps": c[0], "n_action_steps": c[1],
                              "max_steps": c[2], "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
     return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrrr"), data
+
+
+def episodes_label(per_task: set[int]) -> str:
+    """Episodes per task as a table prints them: one count, or the range where tasks differ."""
+    lo, hi = min(per_task), max(per_task)
+    return str(lo) if lo == hi else f"{lo}-{hi}"
 
 
 def p_value(p: float) -> str:
@@ -168,8 +174,7 @@ def ceiling_line(ceilings: list[System], labels: Labels) -> tuple[list[str], lis
     lines, data = [], []
     for s in ceilings:
         st = s.stats
-        per_task = sorted({x.episodes for x in st.values()})
-        episodes = str(per_task[0]) if len(per_task) == 1 else f"{per_task[0]}-{per_task[-1]}"
+        episodes = episodes_label({x.episodes for x in st.values()})
         lines += [f"**Ceiling:** {labels.setting(s.setting)}, the scripted expert that collected the demonstrations "
                   f"(privileged), succeeds on {fmt(macro(st))} % over {len(st)} tasks ({episodes} "
                   f"episode{'' if episodes == '1' else 's'} a task); "
@@ -271,8 +276,6 @@ def table_tasks(systems: list[System], setting: SettingKey) -> tuple[str, dict]:
 def table_outcomes(system: System) -> tuple[str, dict] | None:
     """How one arm's episodes ended, per family (:mod:`dynagrasp_data.eval.outcomes`): episodes per outcome, the
     outcomes that occurred as columns; None where its records carry no outcome (written before they did)."""
-    from dynagrasp_data.eval.outcomes import OUTCOMES
-
     records = [r for r in system.records if r.get("outcome")]
     if not records:
         return None
