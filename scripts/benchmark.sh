@@ -84,16 +84,16 @@ fi
 collected=""
 need_data() {  # DynaGrasp-1600, collected (or finished) the first time a stage needs it
   [ -n "$collected" ] && return 0
-  stage "collect $DEMOS demonstrations per task of $TASKS" >&2
-  dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$@" --root "$data" >&2
+  stage "collect $DEMOS demonstrations per task of $TASKS"
+  dg collect --task "$TASKS" --episodes "$DEMOS" --workers "$@" --root "$data"
   collected=1
 }
 framed=""
 need_frames() {
   [ -n "$framed" ] && return 0
   need_data "$WORKERS"
-  stage "cache-frames 128 px, zstd (DynaWM's training reads them instead of decoding video)" >&2
-  dg cache-frames --size 128 --compression zstd --root "$data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS" >&2
+  stage "cache-frames 128 px, zstd (DynaWM's training reads them instead of decoding video)"
+  dg cache-frames --size 128 --compression zstd --root "$data" --task "$TASKS" --out "$W/caches" --workers "$WORKERS"
   framed=1
 }
 
@@ -131,12 +131,12 @@ if [ "${STOP_AFTER:-}" = bases ]; then
   exit 0
 fi
 
-dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; prints the checkpoint's path
+dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its last checkpoint (no subshell: need_frames is once)
   local run="$W/runs/d$1-$2" resume=()
-  if [ -f "$run/done" ]; then ls -d "$run"/checkpoints/step-* | tail -1; return 0; fi
+  if [ -f "$run/done" ]; then d=$(ls -d "$run"/checkpoints/step-* | tail -1); return 0; fi
   need_frames
   dg cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" --root "$data" --task "$TASKS" --frame-step "$FRAME_STEP" \
-    --out "$W/caches/$1-$2.zarr" >&2
+    --out "$W/caches/$1-$2.zarr"
   if [ -f "$run/checkpoints/last/training_state.pt" ]; then
     resume=(--resume)
   elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
@@ -145,10 +145,10 @@ dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; prints the checkpoint's p
   if [ ! -f "$run/done" ]; then
     dg train --vla "$1" --ckpt "$2" --root "$data" --task "$TASKS" --cache "$W/caches/$1-$2.zarr" \
       --frames "$W/caches/frames-128px.zarr" --num-workers 0 --torch-threads 1 --out "$run" "${dynawm_budget[@]}" \
-      "${resume[@]}" >&2
+      "${resume[@]}"
     touch "$run/done"
   fi
-  ls -d "$run"/checkpoints/step-* | tail -1
+  d=$(ls -d "$run"/checkpoints/step-* | tail -1)
 }
 
 evals() {  # $1 vla, $2 ckpt, $3 DynaWM checkpoint, then the arms' gripper flags
@@ -177,13 +177,13 @@ for CK in $CKPTS; do
     pids=()
   fi
   stage "perceived $CK: chunks and DynaWM"
-  d=$(dynawm perceived "$CK")
+  dynawm perceived "$CK"
   gate=(); [ "$CK" = coarse ] && gate=(--wait-history)
   evals perceived "$CK" "$d" "${grip[@]}" "${gate[@]}"
 done
 for CK in $REACTIVE; do
   stage "reactive $CK (privileged control): chunks and DynaWM"
-  d=$(dynawm reactive "$CK")
+  dynawm reactive "$CK"
   evals reactive "$CK" "$d"
 done
 stage "the scripted expert on the test split: the ceiling beside Tables 1 and 2"
