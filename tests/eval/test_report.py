@@ -470,3 +470,25 @@ def test_outcomes_per_family_count_how_each_arms_episodes_ended(tmp_path):
     # records written before they carried an outcome: no table
     old = [{k: v for k, v in r.items() if k != "outcome"} for r in base + new]
     assert "How the episodes ended" not in build_one_run_report([write(tmp_path / "old", old)], plots=False).markdown
+
+
+def test_each_table_1_row_is_split_by_family_and_counts_the_families_that_went_down(tmp_path):
+    # Base: base-1 1/3 -> 2/3 (seed 1,000,001 won), base-2 2/2 -> 1/2 (seed 1,000,000 lost): 66.67 -> 58.33, down;
+    # Objects: objects-1 1/2 -> 2/2, up. The row's gain is up (61.11 -> 72.22) while one family of two went down.
+    base = episodes("base-1", "base", 1, 3) + episodes("base-2", "base", 2, 2) + episodes("objects-1", "objects", 1, 2)
+    new = [rec("base-2", "base", 1_000_000, False, arm="dynawm", variant="full"),
+           rec("base-2", "base", 1_000_001, True, arm="dynawm", variant="full")]
+    new += episodes("base-1", "base", 2, 3, arm="dynawm", variant="full")
+    new += episodes("objects-1", "objects", 2, 2, arm="dynawm", variant="full")
+    rep = build_one_run_report([write(tmp_path / "r", base + new)], plots=False)
+    assert rep.data["table1"][0]["gain"] == pytest.approx(100 / 9)
+    (row,) = rep.data["table1_families"]["dev"]
+    b, o = row["families"]["base"], row["families"]["objects"]
+    assert b["base_sr"] == pytest.approx(200 / 3) and b["dynawm_sr"] == pytest.approx(700 / 12)
+    assert (b["up"], b["tie"], b["down"], b["won"], b["lost"], b["tasks"]) == (1, 0, 1, 1, 1, 2)
+    assert o["gain"] == pytest.approx(50) and (o["up"], o["won"], o["lost"], o["tasks"]) == (1, 1, 0, 1)
+    assert row["families_down"] == 1
+    section = rep.markdown.split("## Table 1 per family")[1].split("\n## ")[0]
+    assert "| Base | 66.67 | 58.33 | -8.33 | 1/0/1 | 1/1 (p = 1) | 2 |" in section
+    assert "| Objects | 50.00 | 100.00 | +50.00 | 1/0/0 | 1/0 (p = 1) | 1 |" in section
+    assert "| **families down** |  |  | 1 of 2 |  |  |  |" in section

@@ -29,6 +29,8 @@ are never pooled: every table is of one split and names it. Tables, per split:
   coarse side by side where both exist, one column group per condition where a kind was run under several, and
   the ceiling (``--vla expert`` run on the same split: the scripted expert that collected the demonstrations) as
   the last column, stated under Table 1 too;
+* Table 1 per family (after Table 2): each Table 1 row split by family (rates, gain, Up/Tie/Down over the family's tasks, the
+  family's Won/Lost) and the number of families that went down;
 * ablations: per setting, the frozen base and every DynaWM variant evaluated on it, All + per family;
 * per task; how each arm's episodes ended, per family (the outcome every record carries); and success against the
   first target's drawn speed (binned).
@@ -102,6 +104,7 @@ from dynagrasp_data.eval.report.tables import (  # noqa: F401
     table_families,
     table_main,
     table_outcomes,
+    table_rows_by_family,
     table_tasks,
 )
 from dynagrasp_data.files import write_json
@@ -134,7 +137,7 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
           "Success rates in %, the macro average over tasks; gains from unrounded rates; Up/Tie/Down over tasks. "
           "Splits: " + ", ".join(f"{s} ({SPLIT_NAMES.get(s, s)})" for s in splits) + ".", ""]
     data: dict = {"splits": splits, "systems": [], "table1": [], "table2": {}, "ablations": [], "tasks": [],
-                  "speed": {}, "test_runs": [], "ceiling": {}, "outcomes": []}
+                  "speed": {}, "test_runs": [], "ceiling": {}, "outcomes": [], "table1_families": {}}
     for s in systems:
         data["systems"].append({**_key_json(s.setting), "arm": s.arm, "variant": s.variant, "dynawm_hash": s.dynawm_hash,
                                 "dynawm_name": s.dynawm_name, "gripper": s.gripper,
@@ -166,9 +169,12 @@ def build_report(paths: Iterable[str | Path], out: str | Path | None = None, spe
             for r in rows1:
                 r.setdefault("split", split)
             data["table1"] += rows1
+            t1f, data["table1_families"][split] = table_rows_by_family(mine, labels)
             md += [f"## Table 1, {name}: success rate, base policy vs + DynaWM", "", t1, "", *ceiling_md,
                    f"## Table 2, {name}: success rate per family (averaged within the family, then over base "
-                   "policies)", "", t2, ""]
+                   "policies)", "", t2, "",
+                   f"## Table 1 per family, {name}: each row's families, with their Up/Tie/Down and paired "
+                   "episodes", "", t1f, ""]
             if not all(p.same_seeds for p in mine):
                 md += ["**Note:** some pairs were evaluated on different seeds (marked); compare with care.", ""]
             if not all(p.one_run for p in mine):

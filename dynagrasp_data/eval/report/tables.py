@@ -6,7 +6,16 @@ from dataclasses import dataclass
 from fractions import Fraction
 
 from dynagrasp_data.eval.outcomes import OUTCOMES
-from dynagrasp_data.eval.report.stats import CKPT_LABEL, family_rates, fmt, macro, pct
+from dynagrasp_data.eval.report.stats import (
+    CKPT_LABEL,
+    family_rates,
+    fmt,
+    macro,
+    pct,
+    sign_test,
+    up_tie_down,
+    won_lost,
+)
 from dynagrasp_data.eval.report.systems import (
     MAIN_VARIANTS,
     Pair,
@@ -104,14 +113,12 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
     header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Base SR (%)", "+ DynaWM (%)",
               "Gain (%)", "Up/Tie/Down", "Won/Lost (p)", "Tasks", "Episodes/task"]
     rows, data = [], []
-    for kind in [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]:
+    for kind in _kinds(pairs):
         group = [p for p in pairs if p.base.setting.ckpt == kind]
         for i, p in enumerate(group):
             u, t, d = p.utd
             episodes = episodes_label({p.n_stats[t_].episodes for t_ in p.tasks} | {p.b_stats[t_].episodes for t_ in p.tasks})
-            base_label = labels.setting(p.base.setting) + base_gripper_label(p.base.gripper) \
-                + (" (privileged control)" if privileged(p.base.setting) else "")
-            rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", base_label,
+            rows.append([CKPT_LABEL.get(kind, kind) if i == 0 else "", _base_label(p, labels),
                          *([_variant_label(p, pairs)] if show_variant else []), fmt(p.b_rate), fmt(p.n_rate),
                          fmt(p.gain, sign=True), f"{u}/{t}/{d}", f"{p.won}/{p.lost} ({p_value(p.sign_p)})",
                          str(len(p.tasks)),
@@ -137,6 +144,50 @@ def table_main(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
                 data.append({"ckpt": kind, "vla": "mean", "latency_steps": c[0], "n_action_steps": c[1],
                              "max_steps": c[2], "base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b)})
     return _md(header, rows, "ll" + ("l" if show_variant else "") + "rrrrrrr"), data
+
+
+def _kinds(pairs: list[Pair]) -> list[str]:
+    """The checkpoint kinds of ``pairs`` in the tables' order: fine, coarse, then any other."""
+    return [*CKPT_LABEL, *sorted({p.base.setting.ckpt for p in pairs} - set(CKPT_LABEL))]
+
+
+def _base_label(p: Pair, labels: Labels) -> str:
+    """A Table 1 row's base policy: its setting, gripper execution and, for a privileged base, that it is a control."""
+    return (labels.setting(p.base.setting) + base_gripper_label(p.base.gripper)
+            + (" (privileged control)" if privileged(p.base.setting) else ""))
+
+
+def table_rows_by_family(pairs: list[Pair], labels: Labels) -> tuple[str, list[dict]]:
+    """Each Table 1 row split by family: base and + DynaWM rates, gain, Up/Tie/Down over the family's tasks and the
+    family's paired episodes won and lost, then how many families went down (the row's gain is a mean that can
+    hide one family's loss; Table 2 averages over base policies and so cannot show it)."""
+    show_variant = len({_variant_label(p, pairs) for p in pairs}) > 1
+    header = ["Checkpoint", "Base policy", *(["DynaWM"] if show_variant else []), "Family", "Base SR (%)",
+              "+ DynaWM (%)", "Gain (%)", "Up/Tie/Down", "Won/Lost (p)", "Tasks"]
+    rows, data = [], []
+    for kind in _kinds(pairs):
+        for p in (q for q in pairs if q.base.setting.ckpt == kind):
+            head = [CKPT_LABEL.get(kind, kind), _base_label(p, labels), *([_variant_label(p, pairs)] if show_variant else [])]
+            fams, down = {}, 0
+            for fam in FAMILIES:
+                tasks = [t for t in p.tasks if p.b_stats[t].family == fam]
+                if not tasks:
+                    continue
+                b, n = macro(p.b_stats, tasks), macro(p.n_stats, tasks)
+                u, t, d = up_tie_down(p.b_stats, p.n_stats, tasks)
+                won, lost = won_lost(p.base.records, p.new.records, tasks)
+                down += n < b
+                rows.append([*head, fam.capitalize(), fmt(b), fmt(n), fmt(n - b, sign=True), f"{u}/{t}/{d}",
+                             f"{won}/{lost} ({p_value(sign_test(won, lost))})", str(len(tasks))])
+                head = [""] * len(head)
+                fams[fam] = {"base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b), "up": u, "tie": t, "down": d,
+                             "won": won, "lost": lost, "sign_p": sign_test(won, lost), "tasks": len(tasks)}
+            rows.append([*head, "**families down**", "", "", f"{down} of {len(fams)}", "", "", ""])
+            data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant,
+                         "dynawm_hash": p.new.dynawm_hash, "dynawm_wait_history": p.new.wait_history,
+                         "base_gripper": p.base.gripper, "control": p.control, "families": fams,
+                         "families_down": down})
+    return _md(header, rows, "ll" + ("l" if show_variant else "") + "lrrrrrr"), data
 
 
 def episodes_label(per_task: set[int]) -> str:
