@@ -1,9 +1,13 @@
 """Closed-loop ablation of the perceived base's velocity estimate (diagnosis only)."""
-import sys, json, numpy as np
-from dynagrasp_data.sim.env import make_env
-from dynagrasp_data.policies.perceived import PerceivedStateBase, chosen_goals
+import json
+import sys
+
+import numpy as np
+
+from dynagrasp_data.eval.loop import LoopConfig, run_episode
 from dynagrasp_data.policies.lerobot import with_target
-from dynagrasp_data.eval.loop import run_episode, LoopConfig
+from dynagrasp_data.policies.perceived import PerceivedStateBase, chosen_goals
+from dynagrasp_data.sim.env import make_env
 
 ck, mode, tasks, seeds = sys.argv[1], sys.argv[2], sys.argv[3].split(","), [int(s) for s in sys.argv[4].split(",")]
 base0 = PerceivedStateBase(ck)
@@ -33,7 +37,8 @@ for task in tasks:
                     y = np.stack([p for _, p in pts])
                     xc = x - x.mean()
                     slope = (xc[:, None] * (y - y.mean(0))).sum(0) / (xc ** 2).sum()
-                    at = lambda s: y.mean(0) + slope * (s - x.mean())
+                    def at(s):
+                        return y.mean(0) + slope * (s - x.mean())
                     tgt[1, :2], tgt[0, :2] = at(t), at(t - lag)
                     tgt[1, 2:4] = tgt[0, 2:4] = slope * 30.0
             elif mode == "truepos":
