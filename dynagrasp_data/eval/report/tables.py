@@ -176,12 +176,13 @@ def table_rows_by_family(pairs: list[Pair], labels: Labels) -> tuple[str, list[d
                 b, n = macro(p.b_stats, tasks), macro(p.n_stats, tasks)
                 u, t, d = up_tie_down(p.b_stats, p.n_stats, tasks)
                 won, lost = won_lost(p.base.records, p.new.records, tasks)
+                sign_p = sign_test(won, lost)
                 down += n < b
                 rows.append([*head, fam.capitalize(), fmt(b), fmt(n), fmt(n - b, sign=True), f"{u}/{t}/{d}",
-                             f"{won}/{lost} ({p_value(sign_test(won, lost))})", str(len(tasks))])
+                             f"{won}/{lost} ({p_value(sign_p)})", str(len(tasks))])
                 head = [""] * len(head)
                 fams[fam] = {"base_sr": pct(b), "dynawm_sr": pct(n), "gain": pct(n - b), "up": u, "tie": t, "down": d,
-                             "won": won, "lost": lost, "sign_p": sign_test(won, lost), "tasks": len(tasks)}
+                             "won": won, "lost": lost, "sign_p": sign_p, "tasks": len(tasks)}
             rows.append([*head, "**families down**", "", "", f"{down} of {len(fams)}", "", "", ""])
             data.append({"ckpt": kind, **_key_json(p.base.setting), "variant": p.new.variant,
                          "dynawm_hash": p.new.dynawm_hash, "dynawm_wait_history": p.new.wait_history,
