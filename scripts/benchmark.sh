@@ -4,10 +4,11 @@
 #   task from seed 500,000: the stand-in for the VLAs' pretraining, which both of the paper's checkpoints share; it
 #   trains beside the collection of DynaGrasp-1600) -> the vision-only `perceived` base, one model for all tasks,
 #   coarse and fine, both fine-tuned from that start on DynaGrasp-1600 (finetune-base --init-from) -> the 128 px frame
-#   cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th frame) -> its DynaWM (train, the cpu
-#   recipe) -> validation seeds (both arms, K = 0: the numbers choices are made on) -> the test split once: both arms at
-#   K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task) -> the privileged `reactive` control rows, coarse and
-#   fine, at K = 0 -> the scripted expert on the test split (the ceiling) -> one report over every row.
+#   cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th frame, one torchrun rank per worker)
+#   -> its DynaWM (train, the cpu recipe) -> validation seeds (both arms, K = 0: the numbers choices are made on) ->
+#   once every checkpoint's validation row is in, the test split once per checkpoint: both arms at K = 0 (EPISODES per
+#   task) and K = 3 (K3_EPISODES per task) -> the privileged `reactive` control rows, coarse and fine, at K = 0 ->
+#   the scripted expert on the test split (the ceiling) -> one report over every row.
 # Every stage resumes (collect, finetune-base, cache-*, train --resume, eval from its episodes.jsonl); a finished
 # stage costs seconds, so the same command continues an interrupted run. A stage's products are small (the start and
 # base checkpoints, each DynaWM run's checkpoints and `done`, the results directories: `products` below), and the data
@@ -135,8 +136,9 @@ dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its last checkp
   local run="$W/runs/d$1-$2" resume=()
   if [ -f "$run/done" ]; then d=$(ls -d "$run"/checkpoints/step-* | tail -1); return 0; fi
   need_frames
-  dg cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" --root "$data" --task "$TASKS" --frame-step "$FRAME_STEP" \
-    --out "$W/caches/$1-$2.zarr"
+  local ranks=(); [ "$WORKERS" -gt 1 ] && ranks=(.venv/bin/torchrun --standalone --nproc-per-node "$WORKERS")
+  nice -n "$NICE" "${ranks[@]}" .venv/bin/dynagrasp cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" \
+    --root "$data" --task "$TASKS" --frame-step "$FRAME_STEP" --out "$W/caches/$1-$2.zarr"
   if [ -f "$run/checkpoints/last/training_state.pt" ]; then
     resume=(--resume)
   elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
@@ -151,40 +153,54 @@ dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its last checkp
   d=$(ls -d "$run"/checkpoints/step-* | tail -1)
 }
 
-evals() {  # $1 vla, $2 ckpt, $3 DynaWM checkpoint, then the arms' gripper flags
-  local vla=$1 ck=$2 d=$3; shift 3
-  local ev=(eval --vla "$vla" --ckpt "$ck" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" --also-base \
-            --dynawm "$d" "$@")
+arms() {  # $1 vla, $2 ckpt, $3 DynaWM checkpoint, then the arms' gripper flags: sets ev, the eval of both arms
+  ev=(eval --vla "$1" --ckpt "$2" --checkpoints "$ckpts" --task "$TASKS" --workers "$WORKERS" --also-base --dynawm "$3")
+  ev+=("${@:4}")
   [ -n "${MAX_STEPS:-}" ] && ev+=(--max-steps "$MAX_STEPS")
-  stage "$vla $ck: validation, both arms, K = 0"
-  dg "${ev[@]}" --split val --episodes "$VAL_EPISODES" --latency-steps 0 --out "$res/val-$vla-$ck-K0"
-  stage "$vla $ck: test, both arms, K = 0"
-  dg "${ev[@]}" --split test --episodes "$EPISODES" --latency-steps 0 --out "$res/test-$vla-$ck-K0"
-  if [ "$vla" = perceived ]; then
-    stage "$vla $ck: test, both arms, K = 3 (the DynaWM trained for K = 0)"
+  return 0
+}
+val() {  # the validation seeds, both arms, K = 0: the numbers choices are made on
+  arms "$@"
+  stage "$1 $2: validation, both arms, K = 0"
+  dg "${ev[@]}" --split val --episodes "$VAL_EPISODES" --latency-steps 0 --out "$res/val-$1-$2-K0"
+}
+tests() {  # the test split, once per final setting
+  arms "$@"
+  stage "$1 $2: test, both arms, K = 0"
+  dg "${ev[@]}" --split test --episodes "$EPISODES" --latency-steps 0 --out "$res/test-$1-$2-K0"
+  if [ "$1" = perceived ]; then
+    stage "$1 $2: test, both arms, K = 3 (the DynaWM trained for K = 0)"
     dg "${ev[@]}" --split test --episodes "$K3_EPISODES" --latency-steps 3 --allow-loop-mismatch \
-      --out "$res/test-$vla-$ck-K3"
+      --out "$res/test-$1-$2-K3"
   fi
 }
 
 # the arms' gripper (chosen on validation seeds, docs/results.md): the decision with its planned release at once;
 # coarse DynaWM regenerates once its frame history is real
 grip=(--base-gripper release --gripper release)
+gate() { flags=("${grip[@]}"); [ "$1" = coarse ] && flags+=(--wait-history); return 0; }
+# every checkpoint's validation row before any test row: each choice is made before the test split is run
 for CK in $CKPTS; do
-  if [ "$CK" != "$first" ]; then
+  if [ "$CK" != "$first" ] && [ ${#pids[@]} -gt 0 ]; then
     stage "waiting for the $CK base"
     for p in "${pids[@]}"; do wait "$p" || { echo "the $CK base failed: $W/base-$CK.log" >&2; exit 1; }; done
     pids=()
   fi
   stage "perceived $CK: chunks and DynaWM"
   dynawm perceived "$CK"
-  gate=(); [ "$CK" = coarse ] && gate=(--wait-history)
-  evals perceived "$CK" "$d" "${grip[@]}" "${gate[@]}"
+  gate "$CK"
+  val perceived "$CK" "$d" "${flags[@]}"
+done
+for CK in $CKPTS; do
+  dynawm perceived "$CK"  # trained: its last checkpoint
+  gate "$CK"
+  tests perceived "$CK" "$d" "${flags[@]}"
 done
 for CK in $REACTIVE; do
   stage "reactive $CK (privileged control): chunks and DynaWM"
   dynawm reactive "$CK"
-  evals reactive "$CK" "$d"
+  val reactive "$CK" "$d"
+  tests reactive "$CK" "$d"
 done
 stage "the scripted expert on the test split: the ceiling beside Tables 1 and 2"
 ex=(eval --vla expert --task "$TASKS" --workers "$WORKERS" --split test --episodes "$EPISODES" --out "$res/test-expert")
