@@ -21,8 +21,9 @@
 #   REACTIVE="coarse fine" FRAME_STEP=3 WORKERS=(cores) NICE=10
 #   RESTORE: a directory of products (the layout of W) copied into W first, never over a file W has
 #   STOP_AFTER: "bases" stops once the base checkpoints are trained (a machine's share of the work)
-#   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS, MAX_STEPS (eval's episode cap): override the budgets (the suite's
-#   tiny run; empty: the recipe's)
+#   DYNAWM_AT=3000: the step of the DynaWM checkpoint the arms use (one of 1500, 3000, 4500)
+#   BASE_STEPS, PERCEPTION_EPOCHS, DYNAWM_STEPS (the arms use its last step), MAX_STEPS (eval's episode cap): override
+#   the budgets (the suite's tiny run; empty: the recipe's)
 # `bash scripts/benchmark.sh products` lists the products of W (what to keep when the machine goes): the finished
 # stages' checkpoints and results, the chunk stores of the DynaWMs still to train, and the resume points of a base or
 # DynaWM run still training, which go on from there on a machine that collects the same seeds again (a dataset's
@@ -61,9 +62,14 @@ products() (  # what each stage leaves that the next machine needs: copy them th
     n=${c#caches/}; n=${n%.zarr}
     [[ "$n" == frames-* || -f "runs/d$n/done" || ! -d "$c" ]] || echo "$c"
   done
-  # a DynaWM run: finished, its checkpoints and `done`; still training, all of it (train --resume goes on from it)
+  # a DynaWM run: finished, `done` and the checkpoint the arms use (at DYNAWM_AT; where it has none, its last); still
+  # training, all of it (train --resume goes on from it)
   for r in runs/*/; do
-    if [ -f "$r"done ]; then ls -d "$r"done "$r"checkpoints/step-*/; elif [ -f "$r"run.json ]; then ls -d "$r"; fi
+    if [ -f "$r"done ]; then
+      at="$r"checkpoints/step-$(printf %07d "${DYNAWM_AT:-3000}")
+      [ -d "$at" ] || at=$(ls -d "$r"checkpoints/step-* | tail -1)
+      ls -d "$r"done "${at%/}"/
+    elif [ -f "$r"run.json ]; then ls -d "$r"; fi
   done 2>/dev/null || true
 )
 if [ "${1:-}" = products ]; then products; exit 0; fi
@@ -73,8 +79,15 @@ stage() { echo "== [$(date +%H:%M:%S)] $* =="; }
 data="$W/data"; ckpts="$W/checkpoints"; res="$W/results"
 base_budget=(); [ -n "${BASE_STEPS:-}" ] && base_budget+=(--steps "$BASE_STEPS")
 [ -n "${PERCEPTION_EPOCHS:-}" ] && base_budget+=(--perception-epochs "$PERCEPTION_EPOCHS")
-dynawm_budget=(); [ -n "${DYNAWM_STEPS:-}" ] && dynawm_budget+=(--steps "$DYNAWM_STEPS" --save-every "$DYNAWM_STEPS" \
-  --val-every "$DYNAWM_STEPS")
+# DynaWM on 32 tasks: the `cpu` size's whole 4,500-step schedule (its checkpoints at 1,500, 3,000 and 4,500 kept), the
+# arms using the one at DYNAWM_AT, chosen on validation seeds (docs/results.md; the `cpu` recipe's own 1,500 steps
+# are ~0.6 of a pass over the 32 tasks' chunks)
+DYNAWM_AT=${DYNAWM_AT:-3000}
+dynawm_budget=(--steps 4500 --schedule-steps 4500 --warmup-steps 200 --save-every 1500 --val-every 1500 \
+  --keep-checkpoints 3)
+if [ -n "${DYNAWM_STEPS:-}" ]; then
+  dynawm_budget=(--steps "$DYNAWM_STEPS" --save-every "$DYNAWM_STEPS" --val-every "$DYNAWM_STEPS"); DYNAWM_AT=$DYNAWM_STEPS
+fi
 
 
 if [ -n "${RESTORE:-}" ]; then
@@ -132,9 +145,14 @@ if [ "${STOP_AFTER:-}" = bases ]; then
   exit 0
 fi
 
-dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its last checkpoint (no subshell: need_frames is once)
+dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its checkpoint at DYNAWM_AT (no subshell: need_frames
+  # is once)
   local run="$W/runs/d$1-$2" resume=()
-  if [ -f "$run/done" ]; then d=$(ls -d "$run"/checkpoints/step-* | tail -1); return 0; fi
+  d=$run/checkpoints/step-$(printf %07d "$DYNAWM_AT")
+  if [ -f "$run/done" ]; then
+    [ -d "$d" ] || { echo "$run has no checkpoint at step $DYNAWM_AT: set DYNAWM_AT to one it has" >&2; exit 2; }
+    return 0
+  fi
   need_frames
   local ranks=(); [ "$WORKERS" -gt 1 ] && ranks=(.venv/bin/torchrun --standalone --nproc-per-node "$WORKERS")
   nice -n "$NICE" "${ranks[@]}" .venv/bin/dynagrasp cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" \
@@ -150,7 +168,7 @@ dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its last checkp
       "${resume[@]}"
     touch "$run/done"
   fi
-  d=$(ls -d "$run"/checkpoints/step-* | tail -1)
+  [ -d "$d" ] || { echo "$run has no checkpoint at step $DYNAWM_AT: set DYNAWM_AT to one it has" >&2; exit 2; }
 }
 
 arms() {  # $1 vla, $2 ckpt, $3 DynaWM checkpoint, then the arms' gripper flags: sets ev, the eval of both arms

@@ -75,7 +75,8 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
     """A machine that stops mid-way hands on, beside its finished stages, a base's setting and resume points (not
     its label and frame stores, rebuilt from the data; a finished state policy by its checkpoint and record), the
     chunk store of a DynaWM still to train (not the frame cache) and an unfinished DynaWM run whole
-    (``train --resume``); a finished run hands on its checkpoints and ``done`` only."""
+    (``train --resume``); a finished run hands on ``done`` and the checkpoint the arms use (at ``DYNAWM_AT``, else its
+    last)."""
     w = tmp_path / "w"
     files = ["pretrain/perceived/fine/training_record.json", "pretrain/perceived/fine/pretrained_model/model.safetensors",
              "checkpoints/perceived/coarse/training_record.json",
@@ -89,7 +90,9 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
              "checkpoints/perceived/fine/run/targets/target-state.zarr/zarr.json",
              "checkpoints/perceived/fine/run/frames/frames-96px.zarr/zarr.json",
              "runs/dperceived-coarse/done", "runs/dperceived-coarse/run.json",
-             "runs/dperceived-coarse/checkpoints/step-001500/model.safetensors",
+             "runs/dperceived-coarse/checkpoints/step-0001500/model.safetensors",
+             "runs/dperceived-coarse/checkpoints/step-0003000/model.safetensors",
+             "runs/dreactive-fine/done", "runs/dreactive-fine/checkpoints/step-0000004/model.safetensors",
              "runs/dperceived-fine/run.json", "runs/dperceived-fine/checkpoints/step-000500/training_state.pt",
              "runs/dreactive-coarse/metrics.jsonl",  # killed before it wrote its run: nothing to resume
              "results/val-perceived-coarse-K0/episodes.jsonl",
@@ -108,4 +111,5 @@ def test_products_keep_the_resume_points_of_what_is_still_training(tmp_path):
         "checkpoints/perceived/fine/run/perception", "checkpoints/perceived/mid/run/setting.json",
         "checkpoints/perceived/mid/run/state/record.json", "checkpoints/perceived/mid/run/state/pretrained_model",
         "caches/perceived-fine.zarr", "runs/dperceived-coarse/done",
-        "runs/dperceived-coarse/checkpoints/step-001500", "runs/dperceived-fine", "results"])
+        "runs/dperceived-coarse/checkpoints/step-0003000", "runs/dreactive-fine/done",
+        "runs/dreactive-fine/checkpoints/step-0000004", "runs/dperceived-fine", "results"])
