@@ -5,10 +5,10 @@
 #   trains beside the collection of DynaGrasp-1600) -> the vision-only `perceived` base, one model for all tasks,
 #   coarse and fine, both fine-tuned from that start on DynaGrasp-1600 (finetune-base --init-from) -> the 128 px frame
 #   cache (zstd) -> per checkpoint: its chunks (cache-chunks, every FRAME_STEP-th frame, one torchrun rank per worker)
-#   -> its DynaWM (train, the cpu recipe) -> validation seeds (both arms, K = 0: the numbers choices are made on) ->
-#   once every checkpoint's validation row is in, the test split once per checkpoint: both arms at K = 0 (EPISODES per
-#   task) and K = 3 (K3_EPISODES per task) -> the privileged `reactive` control rows, coarse and fine, at K = 0 ->
-#   the scripted expert on the test split (the ceiling) -> one report over every row.
+#   -> its DynaWM (train, the cpu size over its 4,500-step schedule) -> validation seeds (both arms, K = 0: the numbers
+#   choices are made on) -> once every checkpoint's validation row is in, the test split once per checkpoint: both arms
+#   at K = 0 (EPISODES per task) and K = 3 (K3_EPISODES per task) -> the privileged `reactive` control rows, coarse and
+#   fine, at K = 0 -> the scripted expert on the test split (the ceiling) -> one report over every row.
 # Every stage resumes (collect, finetune-base, cache-*, train --resume, eval from its episodes.jsonl); a finished
 # stage costs seconds, so the same command continues an interrupted run. A stage's products are small (the start and
 # base checkpoints, each DynaWM run's checkpoints and `done`, the results directories: `products` below), and the data
@@ -44,6 +44,7 @@ REACTIVE=${REACTIVE:-"coarse fine"}
 FRAME_STEP=${FRAME_STEP:-3}
 WORKERS=${WORKERS:-$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)}
 NICE=${NICE:-10}
+DYNAWM_AT=${DYNAWM_AT:-3000}
 products() (  # what each stage leaves that the next machine needs: copy them there and RESTORE from them
   cd "$W" || exit 0
   # finished stages: the start's and the bases' checkpoints, the DynaWM runs' checkpoints, the results (a row's
@@ -66,7 +67,7 @@ products() (  # what each stage leaves that the next machine needs: copy them th
   # training, all of it (train --resume goes on from it)
   for r in runs/*/; do
     if [ -f "$r"done ]; then
-      at="$r"checkpoints/step-$(printf %07d "${DYNAWM_AT:-3000}")
+      at="$r"checkpoints/step-$(printf %07d "$DYNAWM_AT")
       [ -d "$at" ] || at=$(ls -d "$r"checkpoints/step-* | tail -1)
       ls -d "$r"done "${at%/}"/
     elif [ -f "$r"run.json ]; then ls -d "$r"; fi
@@ -82,11 +83,11 @@ base_budget=(); [ -n "${BASE_STEPS:-}" ] && base_budget+=(--steps "$BASE_STEPS")
 # DynaWM on 32 tasks: the `cpu` size's whole 4,500-step schedule (its checkpoints at 1,500, 3,000 and 4,500 kept), the
 # arms using the one at DYNAWM_AT, chosen on validation seeds (docs/results.md; the `cpu` recipe's own 1,500 steps
 # are ~0.6 of a pass over the 32 tasks' chunks)
-DYNAWM_AT=${DYNAWM_AT:-3000}
 dynawm_budget=(--steps 4500 --schedule-steps 4500 --warmup-steps 200 --save-every 1500 --val-every 1500 \
   --keep-checkpoints 3)
 if [ -n "${DYNAWM_STEPS:-}" ]; then
-  dynawm_budget=(--steps "$DYNAWM_STEPS" --save-every "$DYNAWM_STEPS" --val-every "$DYNAWM_STEPS"); DYNAWM_AT=$DYNAWM_STEPS
+  dynawm_budget=(--steps "$DYNAWM_STEPS" --save-every "$DYNAWM_STEPS" --val-every "$DYNAWM_STEPS")
+  DYNAWM_AT=$DYNAWM_STEPS
 fi
 
 
@@ -147,12 +148,13 @@ fi
 
 dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its checkpoint at DYNAWM_AT (no subshell: need_frames
   # is once)
-  local run="$W/runs/d$1-$2" resume=()
+  local run="$W/runs/d$1-$2"
   d=$run/checkpoints/step-$(printf %07d "$DYNAWM_AT")
-  if [ -f "$run/done" ]; then
-    [ -d "$d" ] || { echo "$run has no checkpoint at step $DYNAWM_AT: set DYNAWM_AT to one it has" >&2; exit 2; }
-    return 0
-  fi
+  if [ ! -f "$run/done" ]; then train_dynawm "$@"; fi
+  [ -d "$d" ] || { echo "$run has no checkpoint at step $DYNAWM_AT: set DYNAWM_AT to one it has" >&2; exit 2; }
+}
+train_dynawm() {  # $1 vla, $2 ckpt: the base's chunk store, then its DynaWM run (resumed where one was interrupted)
+  local run="$W/runs/d$1-$2" resume=()
   need_frames
   local ranks=(); [ "$WORKERS" -gt 1 ] && ranks=(.venv/bin/torchrun --standalone --nproc-per-node "$WORKERS")
   nice -n "$NICE" "${ranks[@]}" .venv/bin/dynagrasp cache-chunks --vla "$1" --ckpt "$2" --checkpoints "$ckpts" \
@@ -162,13 +164,10 @@ dynawm() {  # $1 vla, $2 ckpt: its chunks, its DynaWM; sets d to its checkpoint 
   elif [ -d "$run" ] && ! ls "$run"/checkpoints/step-* >/dev/null 2>&1; then
     rm -rf "$run"  # killed before its first checkpoint: nothing in it to keep
   fi
-  if [ ! -f "$run/done" ]; then
-    dg train --vla "$1" --ckpt "$2" --root "$data" --task "$TASKS" --cache "$W/caches/$1-$2.zarr" \
-      --frames "$W/caches/frames-128px.zarr" --num-workers 0 --torch-threads 1 --out "$run" "${dynawm_budget[@]}" \
-      "${resume[@]}"
-    touch "$run/done"
-  fi
-  [ -d "$d" ] || { echo "$run has no checkpoint at step $DYNAWM_AT: set DYNAWM_AT to one it has" >&2; exit 2; }
+  dg train --vla "$1" --ckpt "$2" --root "$data" --task "$TASKS" --cache "$W/caches/$1-$2.zarr" \
+    --frames "$W/caches/frames-128px.zarr" --num-workers 0 --torch-threads 1 --out "$run" "${dynawm_budget[@]}" \
+    "${resume[@]}"
+  touch "$run/done"
 }
 
 arms() {  # $1 vla, $2 ckpt, $3 DynaWM checkpoint, then the arms' gripper flags: sets ev, the eval of both arms
@@ -210,7 +209,7 @@ for CK in $CKPTS; do
   val perceived "$CK" "$d" "${flags[@]}"
 done
 for CK in $CKPTS; do
-  dynawm perceived "$CK"  # trained: its last checkpoint
+  dynawm perceived "$CK"  # trained: its checkpoint at DYNAWM_AT
   gate "$CK"
   tests perceived "$CK" "$d" "${flags[@]}"
 done
